@@ -1,0 +1,60 @@
+"""OrthoSkillVLA core: continual skill learning for flow-matching VLAs, in pure torch.
+
+Nothing here imports LeRobot; the LeRobot policy plugin is the ``lerobot_policy_orthoskill`` package.
+"""
+
+from .decoder import FeatureAwareMoEDecoder, RoutingDecision, route, routing_basis_from_gradient, routing_energies
+from .gradients import accumulate_gradients
+from .lora import OrthogonalLoraLinear, orthogonal_lora_init
+from .metrics import (
+    area_under_curve,
+    continual_metrics,
+    final_success_rate,
+    forward_transfer,
+    negative_backward_transfer,
+)
+from .orthoskill import DECODER_EXPERT_KEY, OrthoSkillAdapter, SkillRecord
+from .roles import DEFAULT_THRESHOLDS, BudgetConfig, LayerSpec, Role, RoleMap, discover_layers
+from .subspace import (
+    GrowthReport,
+    SkillSubspace,
+    SubspaceCapacityWarning,
+    energy_rank,
+    input_space_gradient,
+    project_off,
+    subspace_occupancy_ratio,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DECODER_EXPERT_KEY",
+    "DEFAULT_THRESHOLDS",
+    "BudgetConfig",
+    "FeatureAwareMoEDecoder",
+    "GrowthReport",
+    "LayerSpec",
+    "OrthoSkillAdapter",
+    "OrthogonalLoraLinear",
+    "Role",
+    "RoleMap",
+    "RoutingDecision",
+    "SkillRecord",
+    "SkillSubspace",
+    "SubspaceCapacityWarning",
+    "accumulate_gradients",
+    "area_under_curve",
+    "continual_metrics",
+    "discover_layers",
+    "energy_rank",
+    "final_success_rate",
+    "forward_transfer",
+    "input_space_gradient",
+    "negative_backward_transfer",
+    "orthogonal_lora_init",
+    "project_off",
+    "route",
+    "routing_basis_from_gradient",
+    "routing_energies",
+    "subspace_occupancy_ratio",
+]

@@ -1,0 +1,203 @@
+"""Feature-aware MoE velocity decoder and its training-free router (paper Sec. 4.3).
+
+``v = x (W_base + W_k)``: the base decoder is frozen, each skill owns an expert ``W_k`` (zero at
+birth, trainable only during its skill), and a routing basis ``U_k`` (the top left singular vectors of
+the expert's accumulated gradient, ``n_basis ≤ d_action`` of them). At inference the router picks
+``k* = argmax_i ‖x U_i‖²`` per sample, with no skill id.
+
+Pooling over tokens. A flow-matching decoder sees ``x`` of shape ``(B, T, d)`` (T action tokens of one
+chunk). A chunk belongs to one skill, so the router sums the per-token energies ``‖x_t U_i‖²`` over
+the chunk and picks one expert per sample; per-token votes would let a few ambiguous tokens split a
+chunk between experts. Energies are computed in float32 with one matmul against all stacked bases.
+
+The base decoder may be any module whose forward takes the features first (``nn.Linear``, X-VLA's
+``DomainAwareLinear(x, domain_id)``, ...): extra arguments are passed through to it untouched, and
+with no expert the output is exactly the base's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .subspace import input_space_gradient
+
+
+def linear_dims(module: nn.Module) -> tuple[int, int]:
+    """``(in_features, out_features)`` of a linear-like decoder module."""
+    for names in (("in_features", "out_features"), ("input_size", "output_size")):
+        if all(hasattr(module, n) for n in names):
+            return int(getattr(module, names[0])), int(getattr(module, names[1]))
+    raise TypeError(
+        f"cannot read the input/output sizes of decoder {type(module).__name__}: give it `in_features`/"
+        "`out_features` attributes or pass in_features/out_features to FeatureAwareMoEDecoder explicitly"
+    )
+
+
+def routing_basis_from_gradient(gradient: Tensor, n_basis: int, rel_tol: float = 1e-6) -> Tensor:
+    """Top-``n_basis`` left singular vectors of the expert gradient (paper layout ``d_in × d_out``).
+
+    Directions whose singular value is below ``rel_tol·σ_max`` carry no skill signal; they are zeroed
+    rather than kept as arbitrary unit vectors that would add spurious routing energy.
+    """
+    gradient = gradient.to(torch.float32)
+    if not torch.isfinite(gradient).all():
+        raise ValueError("decoder expert gradient has non-finite entries; check the loss and the data")
+    u, s, _ = torch.linalg.svd(gradient, full_matrices=False)
+    basis = torch.zeros(gradient.shape[0], n_basis, dtype=torch.float32, device=gradient.device)
+    k = min(n_basis, s.numel())
+    if k and s[0] > 0:
+        keep = s[:k] > rel_tol * s[0]
+        basis[:, :k] = u[:, :k] * keep
+    return basis
+
+
+def routing_energies(features: Tensor, bases: Tensor) -> Tensor:
+    """Per-sample routing energies ``Σ_t ‖x_t U_i‖²`` → ``(B, K)``.
+
+    ``features``: ``(B, d)`` or ``(B, T, d)``; ``bases``: ``(K, d, n)`` (zero columns add nothing).
+    """
+    num_experts, dim, n = bases.shape
+    x = features.to(torch.float32)
+    if x.ndim == 2:
+        x = x.unsqueeze(1)
+    projections = x @ bases.permute(1, 0, 2).reshape(dim, num_experts * n)  # (B, T, K·n), one matmul
+    return projections.view(*x.shape[:2], num_experts, n).square().sum(dim=(-1, 1))
+
+
+def route(features: Tensor, bases: Tensor) -> Tensor:
+    """``k* = argmax_i Σ_t ‖x_t U_i‖²`` per sample → ``(B,)`` long."""
+    return routing_energies(features, bases).argmax(dim=-1)
+
+
+@dataclass
+class RoutingDecision:
+    """The router's choice for one decoder call: expert index per sample and the energies behind it."""
+
+    experts: Tensor  # (B,) long
+    energies: Tensor | None  # (B, K) float32; None when the expert was forced (training / oracle)
+    forced: bool
+
+
+class FeatureAwareMoEDecoder(nn.Module):
+    """Wraps a base velocity decoder with a growing bank of per-skill experts and a router.
+
+    Modes, in priority order: an oracle skill id set with :meth:`oracle` (ablations), the
+    ``active_expert`` (the skill being trained: its expert is used for every sample), else the router
+    over experts that have a routing basis. Experts without a basis are reachable only by the first two.
+    """
+
+    def __init__(
+        self,
+        base: nn.Module,
+        n_basis: int | None = None,
+        in_features: int | None = None,
+        out_features: int | None = None,
+    ) -> None:
+        super().__init__()
+        if in_features is None or out_features is None:
+            in_features, out_features = linear_dims(base)
+        self.base = base
+        self.base.requires_grad_(False)
+        self.in_features = in_features
+        self.out_features = out_features
+        self.n_basis = out_features if n_basis is None else int(n_basis)
+        if not 0 < self.n_basis <= out_features:
+            raise ValueError(
+                f"n_basis must be in [1, d_action={out_features}] (the expert gradient has rank ≤ d_action), "
+                f"got {self.n_basis}"
+            )
+        self.experts = nn.ParameterList()
+        self.register_buffer("routing_bases", torch.zeros(0, in_features, self.n_basis), persistent=True)
+        self.register_buffer("has_routing_basis", torch.zeros(0, dtype=torch.bool), persistent=True)
+        self.active_expert: int | None = None
+        self._oracle: Tensor | None = None
+        self.last_decision: RoutingDecision | None = None
+        self.routing_log: list[RoutingDecision] | None = None
+
+    @property
+    def num_experts(self) -> int:
+        return len(self.experts)
+
+    def add_expert(self, dtype: torch.dtype | None = None) -> int:
+        """Append a zero expert (so the decoder output is unchanged) and return its index."""
+        ref = next(self.base.parameters(), None)
+        dtype = dtype or (ref.dtype if ref is not None else torch.float32)
+        device = ref.device if ref is not None else self.routing_bases.device
+        for expert in self.experts:
+            expert.requires_grad_(False)
+        self.experts.append(nn.Parameter(torch.zeros(self.out_features, self.in_features, dtype=dtype, device=device)))
+        self.routing_bases = torch.cat([self.routing_bases, self.routing_bases.new_zeros(1, *self.routing_bases.shape[1:])])
+        self.has_routing_basis = torch.cat([self.has_routing_basis, self.has_routing_basis.new_zeros(1)])
+        return self.num_experts - 1
+
+    def expert_gradient_target(self, index: int) -> nn.Parameter:
+        return self.experts[index]
+
+    def bind_routing_basis(self, index: int, expert_gradient: Tensor) -> Tensor:
+        """Set ``U_index`` from the expert's accumulated gradient (torch layout ``d_out × d_in``)."""
+        basis = routing_basis_from_gradient(input_space_gradient(expert_gradient), self.n_basis)
+        self.routing_bases[index] = basis.to(self.routing_bases)
+        self.has_routing_basis[index] = True
+        return basis
+
+    @contextmanager
+    def oracle(self, skill_ids: Tensor | int) -> Iterator[None]:
+        """Use the given expert(s) instead of the router (ablation: oracle routing)."""
+        previous = self._oracle
+        self._oracle = torch.as_tensor(skill_ids, dtype=torch.long)
+        try:
+            yield
+        finally:
+            self._oracle = previous
+
+    @contextmanager
+    def record_routing(self) -> Iterator[list[RoutingDecision]]:
+        """Collect every routing decision made inside the block (one per decoder call)."""
+        log: list[RoutingDecision] = []
+        previous, self.routing_log = self.routing_log, log
+        try:
+            yield log
+        finally:
+            self.routing_log = previous
+
+    def select_experts(self, features: Tensor) -> RoutingDecision:
+        batch = features.shape[0]
+        device = features.device
+        if self._oracle is not None:
+            ids = self._oracle.to(device).expand(batch) if self._oracle.ndim == 0 else self._oracle.to(device)
+            if ids.shape != (batch,):
+                raise ValueError(f"oracle skill ids must be a scalar or shape ({batch},), got {tuple(ids.shape)}")
+            if (ids < 0).any() or (ids >= self.num_experts).any():
+                raise ValueError(f"oracle skill id out of range [0, {self.num_experts})")
+            return RoutingDecision(ids, None, forced=True)
+        if self.active_expert is not None:
+            return RoutingDecision(torch.full((batch,), self.active_expert, dtype=torch.long, device=device), None, True)
+        bound = torch.nonzero(self.has_routing_basis).flatten()
+        if bound.numel() == 0:
+            raise RuntimeError(
+                "no decoder expert has a routing basis yet: set `active_expert` (training) or finish the skill "
+                "(bind_routing_basis) before routing"
+            )
+        energies = routing_energies(features, self.routing_bases[bound])
+        return RoutingDecision(bound[energies.argmax(dim=-1)], energies, forced=False)
+
+    def forward(self, features: Tensor, *args, **kwargs) -> Tensor:
+        output = self.base(features, *args, **kwargs)
+        if self.num_experts == 0:
+            return output
+        decision = self.select_experts(features)
+        self.last_decision = decision
+        if self.routing_log is not None:
+            self.routing_log.append(RoutingDecision(decision.experts.detach().cpu(), None if decision.energies is None else decision.energies.detach().cpu(), decision.forced))
+        if decision.forced and bool((decision.experts == decision.experts[0]).all()):
+            # One expert for the whole batch (training, oracle): a plain matmul keeps autograd simple.
+            return output + features @ self.experts[int(decision.experts[0])].T.to(features.dtype)
+        weights = torch.stack(list(self.experts))[decision.experts].to(features.dtype)  # (B, d_out, d_in)
+        x = features if features.ndim == 3 else features.unsqueeze(1)
+        delta = torch.einsum("bti,boi->bto", x, weights)
+        return output + (delta if features.ndim == 3 else delta.squeeze(1))

@@ -1,0 +1,90 @@
+"""Gradient-informed orthogonal LoRA (paper Sec. 4.2): the layer math.
+
+``ΔW = A B`` in the paper's layout (``A ∈ R^{d_in × r}``, ``B ∈ R^{r × d_out}``). ``A`` is set to the top-r
+left singular vectors of ``(I − MMᵀ) G′`` and frozen; only ``B`` trains, so every update lies in the
+orthogonal complement of the old skills' input subspace and ``x ΔW = 0`` for ``x ∈ span(M)``.
+
+The layer itself is peft's ``lora.Linear`` (its forward, dtype handling and merge are reused); this
+module only computes ``A``, writes it into peft's ``lora_A`` (stored as ``A.T``, torch layout) and
+freezes it. Module replacement lives in :mod:`lerobot_orthoskill.surgery`.
+"""
+
+from __future__ import annotations
+
+import torch
+from peft import LoraConfig
+from peft.tuners.lora import Linear as PeftLoraLinear
+from torch import Tensor, nn
+
+from .subspace import orthonormalize_against, project_off
+
+ADAPTER_NAME = "orthoskill"
+
+
+def orthogonal_lora_init(gradient: Tensor, basis: Tensor, rank: int) -> Tensor:
+    """``A`` (d_in × rank, float32): top-``rank`` left singular vectors of ``(I − MMᵀ) G′`` (Eq. 3).
+
+    Columns are orthonormal and orthogonal to ``basis``. If the projected gradient spans fewer than
+    ``rank`` directions, the rest come from the free complement of ``basis``; if the complement itself
+    has fewer than ``rank`` dimensions left, the missing columns are zero (those LoRA directions stay
+    inert), so a saturated layer can never write into old skills' directions.
+    """
+    if rank <= 0:
+        raise ValueError(f"LoRA rank must be positive, got {rank}")
+    d_in = gradient.shape[0]
+    projected = project_off(gradient, basis)
+    u, _, _ = torch.linalg.svd(projected, full_matrices=False)
+    columns = orthonormalize_against(u[:, : min(rank, u.shape[1])], basis)
+    missing = min(rank, d_in - basis.shape[1]) - columns.shape[1]
+    if missing > 0:
+        # The gradient spans fewer than `rank` new directions (d_out < rank, or too little data):
+        # complete A with other directions of the free complement so B keeps its full rank.
+        taken = torch.cat([basis.to(columns), columns], dim=1)
+        free = project_off(torch.eye(d_in, dtype=columns.dtype, device=columns.device), taken)
+        free_u, free_s, _ = torch.linalg.svd(free, full_matrices=False)
+        columns = torch.cat([columns, free_u[:, :missing][:, free_s[:missing] > 0.5]], dim=1)
+    if columns.shape[1] < rank:
+        pad = torch.zeros(d_in, rank - columns.shape[1], dtype=columns.dtype, device=columns.device)
+        columns = torch.cat([columns, pad], dim=1)
+    return columns
+
+
+class OrthogonalLoraLinear(PeftLoraLinear):
+    """peft ``lora.Linear`` whose ``A`` is a fixed orthonormal frame and whose ``B`` starts at zero."""
+
+    def __init__(self, base_layer: nn.Linear, down_projection: Tensor, lora_alpha: float | None = None) -> None:
+        if not isinstance(base_layer, nn.Linear):
+            raise TypeError(f"orthogonal LoRA adapts nn.Linear layers, got {type(base_layer).__name__}")
+        d_in, rank = down_projection.shape
+        if d_in != base_layer.in_features:
+            raise ValueError(f"A has {d_in} rows but the layer takes {base_layer.in_features} inputs")
+        alpha = float(rank if lora_alpha is None else lora_alpha)
+        config = LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=0.0, init_lora_weights=True)
+        super().__init__(base_layer, ADAPTER_NAME, config=config, r=rank, lora_alpha=alpha)
+        lora_a = self.lora_A[ADAPTER_NAME]
+        with torch.no_grad():
+            lora_a.weight.copy_(down_projection.T.to(lora_a.weight))
+        lora_a.weight.requires_grad_(False)
+        self.lora_B[ADAPTER_NAME].weight.requires_grad_(True)
+        base_layer.weight.requires_grad_(False)
+        if base_layer.bias is not None:
+            base_layer.bias.requires_grad_(False)
+
+    @property
+    def down_projection(self) -> Tensor:
+        """``A`` in the paper's layout (d_in × r)."""
+        return self.lora_A[ADAPTER_NAME].weight.T
+
+    @property
+    def up_projection(self) -> nn.Parameter:
+        """``B`` (torch layout, d_out × r): the only trainable tensor."""
+        return self.lora_B[ADAPTER_NAME].weight
+
+    def delta_weight(self) -> Tensor:
+        """``ΔW`` in torch layout (d_out × d_in), scaling included."""
+        return self.get_delta_weight(ADAPTER_NAME)
+
+    def merge_into_base(self) -> nn.Linear:
+        """Fold ``ΔW`` into the base weight and return the plain base layer."""
+        self.merge(adapter_names=[ADAPTER_NAME])
+        return self.get_base_layer()

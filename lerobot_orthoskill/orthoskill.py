@@ -1,0 +1,234 @@
+"""The OrthoSkill skill lifecycle on any torch model (Algorithm 1), without LeRobot.
+
+:class:`OrthoSkillAdapter` owns the bookkeeping of one model: the adapted layers and their subspaces,
+the MoE decoder it installs in place of the base decoder, and the record of learned skills. A skill is
+learned in three moves, each usable on its own so a trainer (LeRobot's, accelerate's, a test's loop)
+stays in charge of the data and the optimizer:
+
+1. :meth:`begin_skill` — from the pre-skill gradients ``G′`` (see :meth:`pre_skill_targets`), set each
+   LoRA ``A`` to the top-r directions of ``(I − MMᵀ)G′``, freeze it, add the skill's zero expert and
+   leave only ``B`` and that expert trainable (:meth:`trainable_parameters`);
+2. the caller trains;
+3. :meth:`merge_adapters`, then :meth:`end_skill` with the post-skill gradients ``G_k`` (see
+   :meth:`post_skill_targets`): grow every layer's basis by its role's energy threshold and bind the
+   expert's routing basis. The model is then a plain model again, plus the expert bank.
+
+:meth:`learn_skill_gradients` runs the two gradient passes for you given a loss function and data.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .decoder import FeatureAwareMoEDecoder
+from .gradients import accumulate_gradients
+from .lora import OrthogonalLoraLinear, orthogonal_lora_init
+from .roles import BudgetConfig, LayerSpec, Role, RoleMap, discover_layers, layers_by_role
+from .subspace import SkillSubspace, input_space_gradient, subspace_occupancy_ratio
+from .surgery import get_submodule, replace_submodule
+
+logger = logging.getLogger(__name__)
+
+#: Key of the decoder expert in the post-skill gradient dict.
+DECODER_EXPERT_KEY = "__decoder_expert__"
+
+
+@dataclass
+class SkillRecord:
+    """What learning one skill did to the model."""
+
+    name: str
+    index: int
+    added_dims: dict[str, int]
+    added_dims_by_role: dict[str, int]
+    sor_by_role: dict[str, float]
+    saturated_layers: list[str] = field(default_factory=list)
+    routing_rank: int = 0
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class OrthoSkillAdapter:
+    """Orthogonal adapters + MoE decoder bookkeeping for one model (see module docstring)."""
+
+    def __init__(
+        self,
+        model: nn.Module,
+        layers: Sequence[LayerSpec],
+        decoder_name: str,
+        *,
+        rank: int = 64,
+        lora_alpha: float | None = None,
+        n_basis: int | None = None,
+    ) -> None:
+        if rank <= 0:
+            raise ValueError(f"LoRA rank must be positive, got {rank}")
+        too_small = [layer.name for layer in layers if layer.in_features < rank]
+        if too_small:
+            raise ValueError(f"LoRA rank {rank} exceeds the input size of {too_small[:3]}; use a smaller rank")
+        self.model = model
+        self.layers = list(layers)
+        self.decoder_name = decoder_name
+        self.rank = rank
+        self.lora_alpha = lora_alpha
+        decoder = get_submodule(model, decoder_name)
+        if not isinstance(decoder, FeatureAwareMoEDecoder):
+            decoder = FeatureAwareMoEDecoder(decoder, n_basis=n_basis)
+            replace_submodule(model, decoder_name, decoder)
+        self.decoder: FeatureAwareMoEDecoder = decoder
+        self.subspaces = {layer.name: SkillSubspace(layer.in_features) for layer in self.layers}
+        self.skills: list[SkillRecord] = []
+        self.current_skill: str | None = None
+
+    @classmethod
+    def from_role_map(
+        cls,
+        model: nn.Module,
+        role_map: RoleMap,
+        min_dim: int,
+        budget: BudgetConfig | None = None,
+        **kwargs: Any,
+    ) -> OrthoSkillAdapter:
+        layers = discover_layers(model, role_map, min_dim=min_dim, budget=budget)
+        if not layers:
+            raise ValueError(
+                f"role map {role_map.name!r} selects no linear layer with in/out ≥ {min_dim}: lower the hidden-size "
+                "threshold (min_dim) or fix the role patterns"
+            )
+        return cls(model, layers, role_map.decoder, **kwargs)
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def in_skill(self) -> bool:
+        return self.current_skill is not None
+
+    def pre_skill_targets(self) -> dict[str, nn.Parameter]:
+        """The weights whose gradients ``G′`` :meth:`begin_skill` needs."""
+        self._require_plain_layers("the pre-skill gradient pass")
+        return {layer.name: get_submodule(self.model, layer.name).weight for layer in self.layers}
+
+    def begin_skill(self, name: str, gradients: Mapping[str, Tensor]) -> None:
+        """Insert orthogonal LoRA adapters from ``G′`` and a fresh decoder expert for skill ``name``."""
+        if self.in_skill:
+            raise RuntimeError(f"skill {self.current_skill!r} is still being learned: call end_skill first")
+        if any(s.name == name for s in self.skills):
+            raise ValueError(f"skill {name!r} was already learned; give the new skill another name")
+        self._require_plain_layers("begin_skill")
+        missing = [layer.name for layer in self.layers if layer.name not in gradients]
+        if missing:
+            raise ValueError(f"pre-skill gradients are missing for {len(missing)} layers, e.g. {missing[:3]}")
+        self.model.requires_grad_(False)
+        for layer in self.layers:
+            base = get_submodule(self.model, layer.name)
+            subspace = self.subspaces[layer.name].to(base.weight.device)
+            down = orthogonal_lora_init(input_space_gradient(gradients[layer.name]), subspace.basis, self.rank)
+            replace_submodule(self.model, layer.name, OrthogonalLoraLinear(base, down, self.lora_alpha))
+        index = self.decoder.add_expert()
+        self.decoder.active_expert = index
+        self.decoder.experts[index].requires_grad_(True)
+        self.current_skill = name
+
+    def trainable_parameters(self) -> dict[str, nn.Parameter]:
+        """``B`` of every adapter and the current expert: everything the optimizer should see."""
+        if not self.in_skill:
+            return {}
+        params = {}
+        for layer in self.layers:
+            module = get_submodule(self.model, layer.name)
+            if isinstance(module, OrthogonalLoraLinear):
+                params[f"{layer.name}.lora_B.weight"] = module.up_projection
+        index = self.decoder.active_expert
+        params[f"{self.decoder_name}.experts.{index}"] = self.decoder.experts[index]
+        return params
+
+    def merge_adapters(self) -> None:
+        """Fold every ``ΔW = AB`` into its base weight and remove the adapters (idempotent)."""
+        for layer in self.layers:
+            module = get_submodule(self.model, layer.name)
+            if isinstance(module, OrthogonalLoraLinear):
+                replace_submodule(self.model, layer.name, module.merge_into_base())
+
+    def post_skill_targets(self) -> dict[str, nn.Parameter]:
+        """The merged weights and the current expert, whose gradients ``G_k`` :meth:`end_skill` needs."""
+        if not self.in_skill:
+            raise RuntimeError("no skill is being learned: call begin_skill first")
+        self._require_plain_layers("the post-skill gradient pass (call merge_adapters first)")
+        targets = {layer.name: get_submodule(self.model, layer.name).weight for layer in self.layers}
+        targets[DECODER_EXPERT_KEY] = self.decoder.experts[self.decoder.active_expert]
+        return targets
+
+    def end_skill(self, gradients: Mapping[str, Tensor], metadata: Mapping[str, Any] | None = None) -> SkillRecord:
+        """Grow the subspaces from ``G_k`` (Eq. 1–2) and bind the expert's routing basis."""
+        if not self.in_skill:
+            raise RuntimeError("no skill is being learned: call begin_skill first")
+        self._require_plain_layers("end_skill (call merge_adapters first)")
+        missing = [k for k in [*self.subspaces, DECODER_EXPERT_KEY] if k not in gradients]
+        if missing:
+            raise ValueError(f"post-skill gradients are missing for {missing[:3]}")
+        added, saturated = {}, []
+        for layer in self.layers:
+            report = self.subspaces[layer.name].grow(input_space_gradient(gradients[layer.name]), layer.threshold)
+            added[layer.name] = report.added
+            if report.saturated:
+                saturated.append(layer.name)
+        index = self.decoder.active_expert
+        routing = self.decoder.bind_routing_basis(index, gradients[DECODER_EXPERT_KEY])
+        self.decoder.experts[index].requires_grad_(False)
+        self.decoder.active_expert = None
+        by_role = {role.value: sum(added[s.name] for s in specs) for role, specs in layers_by_role(self.layers).items()}
+        record = SkillRecord(
+            name=self.current_skill,  # type: ignore[arg-type]
+            index=index,
+            added_dims=added,
+            added_dims_by_role=by_role,
+            sor_by_role={role.value: sor for role, sor in self.occupancy_by_role().items()},
+            saturated_layers=saturated,
+            routing_rank=int((routing.norm(dim=0) > 0).sum()),
+            metadata=dict(metadata or {}),
+        )
+        self.skills.append(record)
+        self.current_skill = None
+        return record
+
+    def learn_skill_gradients(
+        self,
+        phase: str,
+        batches: Iterable,
+        loss_fn: Callable[[Any], Tensor],
+        **kwargs: Any,
+    ) -> dict[str, Tensor]:
+        """Run the ``"pre"`` (G′) or ``"post"`` (G_k) gradient pass with :func:`accumulate_gradients`."""
+        targets = {"pre": self.pre_skill_targets, "post": self.post_skill_targets}
+        if phase not in targets:
+            raise ValueError(f"phase must be 'pre' or 'post', got {phase!r}")
+        return accumulate_gradients(self.model, targets[phase](), batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs)
+
+    # ------------------------------------------------------------------ reporting
+    def occupancy_by_role(self) -> dict[Role, float]:
+        """SOR per role over the adapted layers."""
+        return {
+            role: subspace_occupancy_ratio([self.subspaces[s.name] for s in specs])
+            for role, specs in layers_by_role(self.layers).items()
+        }
+
+    def occupancy(self) -> float:
+        return subspace_occupancy_ratio(list(self.subspaces.values()))
+
+    # ------------------------------------------------------------------ internals
+    def _require_plain_layers(self, what: str) -> None:
+        adapted = [n.name for n in self.layers if isinstance(get_submodule(self.model, n.name), OrthogonalLoraLinear)]
+        if adapted:
+            raise RuntimeError(f"{what} needs merged layers, but {len(adapted)} still carry LoRA adapters")
+
+    @torch.no_grad()
+    def subspace_tensors(self) -> dict[str, Tensor]:
+        """Every layer's basis (float32, contiguous, on CPU) keyed by layer name, for safetensors."""
+        return {name: s.basis.detach().cpu().contiguous() for name, s in self.subspaces.items()}

@@ -1,0 +1,216 @@
+"""Skill subspaces: the orthonormal basis M of input directions used by past skills (paper Sec. 4.1).
+
+Layout convention. The paper writes a linear layer as ``y = x W`` with ``W ∈ R^{d_in × d_out}``; torch
+stores ``weight`` as ``(d_out, d_in)``. Every function here takes gradients in the *paper* layout,
+``G ∈ R^{d_in × d_out}`` (i.e. ``weight.grad.T``), so left singular vectors live in the input space.
+:func:`input_space_gradient` converts a torch weight gradient.
+
+All linear algebra runs in float32 whatever the model dtype: bf16 SVDs lose the tail of the spectrum
+that the energy criterion (Eq. 2) needs, and the bases are reused for the whole life of the model.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+logger = logging.getLogger(__name__)
+
+# A column that keeps less than this fraction of its norm after projection off M is mostly inside
+# M already: it is not a new direction and is dropped rather than re-normalized into noise.
+_NEW_DIRECTION_MIN_NORM = 0.5
+# Orthonormality drift above this (max-abs of MᵀM − I) triggers a full re-orthonormalization.
+_ORTHONORMAL_TOL = 1e-5
+
+
+class SubspaceCapacityWarning(UserWarning):
+    """A layer's input space is full: later skills have no direction left to adapt it."""
+
+
+def input_space_gradient(weight_grad: Tensor) -> Tensor:
+    """Torch weight gradient ``(d_out, d_in)`` → paper-layout gradient ``(d_in, d_out)`` in float32."""
+    if weight_grad.ndim != 2:
+        raise ValueError(f"expected a 2-D weight gradient, got shape {tuple(weight_grad.shape)}")
+    return weight_grad.detach().to(torch.float32).T
+
+
+def project_off(matrix: Tensor, basis: Tensor) -> Tensor:
+    """``(I − M Mᵀ) X``: the part of ``matrix`` (d_in × n) orthogonal to ``basis`` (d_in × m)."""
+    matrix = matrix.to(torch.float32)
+    if basis.shape[1] == 0:
+        return matrix.clone()
+    basis = basis.to(device=matrix.device, dtype=torch.float32)
+    return matrix - basis @ (basis.T @ matrix)
+
+
+def orthonormalize_against(columns: Tensor, basis: Tensor, min_norm: float = _NEW_DIRECTION_MIN_NORM) -> Tensor:
+    """Orthonormal columns spanning the part of ``columns`` outside ``basis``.
+
+    Two projection passes ("twice is enough") make the result orthogonal to ``basis`` to machine
+    precision even when ``basis`` is large; columns that were mostly inside ``basis`` (norm below
+    ``min_norm`` after projection, for unit input columns) are dropped, so the result may have fewer
+    columns than the input.
+    """
+    columns = columns.to(torch.float32)
+    if columns.shape[1] == 0:
+        return columns
+    residual = project_off(project_off(columns, basis), basis)
+    keep = residual.norm(dim=0) >= min_norm * columns.norm(dim=0).clamp_min(torch.finfo(torch.float32).tiny)
+    residual = residual[:, keep]
+    if residual.shape[1] == 0:
+        return residual
+    q, r = torch.linalg.qr(residual)
+    # QR can still meet dependent columns (two picks pointing the same way): drop them.
+    independent = r.diagonal().abs() > 1e-4 * r.diagonal().abs().max()
+    q = q[:, independent]
+    return project_off(q, basis) if basis.shape[1] else q
+
+
+def orthonormality_error(basis: Tensor) -> float:
+    """max |MᵀM − I|; 0 for an empty basis."""
+    if basis.shape[1] == 0:
+        return 0.0
+    gram = basis.T @ basis
+    return (gram - torch.eye(gram.shape[0], device=gram.device, dtype=gram.dtype)).abs().max().item()
+
+
+def energy_rank(gradient: Tensor, basis: Tensor, threshold: float) -> tuple[int, Tensor, Tensor, float]:
+    """Eq. 2: the fewest new directions ``m`` such that
+
+    ``(‖Proj_{U_{1:m}}(Ĝ)‖² + ‖Proj_M(G)‖²) / ‖G‖² ≥ threshold``, with ``Ĝ = (I − MMᵀ) G``.
+
+    Returns ``(m, U, captured_energy, energy_already_in_basis)`` where ``U`` holds the left singular
+    vectors of Ĝ (descending σ) and ``captured_energy[j]`` is the left-hand side with ``m = j``
+    (``captured_energy[0]`` is the energy M already holds).
+    """
+    if not 0.0 < threshold <= 1.0:
+        raise ValueError(f"energy threshold must be in (0, 1], got {threshold}")
+    gradient = gradient.to(torch.float32)
+    if not torch.isfinite(gradient).all():
+        raise ValueError("accumulated gradient has non-finite entries; check the loss and the data (NaN/inf)")
+    total = gradient.square().sum()
+    residual = project_off(gradient, basis)
+    u, s, _ = torch.linalg.svd(residual, full_matrices=False)
+    if total <= 0:
+        zero = torch.zeros(1, dtype=torch.float32, device=gradient.device)
+        return 0, u, zero, 1.0
+    in_basis = (total - residual.square().sum()).clamp_min(0.0)
+    captured = torch.cat([in_basis.reshape(1), in_basis + torch.cumsum(s.square(), 0)]) / total
+    reached = torch.nonzero(captured >= threshold)
+    # float32 round-off can leave the full spectrum a hair under a threshold near 1: take it all.
+    m = int(reached[0, 0]) if reached.numel() else s.numel()
+    return m, u, captured, float(captured[0])
+
+
+@dataclass
+class GrowthReport:
+    """What one :meth:`SkillSubspace.grow` call did."""
+
+    added: int
+    requested: int
+    energy_in_basis_before: float
+    energy_captured_after: float
+    rank_after: int
+    saturated: bool
+
+
+@dataclass
+class SkillSubspace:
+    """The orthonormal basis ``M`` (``dim × m``, float32) of one adapted layer's input space.
+
+    ``skill_dims[k]`` is the number of directions skill ``k`` added (``m_k`` in the paper).
+    """
+
+    dim: int
+    basis: Tensor = field(default=None)  # type: ignore[assignment]
+    skill_dims: list[int] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.dim <= 0:
+            raise ValueError(f"subspace dimension must be positive, got {self.dim}")
+        if self.basis is None:
+            self.basis = torch.zeros(self.dim, 0, dtype=torch.float32)
+        if self.basis.ndim != 2 or self.basis.shape[0] != self.dim:
+            raise ValueError(f"basis must be ({self.dim}, m), got {tuple(self.basis.shape)}")
+        if self.basis.shape[1] > self.dim:
+            raise ValueError(f"basis has {self.basis.shape[1]} columns but the space has only {self.dim} dimensions")
+        self.basis = self.basis.to(torch.float32)
+        if sum(self.skill_dims) != self.rank:
+            raise ValueError(f"skill_dims {self.skill_dims} do not sum to the basis rank {self.rank}")
+
+    @property
+    def rank(self) -> int:
+        return int(self.basis.shape[1])
+
+    @property
+    def capacity_left(self) -> int:
+        return self.dim - self.rank
+
+    @property
+    def occupancy(self) -> float:
+        """This layer's share of SOR: m / d_in."""
+        return self.rank / self.dim
+
+    def to(self, device: torch.device | str) -> SkillSubspace:
+        self.basis = self.basis.to(device)
+        return self
+
+    def project_off(self, gradient: Tensor) -> Tensor:
+        """Eq. 1 / Eq. 3: ``G − M Mᵀ G`` in float32."""
+        self._check_rows(gradient)
+        return project_off(gradient, self.basis.to(gradient.device))
+
+    def grow(self, gradient: Tensor, threshold: float) -> GrowthReport:
+        """Add the fewest directions of ``(I − MMᵀ)G`` that reach the energy ``threshold`` (Eq. 2).
+
+        Never exceeds ``dim``: when the threshold takes every direction that is left, the subspace is
+        full, a :class:`SubspaceCapacityWarning` is issued and the report says ``saturated``. The basis is kept orthonormal (re-orthonormalized if round-off drifts).
+        """
+        self._check_rows(gradient)
+        basis = self.basis.to(gradient.device)
+        requested, u, captured, before = energy_rank(gradient, basis, threshold)
+        take = min(requested, self.capacity_left)
+        # In exact arithmetic Ĝ has rank ≤ capacity_left, so "saturated" means: this skill used up
+        # every direction left, and later skills get no room in this layer (their LoRA A is zero).
+        saturated = requested > 0 and requested >= self.capacity_left
+        if saturated:
+            warnings.warn(
+                f"subspace of dim {self.dim} is now full: the energy threshold {threshold} took all "
+                f"{self.capacity_left} directions that were left, so later skills cannot adapt this layer; "
+                "lower the threshold for this role or layer, or adapt fewer skills",
+                SubspaceCapacityWarning,
+                stacklevel=2,
+            )
+        new = orthonormalize_against(u[:, :take], basis)
+        basis = torch.cat([basis, new], dim=1)
+        if orthonormality_error(basis) > _ORTHONORMAL_TOL:
+            logger.debug("re-orthonormalizing a basis of rank %d after drift", basis.shape[1])
+            basis = torch.linalg.qr(basis).Q
+        self.basis = basis
+        self.skill_dims.append(int(new.shape[1]))
+        after = float(captured[min(take, captured.numel() - 1)])
+        return GrowthReport(
+            added=int(new.shape[1]),
+            requested=requested,
+            energy_in_basis_before=before,
+            energy_captured_after=after,
+            rank_after=self.rank,
+            saturated=saturated,
+        )
+
+    def _check_rows(self, gradient: Tensor) -> None:
+        if gradient.ndim != 2 or gradient.shape[0] != self.dim:
+            raise ValueError(
+                f"expected a gradient of shape ({self.dim}, d_out) in the paper's (d_in × d_out) layout, got "
+                f"{tuple(gradient.shape)}; convert torch weight gradients with input_space_gradient()"
+            )
+
+
+def subspace_occupancy_ratio(subspaces: list[SkillSubspace] | tuple[SkillSubspace, ...]) -> float:
+    """SOR = Σ_ℓ Σ_k m_k^ℓ / Σ_ℓ d_in^ℓ over the given layers (0 when there are none)."""
+    total = sum(s.dim for s in subspaces)
+    return sum(s.rank for s in subspaces) / total if total else 0.0

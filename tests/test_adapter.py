@@ -1,0 +1,128 @@
+"""The whole skill lifecycle of OrthoSkillAdapter on a small pure-torch 'VLA' (no LeRobot)."""
+
+import pytest
+import torch
+from torch import nn
+
+from lerobot_orthoskill import BudgetConfig, OrthoSkillAdapter, Role, RoleMap, discover_layers
+from lerobot_orthoskill.lora import OrthogonalLoraLinear
+
+
+class ToyVLA(nn.Module):
+    def __init__(self, d=16, d_a=4):
+        super().__init__()
+        self.vlm = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, d))
+        # head.3 (d→8) and head.5 (8→d) are narrower than the hidden size: not eligible.
+        self.head = nn.Sequential(
+            nn.Linear(d, d), nn.GELU(), nn.Linear(d, d), nn.Linear(d, 8), nn.GELU(), nn.Linear(8, d)
+        )
+        self.decoder = nn.Linear(d, d_a)
+
+    def forward(self, x):
+        return self.decoder(self.head(self.vlm(x)))
+
+
+ROLE_MAP = RoleMap(vlm=("vlm",), action_head=("head",), decoder="decoder", name="toy")
+
+
+def skill_data(seed, n=6, d=16):
+    g = torch.Generator().manual_seed(seed)
+    mix = torch.randn(d, d, generator=g)
+    return [(torch.randn(8, d, generator=g) @ mix, torch.randn(8, 4, generator=g)) for _ in range(n)]
+
+
+def loss_fn(model):
+    return lambda batch: (model(batch[0]) - batch[1]).square().mean()
+
+
+def make():
+    torch.manual_seed(0)
+    model = ToyVLA()
+    adapter = OrthoSkillAdapter.from_role_map(model, ROLE_MAP, min_dim=16, rank=4, n_basis=2)
+    return model, adapter
+
+
+def train(model, adapter, data, steps=10, lr=0.1):
+    opt = torch.optim.SGD(adapter.trainable_parameters().values(), lr=lr)
+    for step in range(steps):
+        loss = loss_fn(model)(data[step % len(data)])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
+def learn(model, adapter, name, data):
+    adapter.begin_skill(name, adapter.learn_skill_gradients("pre", data, loss_fn(model), progress=False))
+    train(model, adapter, data)
+    adapter.merge_adapters()
+    return adapter.end_skill(adapter.learn_skill_gradients("post", data, loss_fn(model), progress=False))
+
+
+def test_discovery_by_role_and_size():
+    layers = discover_layers(ToyVLA(), ROLE_MAP, min_dim=16)
+    assert [(l.name, l.role) for l in layers] == [
+        ("vlm.0", Role.VLM), ("vlm.2", Role.VLM), ("vlm.4", Role.VLM), ("head.0", Role.ACTION_HEAD), ("head.2", Role.ACTION_HEAD)
+    ]
+    assert {l.threshold for l in layers if l.role is Role.VLM} == {0.99}
+    assert {l.threshold for l in layers if l.role is Role.ACTION_HEAD} == {0.9999}
+    budget = BudgetConfig(overrides={"vlm.4": 0.5})
+    assert {l.name: l.threshold for l in discover_layers(ToyVLA(), ROLE_MAP, 16, budget)}["vlm.4"] == 0.5
+
+
+def test_bad_role_maps_name_the_problem():
+    with pytest.raises(ValueError, match="'vlmm' matches no module"):
+        discover_layers(ToyVLA(), RoleMap(vlm=("vlmm",), action_head=("head",), decoder="decoder"), 16)
+    with pytest.raises(ValueError, match="decoder 'dec'"):
+        discover_layers(ToyVLA(), RoleMap(vlm=("vlm",), action_head=(), decoder="dec"), 16)
+    with pytest.raises(ValueError, match="threshold"):
+        BudgetConfig(thresholds={"vlm": 1.5, "action_head": 0.9})
+
+
+def test_begin_skill_is_exact_and_freezes_all_but_b_and_expert():
+    model, adapter = make()
+    data = skill_data(0)
+    x = data[0][0]
+    before = model(x)
+    adapter.begin_skill("a", adapter.learn_skill_gradients("pre", data, loss_fn(model), progress=False))
+    assert torch.equal(model(x), before)  # B = 0 and a zero expert
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert trainable == {n for n in trainable if "lora_B" in n or "experts.0" in n}
+    assert set(adapter.trainable_parameters().values()) == {p for p in model.parameters() if p.requires_grad}
+    assert len(trainable) == len(adapter.layers) + 1
+
+
+def test_two_skills_protect_old_features_and_route():
+    model, adapter = make()
+    record_a = learn(model, adapter, "a", skill_data(0))
+    assert record_a.added_dims_by_role["vlm"] > 0 and record_a.routing_rank > 0
+    assert all(not isinstance(m, OrthogonalLoraLinear) for m in model.modules())
+    bases = {name: s.basis.clone() for name, s in adapter.subspaces.items()}
+    weights = {l.name: model.get_submodule(l.name).weight.detach().clone() for l in adapter.layers}
+
+    record_b = learn(model, adapter, "b", skill_data(1))
+    # Every layer's update during skill b is orthogonal to the old subspace: (W_b − W_a) M_a = 0.
+    for layer in adapter.layers:
+        delta = model.get_submodule(layer.name).weight.detach() - weights[layer.name]
+        assert (delta @ bases[layer.name]).abs().max() < 1e-5, layer.name
+    assert [s.name for s in adapter.skills] == ["a", "b"]
+    assert adapter.decoder.num_experts == 2 and bool(adapter.decoder.has_routing_basis.all())
+    sor = adapter.occupancy_by_role()
+    assert 0 < sor[Role.VLM] <= 1 and 0 < sor[Role.ACTION_HEAD] <= 1
+    assert record_b.sor_by_role["vlm"] >= record_a.sor_by_role["vlm"]
+    model(torch.randn(3, 16))
+    assert adapter.decoder.last_decision is not None and not adapter.decoder.last_decision.forced
+
+
+def test_lifecycle_misuse_is_refused():
+    model, adapter = make()
+    data = skill_data(0)
+    learn(model, adapter, "a", data)
+    with pytest.raises(ValueError, match="already learned"):
+        adapter.begin_skill("a", {})
+    with pytest.raises(RuntimeError, match="begin_skill"):
+        adapter.end_skill({})
+    adapter.begin_skill("b", adapter.learn_skill_gradients("pre", data, loss_fn(model), progress=False))
+    with pytest.raises(RuntimeError, match="still being learned"):
+        adapter.begin_skill("c", {})
+    with pytest.raises(RuntimeError, match="merge_adapters"):
+        adapter.post_skill_targets()

@@ -1,0 +1,126 @@
+"""Properties of the skill subspace (Eq. 1–2) on random data."""
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lerobot_orthoskill.subspace import (
+    SkillSubspace,
+    SubspaceCapacityWarning,
+    energy_rank,
+    input_space_gradient,
+    orthonormality_error,
+    project_off,
+    subspace_occupancy_ratio,
+)
+
+
+def random_orthonormal(dim, m, seed):
+    g = torch.Generator().manual_seed(seed)
+    return torch.linalg.qr(torch.randn(dim, m, generator=g)).Q
+
+
+def low_rank_gradient(dim, d_out, rank, seed, decay=0.5):
+    g = torch.Generator().manual_seed(seed)
+    u = torch.linalg.qr(torch.randn(dim, rank, generator=g)).Q
+    v = torch.linalg.qr(torch.randn(d_out, rank, generator=g)).Q
+    s = decay ** torch.arange(rank, dtype=torch.float32)
+    return u @ torch.diag(s) @ v.T
+
+
+@settings(max_examples=25, deadline=None)
+@given(dim=st.integers(4, 40), m=st.integers(0, 40), d_out=st.integers(1, 30), seed=st.integers(0, 10_000))
+def test_projection_is_idempotent_and_orthogonal_to_basis(dim, m, d_out, seed):
+    m = min(m, dim)
+    basis = random_orthonormal(dim, m, seed) if m else torch.zeros(dim, 0)
+    x = torch.randn(dim, d_out, generator=torch.Generator().manual_seed(seed + 1))
+    once = project_off(x, basis)
+    twice = project_off(once, basis)
+    torch.testing.assert_close(twice, once, atol=1e-5, rtol=1e-5)
+    if m:
+        assert (basis.T @ once).abs().max() < 1e-4
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    dim=st.integers(8, 48),
+    skills=st.integers(1, 4),
+    threshold=st.sampled_from([0.5, 0.9, 0.99, 0.9999]),
+    seed=st.integers(0, 10_000),
+)
+def test_growth_keeps_basis_orthonormal_and_meets_energy_bound(dim, skills, threshold, seed):
+    space = SkillSubspace(dim)
+    for k in range(skills):
+        grad = low_rank_gradient(dim, 12, rank=min(6, dim), seed=seed + k)
+        report = space.grow(grad, threshold)
+        assert orthonormality_error(space.basis) < 1e-5
+        assert space.rank <= dim
+        if not report.saturated:
+            # Eq. 2 holds for the grown basis: the energy of G captured by M_k reaches the threshold.
+            captured = (space.basis.T @ grad).square().sum() / grad.square().sum()
+            assert captured >= threshold - 1e-4
+    assert sum(space.skill_dims) == space.rank
+
+
+def test_energy_rank_counts_energy_already_in_the_basis():
+    # G lies wholly inside M: no new direction is needed, however strict the threshold.
+    basis = random_orthonormal(10, 3, 0)
+    grad = basis @ torch.randn(3, 5)
+    m, _, captured, before = energy_rank(grad, basis, 0.9999)
+    assert m == 0
+    assert before == pytest.approx(1.0, abs=1e-5)
+    assert captured[0] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_energy_rank_is_the_fewest_directions():
+    # Singular values 8, 4, 2, 1 (energies 64, 16, 4, 1 of 85): 0.9 needs 2 directions, 0.99 needs 4.
+    u = random_orthonormal(20, 4, 1)
+    v = random_orthonormal(6, 4, 2)
+    grad = u @ torch.diag(torch.tensor([8.0, 4.0, 2.0, 1.0])) @ v.T
+    empty = torch.zeros(20, 0)
+    assert energy_rank(grad, empty, 0.75)[0] == 1
+    assert energy_rank(grad, empty, 0.9)[0] == 2
+    assert energy_rank(grad, empty, 0.99)[0] == 4
+
+
+def test_grow_is_float32_whatever_the_gradient_dtype():
+    space = SkillSubspace(16)
+    space.grow(low_rank_gradient(16, 8, 4, 0).to(torch.bfloat16), 0.99)
+    assert space.basis.dtype == torch.float32
+
+
+def test_capacity_is_never_exceeded_and_says_so():
+    dim = 6
+    g = torch.Generator().manual_seed(0)
+    space = SkillSubspace(dim, basis=random_orthonormal(dim, 4, 1), skill_dims=[4])
+    with pytest.warns(SubspaceCapacityWarning, match="full"):
+        # A full-rank gradient with a strict threshold takes the two directions left.
+        report = space.grow(torch.randn(dim, 20, generator=g), 1.0)
+    assert report.saturated and report.added == 2 and space.rank == dim
+    # Once full, growth adds nothing and the basis stays square orthonormal.
+    report = space.grow(torch.randn(dim, 20, generator=g), 0.99)
+    assert report.added == 0 and space.rank == dim
+    assert orthonormality_error(space.basis) < 1e-5
+    with pytest.raises(ValueError, match="only 6 dimensions"):
+        SkillSubspace(dim, basis=torch.zeros(dim, 7), skill_dims=[7])
+
+
+def test_gradient_layout_is_checked():
+    space = SkillSubspace(8)
+    with pytest.raises(ValueError, match="input_space_gradient"):
+        space.grow(torch.randn(3, 8), 0.9)
+    assert input_space_gradient(torch.randn(3, 8)).shape == (8, 3)
+
+
+def test_non_finite_gradient_is_a_clear_error():
+    with pytest.raises(ValueError, match="non-finite"):
+        SkillSubspace(4).grow(torch.full((4, 2), float("nan")), 0.9)
+
+
+def test_sor_is_dims_over_inputs():
+    a, b = SkillSubspace(10), SkillSubspace(30)
+    a.grow(low_rank_gradient(10, 5, 2, 0, decay=1.0), 0.999)
+    b.grow(low_rank_gradient(30, 5, 4, 1, decay=1.0), 0.999)
+    assert subspace_occupancy_ratio([a, b]) == pytest.approx((a.rank + b.rank) / 40)
+    assert (a.rank, b.rank) == (2, 4)
