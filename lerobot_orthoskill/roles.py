@@ -41,10 +41,13 @@ class RoleMap:
     action_head: tuple[str, ...]
     decoder: str
     name: str = "custom"
+    #: Patterns of linear layers never adapted although they sit inside a role (e.g. unused LM heads).
+    exclude: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "vlm", tuple(self.vlm))
         object.__setattr__(self, "action_head", tuple(self.action_head))
+        object.__setattr__(self, "exclude", tuple(self.exclude))
         if not self.decoder:
             raise ValueError("a role map needs the module path of the velocity decoder (`decoder`)")
         if not self.vlm and not self.action_head:
@@ -110,17 +113,20 @@ def _best_role(name: str, role_map: RoleMap) -> Role | None:
 def discover_layers(
     model: nn.Module,
     role_map: RoleMap,
-    min_dim: int,
+    min_dim: int | Mapping[Role, int],
     budget: BudgetConfig | None = None,
 ) -> list[LayerSpec]:
     """Adapted layers of ``model`` under ``role_map``, in module order.
 
+    ``min_dim`` is the hidden size a layer's in and out sizes must reach, one for all roles or one per
+    role (bases whose VLM and action expert have different widths, like SmolVLA and pi0).
     Raises ``ValueError`` naming the pattern when a role pattern or the decoder path matches no module
     (a typo in a role map would otherwise silently adapt nothing).
     """
     budget = budget or BudgetConfig()
-    if min_dim <= 0:
-        raise ValueError(f"min_dim (the hidden size for eligibility) must be positive, got {min_dim}")
+    min_dims = {role: int(min_dim) for role in Role} if isinstance(min_dim, int) else {Role(k): int(v) for k, v in min_dim.items()}
+    if set(min_dims) != set(Role) or min(min_dims.values()) <= 0:
+        raise ValueError(f"min_dim (the hidden size for eligibility) must be positive for every role, got {min_dim}")
     modules = dict(model.named_modules())
     if role_map.decoder not in modules:
         raise ValueError(
@@ -138,8 +144,10 @@ def discover_layers(
     for name, module in modules.items():
         if not isinstance(module, nn.Linear) or pattern_matches(role_map.decoder, name):
             continue
+        if any(pattern_matches(pattern, name) for pattern in role_map.exclude):
+            continue
         role = _best_role(name, role_map)
-        if role is None or module.in_features < min_dim or module.out_features < min_dim:
+        if role is None or min(module.in_features, module.out_features) < min_dims[role]:
             continue
         layers.append(
             LayerSpec(

@@ -1,1 +1,11 @@
-"""LeRobot policy plugin ``orthoskill`` (imported by LeRobot's ``register_third_party_plugins()``)."""
+"""LeRobot policy plugin ``orthoskill``.
+
+LeRobot's ``register_third_party_plugins()`` imports this package (the distribution is named
+``lerobot_policy_orthoskill``); importing the configuration registers the ``orthoskill`` type with
+draccus, and LeRobot then finds ``modeling_orthoskill.OrthoSkillPolicy`` and
+``processor_orthoskill.make_orthoskill_pre_post_processors`` by naming convention.
+"""
+
+from .configuration_orthoskill import OrthoSkillConfig
+
+__all__ = ["OrthoSkillConfig"]

@@ -1,0 +1,159 @@
+"""Configuration of the ``orthoskill`` policy type (``--policy.type=orthoskill``)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import draccus
+from lerobot.configs import PreTrainedConfig
+from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
+
+from lerobot_orthoskill.roles import DEFAULT_THRESHOLDS, BudgetConfig, Role
+
+logger = logging.getLogger(__name__)
+
+
+@PreTrainedConfig.register_subclass("orthoskill")
+@dataclass
+class OrthoSkillConfig(PreTrainedConfig):
+    """OrthoSkillVLA around a pretrained flow-matching base policy.
+
+    The base is given by ``base_path`` (a LeRobot pretrained folder or hub id); its config is read
+    from there and embedded as ``base_config`` (the base's own ``config.json`` content, ``type``
+    included) so a saved orthoskill checkpoint is self-contained. ``base`` is that config decoded.
+    Feature, normalization and delta-index settings are the base's: the wrapper changes no I/O contract.
+
+    Why a dict and not a nested ``PreTrainedConfig`` field: a choice field of the registry inside a
+    member of the same registry makes draccus' argument parser recurse without end, so
+    ``--policy.base.type=...`` cannot exist; override base fields with
+    ``--policy.base_config='{"type": "xvla", ...}'`` or edit the base's folder instead.
+    """
+
+    # ---- the base
+    base_path: str | None = None
+    base_config: dict[str, Any] | None = None
+
+    # ---- the skill being learned in this run
+    skill: str | None = None
+
+    # ---- orthogonal LoRA (paper Table 5: rank 64, scaling 1)
+    lora_rank: int = 64
+    lora_alpha: float | None = None  # None: alpha = rank (scaling 1)
+
+    # ---- module-aware budgets (Eq. 2 thresholds)
+    eps_vlm: float = DEFAULT_THRESHOLDS[Role.VLM]
+    eps_head: float = DEFAULT_THRESHOLDS[Role.ACTION_HEAD]
+    # glob on the full layer name -> threshold; first match wins (e.g. {"model.transformer.blocks.0.*": 0.999})
+    threshold_overrides: dict[str, float] = field(default_factory=dict)
+    # Eligible layers have in and out dims >= this; None reads the base's hidden size(s).
+    min_adapted_dim: int | None = None
+    # Custom role map for bases without a built-in one: {"vlm": [...], "action_head": [...], "decoder": "..."}
+    role_map: dict[str, Any] | None = None
+
+    # ---- MoE decoder
+    n_basis: int | None = None  # routing basis size per skill; None: the decoder's output dim
+    routing: str = "router"  # "router" (no skill id at inference) or "oracle" (ablation; needs skill ids)
+
+    # ---- gradient passes (pre-skill G′, post-skill G_k)
+    grad_max_batches: int | None = 64
+    grad_data_fraction: float | None = None
+    grad_batch_size: int | None = None  # None: the training batch size
+
+    # ---- optimizer preset (paper: AdamW, peak 5e-5, 1000 warm-up steps, cosine)
+    optimizer_lr: float = 5e-5
+    optimizer_weight_decay: float = 0.0
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_warmup_steps: int = 1000
+    scheduler_decay_steps: int = 40_000
+    scheduler_decay_lr: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.lora_rank <= 0:
+            raise ValueError(f"--policy.lora_rank must be positive, got {self.lora_rank}")
+        if self.routing not in ("router", "oracle"):
+            raise ValueError(f"--policy.routing must be 'router' or 'oracle', got {self.routing!r}")
+        self.budget()  # validates the thresholds now, not after a long model load
+        self._base: PreTrainedConfig | None = None
+        if self.base_config is not None:
+            if "type" not in self.base_config:
+                raise ValueError("base_config needs the base policy's 'type' (e.g. 'xvla'), as in its config.json")
+            self._base = draccus.decode(PreTrainedConfig, dict(self.base_config))
+        elif self.base_path is not None:
+            self._base = PreTrainedConfig.from_pretrained(self.base_path)
+        if self._base is not None:
+            if isinstance(self._base, OrthoSkillConfig):
+                raise ValueError("the base of an orthoskill policy must be a plain flow-matching policy, not orthoskill")
+            self._base.device = self.device
+            # One I/O contract: whichever side knows the features tells the other.
+            if not self.input_features and self._base.input_features:
+                self.input_features = dict(self._base.input_features)
+            if not self.output_features and self._base.output_features:
+                self.output_features = dict(self._base.output_features)
+            self.base_config = draccus.encode(self._base, PreTrainedConfig)
+
+    @property
+    def base(self) -> PreTrainedConfig | None:
+        """The base policy's config (decoded ``base_config``)."""
+        return self._base
+
+    def _save_pretrained(self, save_directory: Path) -> None:
+        if self._base is not None:  # features may have been filled in since parsing
+            self.base_config = draccus.encode(self._base, PreTrainedConfig)
+        super()._save_pretrained(save_directory)
+
+    def require_base(self) -> PreTrainedConfig:
+        if self._base is None:
+            raise ValueError(
+                "orthoskill needs a pretrained flow-matching base: pass --policy.base_path=<LeRobot pretrained "
+                "folder or hub id> (e.g. an xvla, smolvla, pi0 or pi05 checkpoint)"
+            )
+        return self._base
+
+    def budget(self) -> BudgetConfig:
+        return BudgetConfig(
+            thresholds={Role.VLM: self.eps_vlm, Role.ACTION_HEAD: self.eps_head},
+            overrides=dict(self.threshold_overrides),
+        )
+
+    # ---- the base's contract
+    @property
+    def normalization_mapping(self) -> dict:
+        return self.require_base().normalization_mapping
+
+    @property
+    def observation_delta_indices(self) -> list | None:
+        return self.require_base().observation_delta_indices
+
+    @property
+    def action_delta_indices(self) -> list | None:
+        return self.require_base().action_delta_indices
+
+    @property
+    def reward_delta_indices(self) -> list | None:
+        return self.require_base().reward_delta_indices
+
+    def validate_features(self) -> None:
+        base = self.require_base()
+        base.input_features = dict(self.input_features or base.input_features)
+        base.output_features = dict(self.output_features or base.output_features)
+        base.validate_features()
+        self.input_features = dict(base.input_features)
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+        )

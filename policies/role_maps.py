@@ -1,0 +1,170 @@
+"""Role maps of LeRobot 0.6.x flow-matching policies: where the VLM, ActionHead and decoder live.
+
+Verified against LeRobot 0.6.1's module trees (``tests/test_role_maps_lerobot.py`` builds each base
+offline and checks the names). Module names are those of ``policy.named_modules()``.
+
+* **X-VLA** (``xvla``): ``model.vlm`` (Florence-2, text decoder deleted) → VLM; ``model.transformer``
+  (SoftPromptedTransformer) → ActionHead; ``model.transformer.action_decoder`` (a
+  ``DomainAwareLinear``, hidden → max_action_dim) → decoder. Hidden size: ``config.hidden_size`` for both.
+* **SmolVLA** (``smolvla``): ``model.vlm_with_expert.vlm`` → VLM; the action expert
+  ``model.vlm_with_expert.lm_expert`` plus ``model.state_proj``, ``model.action_in_proj``,
+  ``model.action_time_mlp_in/out`` → ActionHead; ``model.action_out_proj`` → decoder. The expert is
+  narrower than the VLM (``expert_width_multiplier``), so each role is compared to its own hidden size.
+  The VLM's unused ``lm_head`` is excluded.
+* **pi0** (``pi0``): ``model.paligemma_with_expert.paligemma`` → VLM; ``...gemma_expert`` plus the
+  same four projections → ActionHead; ``model.action_out_proj`` → decoder. Hidden sizes 2048 / 1024.
+  Both unused ``lm_head`` layers (hidden → 257152 vocab) are excluded.
+* **pi0.5** (``pi05``): like pi0, but it has no ``state_proj`` (state is tokenized into the prompt)
+  and its time MLP is ``model.time_mlp_in/out``; the expert's adaRMS ``*.dense`` conditioning layers
+  are linear layers of the ActionHead and are adapted when wide enough.
+
+Noticed on SmolVLA and pi0/pi0.5: the action expert reads the VLM's keys/values at every layer, so
+the VLM's last layer's attention output and MLP never reach the action loss. Their adapters get no
+gradient and never move (harmless: no forgetting, no basis growth); they are left in the map so the
+rule "every wide linear layer of the VLM" stays the paper's.
+
+Any other policy: pass a custom map (``OrthoSkillConfig.role_map``), see :func:`role_map_from_dict`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+from torch import nn
+
+from lerobot_orthoskill.roles import Role, RoleMap
+
+
+@dataclass(frozen=True)
+class BaseRoles:
+    """A role map plus how to read the base's hidden size(s) for layer eligibility."""
+
+    role_map: RoleMap
+    hidden_sizes: Callable[[nn.Module], dict[Role, int]]
+
+
+def _same(size: int) -> dict[Role, int]:
+    return {Role.VLM: int(size), Role.ACTION_HEAD: int(size)}
+
+
+def _xvla_hidden(policy: nn.Module) -> dict[Role, int]:
+    return _same(policy.config.hidden_size)
+
+
+def _smolvla_hidden(policy: nn.Module) -> dict[Role, int]:
+    vlm_with_expert = policy.model.vlm_with_expert
+    return {Role.VLM: vlm_with_expert.config.text_config.hidden_size, Role.ACTION_HEAD: vlm_with_expert.expert_hidden_size}
+
+
+def _pi_hidden(policy: nn.Module) -> dict[Role, int]:
+    pg = policy.model.paligemma_with_expert
+    return {Role.VLM: pg.paligemma.config.text_config.hidden_size, Role.ACTION_HEAD: pg.gemma_expert.config.hidden_size}
+
+
+_PI_PROJECTIONS = ("model.action_in_proj",)
+
+BUILTIN_ROLES: dict[str, BaseRoles] = {
+    "xvla": BaseRoles(
+        RoleMap(vlm=("model.vlm",), action_head=("model.transformer",), decoder="model.transformer.action_decoder", name="xvla"),
+        _xvla_hidden,
+    ),
+    "smolvla": BaseRoles(
+        RoleMap(
+            vlm=("model.vlm_with_expert.vlm",),
+            action_head=(
+                "model.vlm_with_expert.lm_expert",
+                "model.state_proj",
+                "model.action_in_proj",
+                "model.action_time_mlp_in",
+                "model.action_time_mlp_out",
+            ),
+            decoder="model.action_out_proj",
+            exclude=("*.lm_head",),
+            name="smolvla",
+        ),
+        _smolvla_hidden,
+    ),
+    "pi0": BaseRoles(
+        RoleMap(
+            vlm=("model.paligemma_with_expert.paligemma",),
+            action_head=(
+                "model.paligemma_with_expert.gemma_expert",
+                "model.state_proj",
+                *_PI_PROJECTIONS,
+                "model.action_time_mlp_in",
+                "model.action_time_mlp_out",
+            ),
+            decoder="model.action_out_proj",
+            exclude=("*.lm_head",),
+            name="pi0",
+        ),
+        _pi_hidden,
+    ),
+    "pi05": BaseRoles(
+        RoleMap(
+            vlm=("model.paligemma_with_expert.paligemma",),
+            action_head=("model.paligemma_with_expert.gemma_expert", *_PI_PROJECTIONS, "model.time_mlp_in", "model.time_mlp_out"),
+            decoder="model.action_out_proj",
+            exclude=("*.lm_head",),
+            name="pi05",
+        ),
+        _pi_hidden,
+    ),
+}
+
+ROLE_MAP_HELP = (
+    "write a role map for it: OrthoSkillConfig.role_map = {'vlm': [<module prefixes or globs>], "
+    "'action_head': [...], 'decoder': '<module path of the final velocity decoder>', 'exclude': [...]} "
+    "(on the command line: --policy.role_map='{\"vlm\": [\"model.vlm\"], \"action_head\": [\"model.head\"], "
+    "\"decoder\": \"model.head.out\"}') and set --policy.min_adapted_dim to the base's hidden size; "
+    "print the module names with `for n, m in policy.named_modules(): print(n, type(m).__name__)`"
+)
+
+
+def role_map_from_dict(spec: Mapping[str, object], name: str = "custom") -> RoleMap:
+    """Build a :class:`RoleMap` from ``{"vlm": [...], "action_head": [...], "decoder": "...", "exclude": [...]}``."""
+    unknown = set(spec) - {"vlm", "action_head", "decoder", "exclude"}
+    if unknown:
+        raise ValueError(f"unknown role map keys {sorted(unknown)}; {ROLE_MAP_HELP}")
+
+    def patterns(key: str) -> tuple[str, ...]:
+        value = spec.get(key, ())
+        if isinstance(value, str):
+            return (value,)
+        if not isinstance(value, Sequence) or not all(isinstance(v, str) for v in value):
+            raise ValueError(f"role map {key!r} must be a list of module patterns, got {value!r}")
+        return tuple(value)
+
+    decoder = spec.get("decoder")
+    if isinstance(decoder, Sequence) and not isinstance(decoder, str) and len(decoder) == 1:
+        decoder = decoder[0]
+    if not isinstance(decoder, str) or not decoder:
+        raise ValueError(f"role map needs 'decoder': the module path of the velocity decoder; {ROLE_MAP_HELP}")
+    return RoleMap(vlm=patterns("vlm"), action_head=patterns("action_head"), decoder=decoder, exclude=patterns("exclude"), name=name)
+
+
+def resolve_roles(
+    policy_type: str,
+    policy: nn.Module,
+    custom: Mapping[str, object] | None = None,
+    min_dim: int | None = None,
+) -> tuple[RoleMap, dict[Role, int]]:
+    """The role map and per-role eligibility sizes for ``policy`` (a LeRobot policy of ``policy_type``)."""
+    if custom:
+        role_map = role_map_from_dict(custom, name=f"custom:{policy_type}")
+        if min_dim is None and policy_type not in BUILTIN_ROLES:
+            hidden = getattr(getattr(policy, "config", None), "hidden_size", None)
+            if hidden is None:
+                raise ValueError(f"custom role map for {policy_type!r}: set min_adapted_dim (its hidden size)")
+            return role_map, _same(hidden)
+    elif policy_type in BUILTIN_ROLES:
+        role_map = BUILTIN_ROLES[policy_type].role_map
+    else:
+        raise ValueError(
+            f"no built-in role map for base policy type {policy_type!r} (built in: {sorted(BUILTIN_ROLES)}); "
+            + ROLE_MAP_HELP
+        )
+    if min_dim is not None:
+        return role_map, _same(min_dim)
+    return role_map, BUILTIN_ROLES[policy_type].hidden_sizes(policy)

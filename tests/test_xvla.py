@@ -1,0 +1,99 @@
+"""The core on a real (tiny, random-init, offline) LeRobot X-VLA — the paper's base model."""
+
+import copy
+
+import torch
+
+from lerobot_orthoskill import FeatureAwareMoEDecoder, OrthoSkillAdapter, Role
+from lerobot_orthoskill.lora import OrthogonalLoraLinear
+from lerobot_policy_orthoskill.role_maps import resolve_roles
+
+from xvla_helpers import xvla_batch
+
+
+def adapter_for(policy, rank=4):
+    role_map, min_dims = resolve_roles("xvla", policy)
+    return OrthoSkillAdapter.from_role_map(policy, role_map, min_dims, rank=rank, n_basis=4)
+
+
+def seeded(fn, seed=123):
+    torch.manual_seed(seed)
+    return fn()
+
+
+def policy_loss(policy):
+    return lambda batch: policy.forward(batch)[0]
+
+
+def test_role_discovery_finds_the_expected_layers(tiny_xvla):
+    adapter = adapter_for(tiny_xvla)
+    by_role = {role: [l.name for l in adapter.layers if l.role is role] for role in Role}
+    # Florence-2's BART encoder (d_model 64 = hidden) is VLM; the DaViT vision tower (width 32) is too narrow.
+    assert by_role[Role.VLM] == [
+        f"model.vlm.language_model.encoder.layers.0.{n}"
+        for n in ("self_attn.k_proj", "self_attn.v_proj", "self_attn.q_proj", "self_attn.out_proj", "fc1", "fc2")
+    ]
+    blocks = [f"model.transformer.blocks.{i}.{n}" for i in range(2) for n in ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2")]
+    assert by_role[Role.ACTION_HEAD] == [*blocks, "model.transformer.vlm_proj", "model.transformer.aux_visual_proj"]
+    assert not any("action_decoder" in l.name or "vision_tower" in l.name for l in adapter.layers)
+    decoder = tiny_xvla.model.transformer.action_decoder
+    assert isinstance(decoder, FeatureAwareMoEDecoder)
+    assert type(decoder.base).__name__ == "DomainAwareLinear"
+    assert (decoder.in_features, decoder.out_features) == (64, tiny_xvla.model.dim_action)
+
+
+def test_wrapping_is_bit_identical_with_zero_experts_and_with_b_zero(tiny_xvla):
+    bare = copy.deepcopy(tiny_xvla)
+    batch = xvla_batch(tiny_xvla)
+    infer = {k: v for k, v in batch.items() if k != "action"}
+    ref_loss = seeded(lambda: bare.forward(batch)[0])
+    ref_chunk = seeded(lambda: bare.predict_action_chunk(infer))
+
+    adapter = adapter_for(tiny_xvla)  # decoder wrapped, no expert yet
+    assert torch.equal(seeded(lambda: tiny_xvla.forward(batch)[0]), ref_loss)
+    assert torch.equal(seeded(lambda: tiny_xvla.predict_action_chunk(infer)), ref_chunk)
+
+    grads = adapter.learn_skill_gradients("pre", [batch], policy_loss(tiny_xvla), progress=False)
+    adapter.begin_skill("pick", grads)  # LoRA with B = 0 and a zero expert
+    assert sum(isinstance(m, OrthogonalLoraLinear) for m in tiny_xvla.modules()) == len(adapter.layers)
+    assert torch.equal(seeded(lambda: tiny_xvla.forward(batch)[0]), ref_loss)
+    assert torch.equal(seeded(lambda: tiny_xvla.predict_action_chunk(infer)), ref_chunk)
+
+
+def test_one_sgd_step_on_b_moves_only_allowed_directions(tiny_xvla):
+    adapter = adapter_for(tiny_xvla)
+    loss = policy_loss(tiny_xvla)
+    data_a = [xvla_batch(tiny_xvla, seed=s, tasks=["flip the cup upright"] * 4) for s in range(2)]
+    data_b = [xvla_batch(tiny_xvla, seed=10 + s, tasks=["push the tripod onto the sponge"] * 4) for s in range(2)]
+
+    adapter.begin_skill("flip", adapter.learn_skill_gradients("pre", data_a, loss, progress=False))
+    opt = torch.optim.SGD(adapter.trainable_parameters().values(), lr=0.05)
+    for batch in data_a:
+        opt.zero_grad()
+        loss(batch).backward()
+        opt.step()
+    adapter.merge_adapters()
+    record = adapter.end_skill(adapter.learn_skill_gradients("post", data_a, loss, progress=False))
+    assert record.added_dims_by_role["vlm"] > 0 and record.added_dims_by_role["action_head"] > 0
+    assert all(s.rank <= s.dim for s in adapter.subspaces.values())
+
+    bases = {name: s.basis.clone() for name, s in adapter.subspaces.items()}
+    adapter.begin_skill("push", adapter.learn_skill_gradients("pre", data_b, loss, progress=False))
+    old_expert = adapter.decoder.experts[0].detach().clone()
+    before = {l.name: tiny_xvla.get_submodule(l.name).base_layer.weight.detach().clone() for l in adapter.layers}
+    opt = torch.optim.SGD(adapter.trainable_parameters().values(), lr=0.05)
+    opt.zero_grad()
+    loss(data_b[0]).backward()
+    opt.step()
+    moved = 0
+    for layer in adapter.layers:
+        module = tiny_xvla.get_submodule(layer.name)
+        assert torch.equal(module.base_layer.weight, before[layer.name])  # base frozen
+        delta = module.delta_weight().detach()  # (d_out, d_in)
+        moved += int(delta.abs().max() > 0)
+        if bases[layer.name].shape[1]:
+            # x ΔW = 0 for every x in span(M) of the first skill.
+            assert (delta @ bases[layer.name]).abs().max() <= 1e-6 * max(1.0, float(delta.abs().max())), layer.name
+    assert moved > 0
+    assert torch.equal(adapter.decoder.experts[0], old_expert)
+    assert adapter.decoder.experts[1].abs().max() > 0
