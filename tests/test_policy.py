@@ -1,0 +1,64 @@
+"""OrthoSkillPolicy over a real X-VLA base folder: drop-in outputs, self-contained save/load."""
+
+import json
+
+import pytest
+import torch
+from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
+from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
+from lerobot_policy_orthoskill.processor_orthoskill import make_orthoskill_pre_post_processors
+from lerobot_policy_orthoskill.tiny_bases import write_xvla_base
+
+from xvla_helpers import xvla_batch
+
+
+@pytest.fixture
+def base_dir(tiny_xvla, tmp_path):
+    return write_xvla_base(tiny_xvla, tmp_path / "base")
+
+
+def test_policy_from_base_path_is_the_base(base_dir):
+    bare = XVLAPolicy.from_pretrained(base_dir)
+    policy = OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base_dir), lora_rank=4, device="cpu")).eval()
+    assert policy.config.base.type == "xvla"
+    assert policy.config.input_features.keys() == bare.config.input_features.keys()
+    assert policy.config.action_delta_indices == bare.config.action_delta_indices
+    batch = xvla_batch(bare)
+    infer = {k: v for k, v in batch.items() if k != "action"}
+    torch.manual_seed(3)
+    expected = bare.predict_action_chunk(infer)
+    torch.manual_seed(3)
+    assert torch.equal(policy.predict_action_chunk(infer), expected)
+    assert not any(p.requires_grad for p in policy.parameters())
+
+
+def test_processors_are_the_bases(base_dir):
+    config = OrthoSkillConfig(base_path=str(base_dir), device="cpu")
+    pre, post = make_orthoskill_pre_post_processors(config)
+    names = [type(s).__name__ for s in pre.steps]
+    assert "TokenizerProcessorStep" in names and "XVLAAddDomainIdProcessorStep" in names
+
+
+def test_checkpoint_is_self_contained(base_dir, tmp_path):
+    policy = OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base_dir), lora_rank=4, device="cpu"))
+    out = tmp_path / "ckpt"
+    policy.save_pretrained(out)
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["type"] == "orthoskill" and saved["base_config"]["type"] == "xvla"
+    # The base's folder is gone: the checkpoint alone must load.
+    for f in base_dir.iterdir():
+        f.unlink() if f.is_file() else None
+    loaded = OrthoSkillPolicy.from_pretrained(out)
+    for (name, a), (_, b) in zip(policy.state_dict().items(), loaded.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
+
+
+def test_missing_base_and_unknown_base_are_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="--policy.base_path"):
+        OrthoSkillPolicy(OrthoSkillConfig(device="cpu"))
+    with pytest.raises(ValueError, match="must be in"):
+        OrthoSkillConfig(eps_head=1.5, device="cpu")
+    with pytest.raises(ValueError, match="'type'"):
+        OrthoSkillConfig(base_config={"hidden_size": 3}, device="cpu")

@@ -1,0 +1,28 @@
+"""The README's two set-up commands are what CI runs."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def readme_commands():
+    text = (ROOT / "README.md").read_text()
+    setup = text.split("## Set up", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"```bash\n(.+?)\n```", setup, flags=re.S)
+
+
+def test_readme_has_exactly_two_setup_commands():
+    commands = readme_commands()
+    assert len(commands) == 2, commands
+    install, tests = commands
+    assert 'pip install -e ".[test]"' in install and "orthoskill-demo" in install
+    assert tests.strip() == "python -m pytest -q"
+
+
+def test_ci_runs_the_readme_commands():
+    ci = (ROOT / ".ci" / "run").read_text()
+    install, tests = readme_commands()
+    assert 'python -m pip install -e ".[test]"' in ci
+    assert "\northoskill-demo" in ci
+    assert ci.rstrip().endswith(tests.strip())
