@@ -62,3 +62,16 @@ def test_missing_base_and_unknown_base_are_clear_errors(tmp_path):
         OrthoSkillConfig(eps_head=1.5, device="cpu")
     with pytest.raises(ValueError, match="'type'"):
         OrthoSkillConfig(base_config={"hidden_size": 3}, device="cpu")
+
+
+def test_unknown_base_without_a_role_map_says_how_to_write_one():
+    from torch import nn
+
+    from lerobot_policy_orthoskill.role_maps import resolve_roles, role_map_from_dict
+
+    with pytest.raises(ValueError, match="write a role map"):
+        resolve_roles("act", nn.Linear(2, 2))
+    custom = role_map_from_dict({"vlm": ["enc"], "action_head": "dec", "decoder": ["dec.out"]})
+    assert custom.vlm == ("enc",) and custom.action_head == ("dec",) and custom.decoder == "dec.out"
+    with pytest.raises(ValueError, match="unknown role map keys"):
+        role_map_from_dict({"vlm": ["a"], "decoder": "b", "head": ["c"]})
