@@ -9,6 +9,7 @@ base computes.
 from __future__ import annotations
 
 import builtins
+import contextlib
 from pathlib import Path
 from typing import Any
 
@@ -82,7 +83,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             if SKILL_INDEX_KEY not in batch:
                 raise KeyError(f"routing='oracle' needs per-sample skill indices in batch[{SKILL_INDEX_KEY!r}]")
             return self.adapter.decoder.oracle(torch.as_tensor(batch[SKILL_INDEX_KEY]).flatten().long())
-        return _nullcontext()
+        return contextlib.nullcontext()
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict | None]:
         with self._routed(batch):
@@ -97,11 +98,3 @@ class OrthoSkillPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         with self._routed(batch):
             return self.base.select_action(batch, **kwargs)
-
-
-class _nullcontext:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: object) -> None:
-        return None
