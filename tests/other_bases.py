@@ -21,7 +21,6 @@ import pathlib
 from collections import OrderedDict
 
 import torch
-from torch import nn
 
 IMG_KEY = "observation.images.wrist"
 STATE_DIM = 8
