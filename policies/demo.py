@@ -161,7 +161,6 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.steps <= 0 or args.batch_size <= 0:
         parser.error("--steps and --batch-size must be positive")
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     with tempfile.TemporaryDirectory() as workdir:
         result = run(args.steps, args.skills, args.seed, args.batch_size, args.rank, args.lr, args.n_basis, Path(workdir))
     print(format_report(result))

@@ -62,8 +62,6 @@ def _pi_hidden(policy: nn.Module) -> dict[Role, int]:
     return {Role.VLM: pg.paligemma.config.text_config.hidden_size, Role.ACTION_HEAD: pg.gemma_expert.config.hidden_size}
 
 
-_PI_PROJECTIONS = ("model.action_in_proj",)
-
 BUILTIN_ROLES: dict[str, BaseRoles] = {
     "xvla": BaseRoles(
         RoleMap(vlm=("model.vlm",), action_head=("model.transformer",), decoder="model.transformer.action_decoder", name="xvla"),
@@ -91,7 +89,7 @@ BUILTIN_ROLES: dict[str, BaseRoles] = {
             action_head=(
                 "model.paligemma_with_expert.gemma_expert",
                 "model.state_proj",
-                *_PI_PROJECTIONS,
+                "model.action_in_proj",
                 "model.action_time_mlp_in",
                 "model.action_time_mlp_out",
             ),
@@ -104,7 +102,12 @@ BUILTIN_ROLES: dict[str, BaseRoles] = {
     "pi05": BaseRoles(
         RoleMap(
             vlm=("model.paligemma_with_expert.paligemma",),
-            action_head=("model.paligemma_with_expert.gemma_expert", *_PI_PROJECTIONS, "model.time_mlp_in", "model.time_mlp_out"),
+            action_head=(
+                "model.paligemma_with_expert.gemma_expert",
+                "model.action_in_proj",
+                "model.time_mlp_in",
+                "model.time_mlp_out",
+            ),
             decoder="model.action_out_proj",
             exclude=("*.lm_head",),
             name="pi05",
