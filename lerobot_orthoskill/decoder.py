@@ -138,11 +138,20 @@ class FeatureAwareMoEDecoder(nn.Module):
     def expert_gradient_target(self, index: int) -> nn.Parameter:
         return self.experts[index]
 
-    def bind_routing_basis(self, index: int, expert_gradient: Tensor) -> Tensor:
-        """Set ``U_index`` from the expert's accumulated gradient (torch layout ``d_out × d_in``)."""
-        basis = routing_basis_from_gradient(input_space_gradient(expert_gradient), self.n_basis)
+    def routing_basis_for(self, expert_gradient: Tensor) -> Tensor:
+        """``U`` (d_in × n_basis, float32) from an expert's accumulated gradient (torch layout ``d_out × d_in``)."""
+        return routing_basis_from_gradient(input_space_gradient(expert_gradient), self.n_basis)
+
+    def set_routing_basis(self, index: int, basis: Tensor) -> None:
+        if tuple(basis.shape) != tuple(self.routing_bases.shape[1:]):
+            raise ValueError(f"routing basis must be {tuple(self.routing_bases.shape[1:])}, got {tuple(basis.shape)}")
         self.routing_bases[index] = basis.to(self.routing_bases)
         self.has_routing_basis[index] = True
+
+    def bind_routing_basis(self, index: int, expert_gradient: Tensor) -> Tensor:
+        """Set ``U_index`` from the expert's accumulated gradient (torch layout ``d_out × d_in``)."""
+        basis = self.routing_basis_for(expert_gradient)
+        self.set_routing_basis(index, basis)
         return basis
 
     @contextmanager

@@ -20,6 +20,8 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from . import distributed
+
 
 @contextmanager
 def only_these_require_grad(model: nn.Module, params: Iterable[nn.Parameter]) -> Any:
@@ -65,12 +67,14 @@ def accumulate_gradients(
     eval_mode: bool = True,
     desc: str = "accumulating gradients",
     progress: bool = True,
+    reduce: bool = True,
 ) -> dict[str, Tensor]:
     """Mean gradient of ``loss_fn(batch)`` w.r.t. each of ``params`` over ``batches``.
 
     Returns float32 tensors shaped like the parameters (torch layout). ``eval_mode`` runs the model
     in eval mode (no dropout) so the subspace estimate is not blurred by dropout noise; the model's
-    mode and every parameter's ``requires_grad`` are restored afterwards.
+    mode and every parameter's ``requires_grad`` are restored afterwards. ``reduce=False`` keeps the
+    result local to this process (for a pass that only one rank runs, e.g. while it saves).
     """
     if not params:
         return {}
@@ -85,6 +89,11 @@ def accumulate_gradients(
     was_training = model.training
     count = 0
     handles = []
+    # A target may still hold a gradient from a training step; set it aside so it neither leaks into
+    # the sums nor gets lost for the trainer.
+    stashed = {name: p.grad for name, p in params.items()}
+    for p in params.values():
+        p.grad = None
     try:
         model.train(not eval_mode)
         with only_these_require_grad(model, params.values()), torch.enable_grad():
@@ -103,10 +112,12 @@ def accumulate_gradients(
     finally:
         for handle in handles:
             handle.remove()
+        for name, p in params.items():
+            p.grad = stashed[name]
         model.train(was_training)
 
     counter = torch.tensor(float(count), dtype=torch.float64, device=next(iter(sums.values())).device)
-    if torch.distributed.is_available() and torch.distributed.is_initialized() and torch.distributed.get_world_size() > 1:
+    if reduce and distributed.world_size() > 1:
         for value in sums.values():
             torch.distributed.all_reduce(value)
         torch.distributed.all_reduce(counter)

@@ -56,6 +56,15 @@ class SkillRecord:
         return asdict(self)
 
 
+@dataclass
+class Consolidation:
+    """The result of consolidating a skill: grown bases, routing basis, record (see :meth:`OrthoSkillAdapter.consolidate`)."""
+
+    subspaces: dict[str, SkillSubspace]
+    routing_basis: Tensor
+    record: SkillRecord
+
+
 class OrthoSkillAdapter:
     """Orthogonal adapters + MoE decoder bookkeeping for one model (see module docstring)."""
 
@@ -115,25 +124,64 @@ class OrthoSkillAdapter:
         self._require_plain_layers("the pre-skill gradient pass")
         return {layer.name: get_submodule(self.model, layer.name).weight for layer in self.layers}
 
-    def begin_skill(self, name: str, gradients: Mapping[str, Tensor]) -> None:
-        """Insert orthogonal LoRA adapters from ``G′`` and a fresh decoder expert for skill ``name``."""
+    def lora_inits(self, gradients: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """Eq. 3 for every layer: ``A`` (d_in × r, float32) from ``G′`` and the layer's basis.
+
+        Split from :meth:`begin_skill` so a distributed trainer can run the SVDs once (rank 0) and
+        broadcast the result.
+        """
+        missing = [layer.name for layer in self.layers if layer.name not in gradients]
+        if missing:
+            raise ValueError(f"pre-skill gradients are missing for {len(missing)} layers, e.g. {missing[:3]}")
+        inits = {}
+        for layer in self.layers:
+            gradient = gradients[layer.name]
+            if not torch.isfinite(gradient).all():
+                raise ValueError(
+                    f"pre-skill gradient of {layer.name} has NaN/inf entries: the loss diverged on this skill's "
+                    "data; check the dataset (non-finite actions/states) and the base's normalization stats"
+                )
+            basis = self.subspaces[layer.name].basis.to(gradient.device)
+            inits[layer.name] = orthogonal_lora_init(input_space_gradient(gradient), basis, self.rank)
+        return inits
+
+    def begin_skill(
+        self,
+        name: str,
+        gradients: Mapping[str, Tensor] | None = None,
+        *,
+        lora_inits: Mapping[str, Tensor] | None = None,
+    ) -> None:
+        """Insert orthogonal LoRA adapters from ``G′`` (or precomputed :meth:`lora_inits`) and a fresh
+        decoder expert for skill ``name``."""
         if self.in_skill:
             raise RuntimeError(f"skill {self.current_skill!r} is still being learned: call end_skill first")
         if any(s.name == name for s in self.skills):
             raise ValueError(f"skill {name!r} was already learned; give the new skill another name")
         self._require_plain_layers("begin_skill")
-        missing = [layer.name for layer in self.layers if layer.name not in gradients]
-        if missing:
-            raise ValueError(f"pre-skill gradients are missing for {len(missing)} layers, e.g. {missing[:3]}")
+        if (gradients is None) == (lora_inits is None):
+            raise ValueError("pass exactly one of `gradients` (G′) or `lora_inits`")
+        inits = self.lora_inits(gradients) if lora_inits is None else lora_inits
+        self.install_adapters(inits)
+        index = self.decoder.add_expert()
+        self.activate_stage(name, index)
+
+    def install_adapters(self, lora_inits: Mapping[str, Tensor]) -> None:
+        """Wrap every adapted layer in an :class:`OrthogonalLoraLinear` with the given ``A`` (frozen)."""
         self.model.requires_grad_(False)
         for layer in self.layers:
             base = get_submodule(self.model, layer.name)
-            subspace = self.subspaces[layer.name].to(base.weight.device)
-            down = orthogonal_lora_init(input_space_gradient(gradients[layer.name]), subspace.basis, self.rank)
+            down = lora_inits[layer.name]
+            if tuple(down.shape) != (layer.in_features, self.rank):
+                raise ValueError(f"A of {layer.name} must be ({layer.in_features}, {self.rank}), got {tuple(down.shape)}")
             replace_submodule(self.model, layer.name, OrthogonalLoraLinear(base, down, self.lora_alpha))
-        index = self.decoder.add_expert()
-        self.decoder.active_expert = index
-        self.decoder.experts[index].requires_grad_(True)
+
+    def activate_stage(self, name: str, expert_index: int) -> None:
+        """Mark skill ``name`` as being learned with decoder expert ``expert_index`` (trainable)."""
+        self.decoder.active_expert = expert_index
+        for expert in self.decoder.experts:
+            expert.requires_grad_(False)
+        self.decoder.experts[expert_index].requires_grad_(True)
         self.current_skill = name
 
     def trainable_parameters(self) -> dict[str, nn.Parameter]:
@@ -157,46 +205,85 @@ class OrthoSkillAdapter:
                 replace_submodule(self.model, layer.name, module.merge_into_base())
 
     def post_skill_targets(self) -> dict[str, nn.Parameter]:
-        """The merged weights and the current expert, whose gradients ``G_k`` :meth:`end_skill` needs."""
+        """The adapted weights and the current expert, whose gradients ``G_k`` :meth:`end_skill` needs.
+
+        Merging first is not required: for an unmerged adapter the target is the frozen base weight
+        ``W₀`` inside it, and since the layer computes ``x (W₀ + ΔW)ᵀ``, ``∂L/∂W₀ = ∂L/∂(W₀ + ΔW)`` —
+        exactly the gradient at the merged weight. This lets a checkpoint be consolidated mid-stage
+        without touching the modules that are still training.
+        """
         if not self.in_skill:
             raise RuntimeError("no skill is being learned: call begin_skill first")
-        self._require_plain_layers("the post-skill gradient pass (call merge_adapters first)")
-        targets = {layer.name: get_submodule(self.model, layer.name).weight for layer in self.layers}
+        targets = {}
+        for layer in self.layers:
+            module = get_submodule(self.model, layer.name)
+            targets[layer.name] = module.get_base_layer().weight if isinstance(module, OrthogonalLoraLinear) else module.weight
         targets[DECODER_EXPERT_KEY] = self.decoder.experts[self.decoder.active_expert]
         return targets
+
+    def consolidate(self, gradients: Mapping[str, Tensor], metadata: Mapping[str, Any] | None = None) -> Consolidation:
+        """Compute what :meth:`end_skill` would do from ``G_k``, without changing the adapter.
+
+        Returns the grown subspaces (copies), the expert's routing basis and the skill record.
+        """
+        if not self.in_skill:
+            raise RuntimeError("no skill is being learned: call begin_skill first")
+        missing = [k for k in [*self.subspaces, DECODER_EXPERT_KEY] if k not in gradients]
+        if missing:
+            raise ValueError(f"post-skill gradients are missing for {missing[:3]}")
+        added, saturated, grown = {}, [], {}
+        for layer in self.layers:
+            subspace = self.subspaces[layer.name].copy()
+            report = subspace.grow(input_space_gradient(gradients[layer.name]), layer.threshold)
+            grown[layer.name] = subspace
+            added[layer.name] = report.added
+            if report.saturated:
+                saturated.append(layer.name)
+        index = self.decoder.active_expert
+        routing = self.decoder.routing_basis_for(gradients[DECODER_EXPERT_KEY])
+        by_role = {role.value: sum(added[s.name] for s in specs) for role, specs in layers_by_role(self.layers).items()}
+        sor = {
+            role.value: subspace_occupancy_ratio([grown[s.name] for s in specs])
+            for role, specs in layers_by_role(self.layers).items()
+        }
+        record = SkillRecord(
+            name=self.current_skill,  # type: ignore[arg-type]
+            index=index,  # type: ignore[arg-type]
+            added_dims=added,
+            added_dims_by_role=by_role,
+            sor_by_role=sor,
+            saturated_layers=saturated,
+            routing_rank=int((routing.norm(dim=0) > 0).sum()),
+            metadata=dict(metadata or {}),
+        )
+        return Consolidation(subspaces=grown, routing_basis=routing, record=record)
+
+    def apply_consolidation(self, consolidation: Consolidation) -> SkillRecord:
+        """Close the current skill with a :meth:`consolidate` result (adapters must be merged)."""
+        if not self.in_skill:
+            raise RuntimeError("no skill is being learned: call begin_skill first")
+        self._require_plain_layers("end_skill (call merge_adapters first)")
+        record = consolidation.record
+        if record.name != self.current_skill or record.index != self.decoder.active_expert:
+            raise ValueError(
+                f"consolidation is for skill {record.name!r} (expert {record.index}), but the current skill is "
+                f"{self.current_skill!r} (expert {self.decoder.active_expert})"
+            )
+        for name, subspace in consolidation.subspaces.items():
+            self.subspaces[name] = subspace
+        self.decoder.set_routing_basis(record.index, consolidation.routing_basis)
+        self.decoder.experts[record.index].requires_grad_(False)
+        self.decoder.active_expert = None
+        self.skills.append(record)
+        self.current_skill = None
+        return record
 
     def end_skill(self, gradients: Mapping[str, Tensor], metadata: Mapping[str, Any] | None = None) -> SkillRecord:
         """Grow the subspaces from ``G_k`` (Eq. 1–2) and bind the expert's routing basis."""
         if not self.in_skill:
             raise RuntimeError("no skill is being learned: call begin_skill first")
         self._require_plain_layers("end_skill (call merge_adapters first)")
-        missing = [k for k in [*self.subspaces, DECODER_EXPERT_KEY] if k not in gradients]
-        if missing:
-            raise ValueError(f"post-skill gradients are missing for {missing[:3]}")
-        added, saturated = {}, []
-        for layer in self.layers:
-            report = self.subspaces[layer.name].grow(input_space_gradient(gradients[layer.name]), layer.threshold)
-            added[layer.name] = report.added
-            if report.saturated:
-                saturated.append(layer.name)
-        index = self.decoder.active_expert
-        routing = self.decoder.bind_routing_basis(index, gradients[DECODER_EXPERT_KEY])
-        self.decoder.experts[index].requires_grad_(False)
-        self.decoder.active_expert = None
-        by_role = {role.value: sum(added[s.name] for s in specs) for role, specs in layers_by_role(self.layers).items()}
-        record = SkillRecord(
-            name=self.current_skill,  # type: ignore[arg-type]
-            index=index,
-            added_dims=added,
-            added_dims_by_role=by_role,
-            sor_by_role={role.value: sor for role, sor in self.occupancy_by_role().items()},
-            saturated_layers=saturated,
-            routing_rank=int((routing.norm(dim=0) > 0).sum()),
-            metadata=dict(metadata or {}),
-        )
-        self.skills.append(record)
-        self.current_skill = None
-        return record
+        return self.apply_consolidation(self.consolidate(gradients, metadata))
 
     def learn_skill_gradients(
         self,

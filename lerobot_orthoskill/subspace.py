@@ -155,6 +155,9 @@ class SkillSubspace:
         """This layer's share of SOR: m / d_in."""
         return self.rank / self.dim
 
+    def copy(self) -> SkillSubspace:
+        return SkillSubspace(self.dim, self.basis.clone(), list(self.skill_dims))
+
     def to(self, device: torch.device | str) -> SkillSubspace:
         self.basis = self.basis.to(device)
         return self

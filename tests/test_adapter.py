@@ -125,4 +125,25 @@ def test_lifecycle_misuse_is_refused():
     with pytest.raises(RuntimeError, match="still being learned"):
         adapter.begin_skill("c", {})
     with pytest.raises(RuntimeError, match="merge_adapters"):
-        adapter.post_skill_targets()
+        adapter.end_skill(adapter.learn_skill_gradients("post", data, loss_fn(model), progress=False))
+
+
+def test_consolidating_unmerged_equals_merged_and_changes_nothing():
+    """G_k taken at W₀ inside an unmerged adapter equals G_k at the merged weight, so a checkpoint
+    can be consolidated mid-stage; consolidate() leaves the adapter as it was."""
+    model, adapter = make()
+    data = skill_data(0)
+    learn(model, adapter, "a", data)
+    adapter.begin_skill("b", adapter.learn_skill_gradients("pre", skill_data(1), loss_fn(model), progress=False))
+    train(model, adapter, skill_data(1))
+    ranks = {n: s.rank for n, s in adapter.subspaces.items()}
+    unmerged = adapter.learn_skill_gradients("post", skill_data(1), loss_fn(model), progress=False)
+    preview = adapter.consolidate(unmerged)
+    assert {n: s.rank for n, s in adapter.subspaces.items()} == ranks and adapter.in_skill
+    adapter.merge_adapters()
+    merged = adapter.learn_skill_gradients("post", skill_data(1), loss_fn(model), progress=False)
+    for name in merged:
+        torch.testing.assert_close(unmerged[name], merged[name], rtol=1e-4, atol=1e-6)
+    record = adapter.apply_consolidation(preview)
+    assert record.name == "b" and not adapter.in_skill and len(adapter.skills) == 2
+    assert sum(record.added_dims.values()) == sum(s.rank for s in adapter.subspaces.values()) - sum(ranks.values())

@@ -60,3 +60,15 @@ def test_empty_data_and_bad_loss_are_clear_errors():
     nan_batch = [(torch.full((2, 6), float("nan")), torch.zeros(2, 3))]
     with pytest.raises(ValueError, match="not finite"):
         accumulate_gradients(model, {"w": model[0].weight}, nan_batch, loss_fn, progress=False)
+
+
+def test_a_stale_training_gradient_neither_leaks_in_nor_gets_lost():
+    model = torch.nn.Linear(3, 2)
+    batches = [torch.randn(4, 3) for _ in range(2)]
+    loss = lambda x: model(x).square().mean()  # noqa: E731
+    clean = accumulate_gradients(model, {"w": model.weight}, batches, loss, progress=False)["w"]
+    stale = torch.full_like(model.weight, 7.0)
+    model.weight.grad = stale.clone()
+    again = accumulate_gradients(model, {"w": model.weight}, batches, loss, progress=False)["w"]
+    torch.testing.assert_close(again, clean)
+    assert torch.equal(model.weight.grad, stale)
