@@ -16,6 +16,10 @@ from lerobot_orthoskill.roles import DEFAULT_THRESHOLDS, BudgetConfig, Role
 logger = logging.getLogger(__name__)
 
 
+def _valid_skill_name(name: str) -> bool:
+    return bool(name) and all(c.isalnum() or c in "_-." for c in name)
+
+
 @PreTrainedConfig.register_subclass("orthoskill")
 @dataclass
 class OrthoSkillConfig(PreTrainedConfig):
@@ -38,6 +42,9 @@ class OrthoSkillConfig(PreTrainedConfig):
 
     # ---- the skill being learned in this run
     skill: str | None = None
+    # Learn `skill` again even though the checkpoint already has a skill of that name: the old one is
+    # kept (bases stay protected) but renamed "<name>@<expert>" and taken out of routing.
+    overwrite_skill: bool = False
 
     # ---- orthogonal LoRA (paper Table 5: rank 64, scaling 1)
     lora_rank: int = 64
@@ -60,7 +67,10 @@ class OrthoSkillConfig(PreTrainedConfig):
     # ---- gradient passes (pre-skill G′, post-skill G_k)
     grad_max_batches: int | None = 64
     grad_data_fraction: float | None = None
-    grad_batch_size: int | None = None  # None: the training batch size
+    grad_batch_size: int = 8
+    grad_seed: int = 0  # which frames the passes read; the training RNG is left untouched
+    # Warn when a role's subspace occupancy (SOR) passes this after a skill: later skills are running out of room.
+    sor_warn_limit: float = 0.9
 
     # ---- optimizer preset (paper: AdamW, peak 5e-5, 1000 warm-up steps, cosine)
     optimizer_lr: float = 5e-5
@@ -74,6 +84,13 @@ class OrthoSkillConfig(PreTrainedConfig):
         super().__post_init__()
         if self.lora_rank <= 0:
             raise ValueError(f"--policy.lora_rank must be positive, got {self.lora_rank}")
+        if self.grad_batch_size <= 0:
+            raise ValueError(f"--policy.grad_batch_size must be positive, got {self.grad_batch_size}")
+        if self.skill is not None and not _valid_skill_name(self.skill):
+            raise ValueError(
+                f"--policy.skill={self.skill!r} is not a usable skill name: use letters, digits, '_', '-' or '.' "
+                "(no '@', which marks overwritten skills)"
+            )
         if self.routing not in ("router", "oracle"):
             raise ValueError(f"--policy.routing must be 'router' or 'oracle', got {self.routing!r}")
         self.budget()  # validates the thresholds now, not after a long model load

@@ -4,40 +4,93 @@ The wrapped base keeps its own modules, inputs and outputs; :class:`~lerobot_ort
 installs the MoE decoder in place of the base's velocity decoder and, during a skill, orthogonal
 LoRA adapters on the eligible layers. With no skill learned yet the policy computes exactly what the
 base computes.
+
+One ``lerobot-train`` run is one continual stage (one skill, one dataset):
+
+* **start** — ``make_policy`` builds the policy with the stage's dataset metadata. The policy opens
+  the dataset, runs the pre-skill gradient pass ``G′`` (all ranks, all-reduced), sets and freezes
+  every LoRA ``A`` (SVD on rank 0, broadcast) and adds the skill's decoder expert.
+  ``get_optim_params`` then hands ``lerobot-train`` only ``B`` and that expert.
+* **every save** — ``save_pretrained`` consolidates the skill as trained so far: the post-skill pass
+  ``G_k`` (at the merged weights; see :meth:`OrthoSkillAdapter.post_skill_targets`), the grown bases
+  and the expert's routing basis. The checkpoint keeps the LoRA unmerged, so ``--resume=true``
+  continues the stage exactly, and carries the consolidation, so loading it for inference or for the
+  next skill yields the consolidated model. The last checkpoint of a run is therefore a consolidated
+  skill checkpoint, with no extra command and no knowledge of ``--steps`` needed.
+* **next stage** — ``--policy.path=<checkpoint> --policy.skill=<new>``: the saved stage is closed
+  with its consolidation (LoRA merged, bases grown, routing basis bound, skill recorded), and the
+  new skill starts as above.
+
+Loading with no dataset (``lerobot-eval``, rollouts, async inference) closes the saved stage the same
+way; the router then picks an expert per sample with no skill id.
 """
 
 from __future__ import annotations
 
 import builtins
 import contextlib
+import logging
+import os
+import uuid
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import safetensors
+import safetensors.torch
 import torch
 from lerobot.configs import PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot.policies.factory import get_policy_class
 from lerobot.policies.pretrained import PreTrainedPolicy, T
 from torch import Tensor
 
-from lerobot_orthoskill import OrthoSkillAdapter
+from lerobot_orthoskill import OrthoSkillAdapter, SubspaceCapacityWarning, distributed
+from lerobot_orthoskill.orthoskill import Consolidation
+from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, OrthoSkillStateError, atomic_write_bytes
 
 from .configuration_orthoskill import OrthoSkillConfig
 from .role_maps import resolve_roles
+from .stage import StageData, dataset_identity, require_non_empty
+
+logger = logging.getLogger(__name__)
 
 #: Batch key holding per-sample skill indices, read when ``routing == "oracle"``.
 SKILL_INDEX_KEY = "skill_index"
+MODEL_FILE = "model.safetensors"
+_SAVE_ID_KEY = "orthoskill_save_id"
+
+
+@dataclass
+class _Stage:
+    """The skill this run is learning."""
+
+    skill: str
+    data: StageData | None
+    steps: int = 0
 
 
 class OrthoSkillPolicy(PreTrainedPolicy):
     config_class = OrthoSkillConfig
     name = "orthoskill"
 
-    def __init__(self, config: OrthoSkillConfig, dataset_stats: dict | None = None, dataset_meta: Any = None, **kwargs):
+    def __init__(
+        self,
+        config: OrthoSkillConfig,
+        dataset_stats: dict | None = None,
+        dataset_meta: Any = None,
+        _from_checkpoint: bool = False,
+        **kwargs: Any,
+    ):
         super().__init__(config)
         base_config = config.require_base()
+        # The robot I/O the base (or checkpoint) was built for, before make_policy's dataset features land.
+        self._saved_features = {**dict(base_config.input_features or {}), **dict(base_config.output_features or {})}
         config.validate_features()
         base_cls = get_policy_class(base_config.type)
-        if config.pretrained_path is None and config.base_path is not None:
+        if not _from_checkpoint and config.base_path is not None:
             # A fresh run starts from the base's weights; a saved orthoskill checkpoint carries them itself.
             self.base = base_cls.from_pretrained(config.base_path, config=base_config)
         else:
@@ -53,30 +106,253 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             n_basis=config.n_basis,
         )
         self.base.requires_grad_(False)
+        self._stage: _Stage | None = None
+        self._version = 0  # bumped by every optimizer step (update()); keys the consolidation cache
+        self._consolidation: tuple[int, Consolidation] | None = None
         self.to(config.device)
+        if not _from_checkpoint and dataset_meta is not None:
+            self._start_training(dataset_meta, saved=None, resume=False)
 
+    # ------------------------------------------------------------------ checkpoints
     @classmethod
     def from_pretrained(
         cls: builtins.type[T],
         pretrained_name_or_path: str | Path,
         *,
         config: PreTrainedConfig | None = None,
+        dataset_meta: Any = None,
+        dataset_stats: dict | None = None,
+        resume: bool | None = None,
+        force_download: bool = False,
+        token: str | bool | None = None,
+        cache_dir: str | Path | None = None,
+        local_files_only: bool = False,
+        revision: str | None = None,
         **kwargs: Any,
     ) -> T:
-        hub_kwargs = {k: kwargs[k] for k in ("force_download", "token", "cache_dir", "local_files_only", "revision") if k in kwargs}
+        """Load a skill checkpoint (local folder or hub repo id).
+
+        With ``dataset_meta`` (``lerobot-train``) a stage starts: the checkpoint's open skill is
+        continued when ``resume`` (default: ``lerobot-train --resume=true``), otherwise it is closed
+        and ``config.skill`` starts. Without it (inference) the checkpoint's open skill is closed.
+        """
+        hub = {"force_download": force_download, "token": token, "cache_dir": cache_dir,
+               "local_files_only": local_files_only, "revision": revision}  # fmt: skip
         if config is None:
-            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
+            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
+        if not isinstance(config, OrthoSkillConfig):
+            raise ValueError(f"{pretrained_name_or_path} holds a {config.type!r} policy, not an orthoskill checkpoint")
         if config.pretrained_path is None:
-            # Marks the load as a checkpoint load: the base's weights come from this checkpoint.
             config.pretrained_path = Path(str(pretrained_name_or_path))
-        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        files = _checkpoint_files(pretrained_name_or_path, **hub)
+        saved = AdapterState.read(files[STATE_JSON], files[STATE_TENSORS])
+        policy = cls(config, _from_checkpoint=True)
+        saved.prepare_structure(policy.adapter)
+        policy._load_weights(files[MODEL_FILE], saved.meta.get("save_id"))
+        if resume is None:
+            resume = str(_cli_arg("resume")).lower() in ("true", "1", "yes")
+        if dataset_meta is not None:
+            policy._start_training(dataset_meta, saved=saved, resume=resume)
+        else:
+            saved.restore(policy.adapter, keep_stage_open=False)
+        policy.to(config.device)
+        policy.eval()
+        return policy
+
+    def _load_weights(self, model_file: str, save_id: str | None) -> None:
+        try:
+            with safetensors.safe_open(model_file, framework="pt") as handle:
+                file_save_id = (handle.metadata() or {}).get(_SAVE_ID_KEY)
+            state_dict = safetensors.torch.load_file(model_file)
+        except (safetensors.SafetensorError, OSError) as err:
+            raise OrthoSkillStateError(f"{model_file} is corrupted ({err}); re-download or re-save the checkpoint") from err
+        if save_id is not None and file_save_id != save_id:
+            raise OrthoSkillStateError(
+                f"{model_file} and {STATE_JSON} come from different saves (save id {file_save_id} vs {save_id}): the "
+                "checkpoint was written partially; use the previous checkpoint (lerobot-train's checkpoints/ keeps one "
+                "folder per save)"
+            )
+        own = self.state_dict(keep_vars=True)
+        missing = set(own) - set(state_dict)
+        unexpected = set(state_dict) - set(own)
+        # safetensors stores tied tensors once (X-VLA ties its token embeddings): a missing alias is fine
+        # when the tensor it shares storage with was loaded.
+        loaded_ptrs = {own[k].data_ptr() for k in state_dict if k in own}
+        missing = {k for k in missing if own[k].data_ptr() not in loaded_ptrs}
+        shape_errors = [k for k in set(own) & set(state_dict) if tuple(own[k].shape) != tuple(state_dict[k].shape)]
+        if missing or unexpected or shape_errors:
+            raise OrthoSkillStateError(
+                f"{model_file} does not match the model built from config.json (missing {sorted(missing)[:3]}, "
+                f"unexpected {sorted(unexpected)[:3]}, wrong shape {sorted(shape_errors)[:3]}): the weights come from "
+                "another base or the config was overridden; load the checkpoint with its own config.json"
+            )
+        self.load_state_dict(state_dict, strict=False)
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """config.json, model.safetensors and the OrthoSkill state; every file is replaced atomically."""
+        consolidation = self.consolidation() if self.adapter.in_skill else None
+        save_id = uuid.uuid4().hex
+        stage_info = None
+        if self._stage is not None:
+            stage_info = {
+                "steps": self._stage.steps,
+                "dataset": dataset_identity(self._stage.data.meta) if self._stage.data else None,
+            }
+        state = AdapterState.capture(self.adapter, consolidation, stage_info, save_id)
+        # Everything that can fail has run: now write, each file through a temporary name.
+        with _staging_dir(save_directory) as staging:
+            self.config._save_pretrained(staging)
+            os.replace(staging / "config.json", save_directory / "config.json")
+        tensors = state_dict if state_dict is not None else _dedup_shared(self.state_dict())
+        atomic_write_bytes(
+            save_directory / MODEL_FILE,
+            safetensors.torch.save({k: v.contiguous() for k, v in tensors.items()}, metadata={"format": "pt", _SAVE_ID_KEY: save_id}),
+        )
+        state.write(save_directory)
+
+    # ------------------------------------------------------------------ the continual stage
+    def _start_training(self, dataset_meta: Any, saved: AdapterState | None, resume: bool) -> None:
+        config = self.config
+        skill = config.skill
+        if not skill:
+            raise ValueError(
+                "--policy.skill is required when training an orthoskill policy: name the skill this dataset "
+                "teaches, e.g. --policy.skill=flip"
+            )
+        require_non_empty(dataset_meta)
+        learned = saved.skill_names if saved is not None else []
+        self._check_dataset_fits(dataset_meta, has_skills=bool(learned))
+        open_stage = saved.stage if saved is not None else None
+        if resume:
+            if open_stage is None or open_stage["skill"] != skill:
+                have = open_stage["skill"] if open_stage else None
+                raise ValueError(
+                    f"--resume=true continues the checkpoint's open skill ({have!r}), but --policy.skill={skill!r}; "
+                    "resume without changing --policy.skill, or start a new stage from this checkpoint with "
+                    "--policy.path=<checkpoint> (without --resume)"
+                )
+            saved.restore(self.adapter, keep_stage_open=True)
+            self._stage = _Stage(skill, StageData(config, dataset_meta), steps=int(open_stage.get("steps", 0)))
+            logger.info("resuming skill %r at stage step %d (A kept, no pre-skill pass)", skill, self._stage.steps)
+            return
+        if skill in learned and not config.overwrite_skill:
+            raise ValueError(
+                f"the checkpoint already has a skill named {skill!r} (skills: {learned}). Pick a new "
+                f"--policy.skill for this dataset, continue that skill's run with --resume=true, or pass "
+                "--policy.overwrite_skill=true to learn it again as a new expert"
+            )
+        data = StageData(config, dataset_meta)
+        if saved is not None:
+            saved.restore(self.adapter, keep_stage_open=False)
+        if skill in learned:
+            self._retire_skill(skill)
+        self._begin_skill(skill, data)
+
+    def _begin_skill(self, skill: str, data: StageData) -> None:
+        logger.info("skill %r: pre-skill gradient pass over %s", skill, data.meta.repo_id)
+        gradients = self._gradient_pass("pre", data, shard=True)
+        inits = distributed.run_on_main_and_broadcast(lambda: self.adapter.lora_inits(gradients))
+        device = next(self.base.parameters()).device
+        self.adapter.begin_skill(skill, lora_inits={k: v.to(device) for k, v in inits.items()})
+        self.adapter.decoder.to(device)
+        self._stage = _Stage(skill, data)
+        self._consolidation = None
+
+    def _retire_skill(self, skill: str) -> None:
+        for record in self.adapter.skills:
+            if record.name == skill:
+                record.name = f"{skill}@{record.index}"
+                record.metadata["retired"] = True
+                self.adapter.decoder.has_routing_basis[record.index] = False
+                logger.warning("skill %r is learned again; the old expert %d leaves routing", skill, record.index)
+
+    def _gradient_pass(self, phase: str, data: StageData, *, shard: bool) -> dict[str, Tensor]:
+        devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+        with torch.random.fork_rng(devices=devices):  # flow-matching noise here must not shift training's RNG
+            torch.manual_seed(self.config.grad_seed)
+            try:
+                return self.adapter.learn_skill_gradients(
+                    phase,
+                    data.batches(shard=shard),
+                    lambda batch: self.base.forward(batch)[0],
+                    reduce=shard,
+                    progress=distributed.is_main_process(),
+                )
+            except ValueError as err:
+                if "not finite" in str(err):
+                    raise ValueError(
+                        f"{phase}-skill gradient pass over {data.meta.repo_id!r}: {err}. The data holds NaN/inf or "
+                        "the base diverges on it; check the dataset's actions/states and normalization stats"
+                    ) from err
+                raise
+
+    def consolidation(self) -> Consolidation:
+        """The open skill consolidated as trained so far (cached until the next optimizer step)."""
+        if self._stage is None or not self.adapter.in_skill:
+            raise RuntimeError("no skill is being learned")
+        if self._consolidation is not None and self._consolidation[0] == self._version:
+            return self._consolidation[1]
+        if self._stage.data is None:
+            raise RuntimeError(f"skill {self._stage.skill!r} is open but its dataset is unknown; cannot consolidate")
+        gradients = self._gradient_pass("post", self._stage.data, shard=False)
+        metadata = {"dataset": dataset_identity(self._stage.data.meta), "steps": self._stage.steps}
+        result = self.adapter.consolidate(gradients, metadata)
+        for role, sor in result.record.sor_by_role.items():
+            if sor > self.config.sor_warn_limit:
+                warnings.warn(
+                    f"after skill {result.record.name!r} the {role} subspaces are {sor:.0%} full (limit "
+                    f"{self.config.sor_warn_limit:.0%}): later skills have little room left there; lower that role's "
+                    "threshold (--policy.eps_vlm / --policy.eps_head) for the next skills",
+                    SubspaceCapacityWarning,
+                    stacklevel=2,
+                )
+        self._consolidation = (self._version, result)
+        return result
+
+    def _check_dataset_fits(self, meta: Any, has_skills: bool) -> None:
+        """A continual stage keeps the robot's I/O: same action and state shapes as earlier skills."""
+        features = dataset_to_policy_features(meta.features)
+        problems = []
+        decoder_out = self.adapter.decoder.out_features
+        for key, feature in features.items():
+            if feature.type is FeatureType.ACTION and feature.shape and feature.shape[-1] > decoder_out:
+                problems.append(f"{key} has {feature.shape[-1]} dims but the base's decoder outputs {decoder_out}")
+        if has_skills:
+            for key, saved in self._saved_features.items():
+                if saved.type not in (FeatureType.ACTION, FeatureType.STATE):
+                    continue
+                if key not in features:
+                    problems.append(f"{key} {tuple(saved.shape)} is missing from the dataset")
+                elif tuple(features[key].shape) != tuple(saved.shape):
+                    problems.append(f"{key} is {tuple(features[key].shape)} in the dataset but {tuple(saved.shape)} in the checkpoint")
+        if problems:
+            raise ValueError(
+                f"dataset {meta.repo_id!r} does not fit this policy: " + "; ".join(problems)
+                + ". Every skill of one orthoskill policy must share the robot's action and state spaces; record the "
+                "dataset with the same features (or use --rename_map for differently named keys)"
+            )
 
     # ------------------------------------------------------------------ LeRobot policy API
+    def update(self) -> None:
+        """Called by lerobot-train after every optimizer step."""
+        self._version += 1
+        if self._stage is not None:
+            self._stage.steps += 1
+
     def reset(self) -> None:
         self.base.reset()
 
-    def get_optim_params(self) -> dict:
-        return self.adapter.trainable_parameters()
+    def get_optim_params(self) -> list[torch.nn.Parameter]:
+        """``B`` of every adapter and the open skill's expert, in a fixed order (optimizer resume relies on it)."""
+        return list(self.adapter.trainable_parameters().values())
+
+    @property
+    def current_skill(self) -> str | None:
+        return self.adapter.current_skill
+
+    def record_routing(self):
+        """``with policy.record_routing() as log:`` collects every routing decision (expert per sample)."""
+        return self.adapter.decoder.record_routing()
 
     def _routed(self, batch: dict[str, Tensor]):
         if self.config.routing == "oracle":
@@ -98,3 +374,48 @@ class OrthoSkillPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         with self._routed(batch):
             return self.base.select_action(batch, **kwargs)
+
+
+# ---------------------------------------------------------------------- helpers
+def _cli_arg(name: str) -> str | None:
+    """A ``--name=value`` of the running LeRobot command (how ``lerobot-train --resume=true`` reaches us)."""
+    from lerobot.configs import parser
+
+    return parser.parse_arg(name)
+
+
+def _checkpoint_files(name_or_path: str | Path, **hub: Any) -> dict[str, str]:
+    names = (MODEL_FILE, STATE_JSON, STATE_TENSORS)
+    if os.path.isdir(name_or_path):
+        return {name: os.path.join(name_or_path, name) for name in names}
+    from huggingface_hub import hf_hub_download
+
+    hub = {k: v for k, v in hub.items() if v is not None}
+    return {name: hf_hub_download(repo_id=str(name_or_path), filename=name, **hub) for name in names}
+
+
+def _dedup_shared(state_dict: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Drop aliases of tensors that share storage (tied weights), as safetensors requires."""
+    seen: set[tuple[int, int, tuple[int, ...]]] = set()
+    out = {}
+    for key, tensor in state_dict.items():
+        ident = (tensor.untyped_storage().data_ptr(), tensor.storage_offset(), tuple(tensor.shape))
+        if ident in seen:
+            continue
+        seen.add(ident)
+        out[key] = tensor.detach().cpu()
+    return out
+
+
+@contextlib.contextmanager
+def _staging_dir(directory: Path):
+    import shutil
+    import tempfile
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".orthoskill-save-", dir=directory))
+    try:
+        yield staging
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)

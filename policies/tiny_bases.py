@@ -133,3 +133,63 @@ def write_xvla_base(policy, directory: str | Path, dataset_stats: dict | None = 
     pre.save_pretrained(directory)
     post.save_pretrained(directory)
     return directory
+
+
+#: Two synthetic skills for tests and the demo: distinct instructions, scenes and action patterns.
+SYNTHETIC_SKILLS: dict[str, dict[str, Any]] = {
+    "flip": {"task": "flip the cup upright", "color": (0.8, 0.2, 0.1), "seed": 11},
+    "pick": {"task": "pick up apple and place it on plate", "color": (0.1, 0.3, 0.9), "seed": 22},
+    "push": {"task": "push tripod onto sponge", "color": (0.2, 0.8, 0.2), "seed": 33},
+}
+
+
+def write_skill_dataset(
+    root: str | Path,
+    skill: str,
+    repo_id: str | None = None,
+    episodes: int = 4,
+    frames: int = 16,
+    image_size: int = 32,
+    state_dim: int = 8,
+    action_dim: int = 15,
+    fps: int = 10,
+):
+    """A LeRobotDataset v3 (image frames, no video) of one synthetic skill, made with LeRobot's writer API.
+
+    Each skill has its own instruction, scene colour and a fixed nonlinear state→action map
+    (``a = tanh(W_k s) + c_k``), so skills differ clearly in both observations and actions.
+    """
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    spec = SYNTHETIC_SKILLS[skill]
+    features = {
+        "observation.images.wrist": {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": None},
+        "action": {"dtype": "float32", "shape": (action_dim,), "names": None},
+    }
+    dataset = LeRobotDataset.create(
+        repo_id or f"orthoskill/{skill}", fps=fps, features=features, root=root, robot_type="synthetic", use_videos=False
+    )
+    rng = np.random.default_rng(spec["seed"])
+    mixing = rng.normal(size=(action_dim, state_dim)).astype(np.float32)
+    offset = rng.uniform(-0.8, 0.8, size=action_dim).astype(np.float32)
+    color = np.asarray(spec["color"], dtype=np.float32)
+    for _ in range(episodes):
+        state = rng.normal(size=state_dim).astype(np.float32)
+        for _ in range(frames):
+            state = (0.9 * state + 0.3 * rng.normal(size=state_dim)).astype(np.float32)
+            image = np.clip(color + 0.1 * rng.normal(size=(image_size, image_size, 3)), 0, 1)
+            row = int((np.tanh(state[0]) + 1) / 2 * (image_size - 8))
+            image[row : row + 8, 4:12] = 1.0 - color
+            dataset.add_frame(
+                {
+                    "observation.images.wrist": (image * 255).astype(np.uint8),
+                    "observation.state": state,
+                    "action": (np.tanh(mixing @ state) + offset).astype(np.float32),
+                    "task": spec["task"],
+                }
+            )
+        dataset.save_episode()
+    dataset.finalize()
+    return dataset

@@ -1,0 +1,248 @@
+"""Saving and loading the OrthoSkill state of an :class:`~lerobot_orthoskill.OrthoSkillAdapter`.
+
+Two files beside the model weights, neither of which can execute code when loaded:
+
+* ``orthoskill_state.safetensors`` — per-layer subspace bases ``M`` (float32) and, when the checkpoint
+  was taken during a skill, that skill's consolidation: the grown bases and the expert's routing basis;
+* ``orthoskill_state.json`` — format version, the adapter's fingerprint (adapted layers, shapes,
+  decoder size), the skill registry, per-layer ``m_k`` and the open stage, if any.
+
+The decoder experts and the routing bases of finished skills are module parameters/buffers, so they
+live in the model's own weight file. A checkpoint taken during a skill keeps the LoRA modules
+unmerged (for an exact resume) *and* carries the consolidation computed at save time, so loading it
+for inference or for the next skill gives a consolidated model (see :meth:`AdapterState.restore`).
+
+Every file is written to a temporary name and renamed into place; a ``save_id`` shared by the state
+and the model file exposes a checkpoint whose save was interrupted between files.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save as save_safetensors
+from torch import Tensor
+
+from .orthoskill import Consolidation, OrthoSkillAdapter, SkillRecord
+from .subspace import SkillSubspace
+
+STATE_JSON = "orthoskill_state.json"
+STATE_TENSORS = "orthoskill_state.safetensors"
+FORMAT_VERSION = 1
+
+
+class OrthoSkillStateError(ValueError):
+    """An OrthoSkill state file is missing, corrupted, or belongs to another model."""
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so a reader sees either the old file or the whole new one."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def fingerprint(adapter: OrthoSkillAdapter) -> dict[str, Any]:
+    """What a state file must match to be loaded into ``adapter``."""
+    return {
+        "layers": [[spec.name, spec.role.value, spec.in_features, spec.out_features] for spec in adapter.layers],
+        "decoder": [adapter.decoder_name, adapter.decoder.in_features, adapter.decoder.out_features, adapter.decoder.n_basis],
+        "rank": adapter.rank,
+    }
+
+
+def _record_from_dict(data: Mapping[str, Any]) -> SkillRecord:
+    return SkillRecord(**dict(data))
+
+
+@dataclass
+class AdapterState:
+    """An adapter's saved state, read from a checkpoint folder (see module docstring)."""
+
+    meta: dict[str, Any]
+    tensors: dict[str, Tensor]
+
+    # ---------------------------------------------------------------- writing
+    @classmethod
+    def capture(
+        cls,
+        adapter: OrthoSkillAdapter,
+        consolidation: Consolidation | None = None,
+        stage_info: Mapping[str, Any] | None = None,
+        save_id: str | None = None,
+    ) -> AdapterState:
+        """The state of ``adapter`` now; ``consolidation`` is required while a skill is open."""
+        if adapter.in_skill and consolidation is None:
+            raise ValueError(
+                f"skill {adapter.current_skill!r} is still open: consolidate it (adapter.consolidate(G_k)) before saving"
+            )
+        tensors: dict[str, Tensor] = {}
+        dims: dict[str, list[int]] = {}
+        stage = None
+        for name, live in adapter.subspaces.items():
+            tensors[f"subspace/{name}"] = live.basis.detach().to("cpu", torch.float32).contiguous()
+            dims[name] = list(live.skill_dims)
+        if consolidation is not None:
+            grown_dims = {}
+            for name, grown in consolidation.subspaces.items():
+                tensors[f"consolidated/{name}"] = grown.basis.detach().to("cpu", torch.float32).contiguous()
+                grown_dims[name] = list(grown.skill_dims)
+            tensors["consolidated/routing_basis"] = consolidation.routing_basis.detach().to("cpu", torch.float32).contiguous()
+            stage = {
+                "skill": adapter.current_skill,
+                "expert_index": adapter.decoder.active_expert,
+                "record": consolidation.record.to_dict(),
+                "consolidated_skill_dims": grown_dims,
+                **dict(stage_info or {}),
+            }
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "save_id": save_id,
+            "fingerprint": fingerprint(adapter),
+            "num_experts": adapter.decoder.num_experts,
+            "skills": [record.to_dict() for record in adapter.skills],
+            "skill_dims": dims,
+            "stage": stage,
+        }
+        return cls(meta=meta, tensors=tensors)
+
+    def write(self, directory: str | Path) -> None:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        metadata = {"format_version": str(FORMAT_VERSION), "save_id": str(self.meta.get("save_id"))}
+        atomic_write_bytes(directory / STATE_TENSORS, save_safetensors(self.tensors, metadata=metadata))
+        atomic_write_bytes(directory / STATE_JSON, (json.dumps(self.meta, indent=2) + "\n").encode())
+
+    # ---------------------------------------------------------------- reading
+    @classmethod
+    def read(cls, json_file: str | Path, tensor_file: str | Path) -> AdapterState:
+        json_file, tensor_file = Path(json_file), Path(tensor_file)
+        for file in (json_file, tensor_file):
+            if not file.is_file():
+                raise OrthoSkillStateError(
+                    f"{file.name} is missing next to the model weights ({file.parent}): this is not an orthoskill "
+                    "checkpoint, or its save was interrupted; use a checkpoint written by lerobot-train "
+                    "--policy.type=orthoskill (checkpoints/last/pretrained_model)"
+                )
+        try:
+            meta = json.loads(json_file.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise OrthoSkillStateError(f"{json_file} is corrupted (not valid JSON: {err}); re-download or re-save the checkpoint") from err
+        try:
+            tensors = load_safetensors(tensor_file.read_bytes())
+        except (SafetensorError, ValueError, OSError) as err:
+            raise OrthoSkillStateError(f"{tensor_file} is corrupted ({err}); re-download or re-save the checkpoint") from err
+        if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
+            version = meta.get("format_version") if isinstance(meta, dict) else None
+            raise OrthoSkillStateError(
+                f"{json_file} has format version {version!r}; this lerobot_policy_orthoskill reads version {FORMAT_VERSION}"
+            )
+        required = ("fingerprint", "num_experts", "skills", "skill_dims", "stage")
+        absent = [key for key in required if key not in meta]
+        if absent:
+            raise OrthoSkillStateError(f"{json_file} is corrupted: it lacks {absent}")
+        return cls(meta=meta, tensors=tensors)
+
+    @property
+    def stage(self) -> dict[str, Any] | None:
+        return self.meta["stage"]
+
+    @property
+    def skill_names(self) -> list[str]:
+        names = [record["name"] for record in self.meta["skills"]]
+        return names + ([self.stage["skill"]] if self.stage else [])
+
+    def check_compatible(self, adapter: OrthoSkillAdapter) -> None:
+        """Refuse a state written for another base, role map or LoRA rank."""
+        saved, ours = self.meta["fingerprint"], fingerprint(adapter)
+        if saved == ours:
+            return
+        problems = []
+        if saved.get("rank") != ours["rank"]:
+            problems.append(f"LoRA rank {saved.get('rank')} vs {ours['rank']}")
+        if saved.get("decoder") != ours["decoder"]:
+            problems.append(f"decoder {saved.get('decoder')} vs {ours['decoder']}")
+        saved_layers = {tuple(x[:1]): x for x in saved.get("layers", [])}
+        our_layers = {tuple(x[:1]): x for x in ours["layers"]}
+        only_saved = sorted(k[0] for k in saved_layers.keys() - our_layers.keys())
+        only_ours = sorted(k[0] for k in our_layers.keys() - saved_layers.keys())
+        if only_saved or only_ours:
+            problems.append(f"adapted layers differ (only in the checkpoint: {only_saved[:3]}, only in this model: {only_ours[:3]})")
+        changed = [k[0] for k in saved_layers.keys() & our_layers.keys() if saved_layers[k] != our_layers[k]]
+        if changed:
+            problems.append(f"layer shapes or roles differ, e.g. {changed[:3]}")
+        raise OrthoSkillStateError(
+            "the OrthoSkill state was written for another model: " + "; ".join(problems or ["fingerprints differ"])
+            + ". Load the checkpoint with its own config (do not override base_config, lora_rank, role_map or "
+            "min_adapted_dim)"
+        )
+
+    def prepare_structure(self, adapter: OrthoSkillAdapter) -> None:
+        """Give ``adapter``'s model the modules the saved weights need: the expert bank and, while a
+        stage is open, the LoRA modules (their ``A`` and ``B`` are filled by the weight load)."""
+        self.check_compatible(adapter)
+        if adapter.decoder.num_experts or adapter.skills or adapter.in_skill:
+            raise RuntimeError("prepare_structure needs a freshly wrapped model")
+        for _ in range(int(self.meta["num_experts"])):
+            adapter.decoder.add_expert()
+        if self.stage is not None:
+            placeholders = {spec.name: torch.zeros(spec.in_features, adapter.rank) for spec in adapter.layers}
+            adapter.install_adapters(placeholders)
+
+    def restore(self, adapter: OrthoSkillAdapter, *, keep_stage_open: bool) -> SkillRecord | None:
+        """Fill in subspaces and registry after the weights were loaded.
+
+        With an open stage and ``keep_stage_open`` the skill continues exactly where it was (same ``A``,
+        pre-stage bases); otherwise the stage is closed with its saved consolidation — LoRA merged,
+        bases grown, routing basis bound — and its record is returned.
+        """
+        device = adapter.decoder.routing_bases.device
+        for spec in adapter.layers:
+            basis = self._tensor(f"subspace/{spec.name}", (spec.in_features, None))
+            adapter.subspaces[spec.name] = SkillSubspace(spec.in_features, basis.to(device), list(self.meta["skill_dims"][spec.name]))
+        adapter.skills = [_record_from_dict(r) for r in self.meta["skills"]]
+        stage = self.stage
+        if stage is None:
+            return None
+        adapter.activate_stage(stage["skill"], int(stage["expert_index"]))
+        if keep_stage_open:
+            return None
+        grown = {
+            spec.name: SkillSubspace(
+                spec.in_features,
+                self._tensor(f"consolidated/{spec.name}", (spec.in_features, None)).to(device),
+                list(stage["consolidated_skill_dims"][spec.name]),
+            )
+            for spec in adapter.layers
+        }
+        routing = self._tensor("consolidated/routing_basis", tuple(adapter.decoder.routing_bases.shape[1:]))
+        consolidation = Consolidation(subspaces=grown, routing_basis=routing, record=_record_from_dict(stage["record"]))
+        adapter.merge_adapters()
+        return adapter.apply_consolidation(consolidation)
+
+    def _tensor(self, key: str, shape: tuple[int | None, ...]) -> Tensor:
+        if key not in self.tensors:
+            raise OrthoSkillStateError(f"{STATE_TENSORS} is corrupted: it lacks {key!r}")
+        tensor = self.tensors[key]
+        if tensor.ndim != len(shape) or any(want is not None and got != want for got, want in zip(tensor.shape, shape)):
+            raise OrthoSkillStateError(f"{STATE_TENSORS} is corrupted: {key!r} has shape {tuple(tensor.shape)}, expected {shape}")
+        if not torch.isfinite(tensor).all():
+            raise OrthoSkillStateError(f"{STATE_TENSORS} is corrupted: {key!r} has non-finite entries")
+        return tensor

@@ -1,0 +1,50 @@
+"""Run the real ``lerobot-train`` CLI in a subprocess (offline, CPU) for the end-to-end tests."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from safetensors.torch import load_file
+
+LEROBOT_TRAIN = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+COMMON = ["--policy.device=cpu", "--policy.push_to_hub=false", "--num_workers=0", "--wandb.enable=false", "--batch_size=4", "--log_freq=100"]
+# Small, fast and decisive: enough lr that a few dozen steps visibly move the weights.
+ORTHOSKILL = ["--policy.lora_rank=4", "--policy.n_basis=4", "--policy.grad_max_batches=6", "--policy.optimizer_lr=1e-3",
+              "--policy.scheduler_warmup_steps=0"]  # fmt: skip
+
+
+def run_train(*args: str, check: bool = True, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    result = subprocess.run([*LEROBOT_TRAIN, *COMMON, *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=600)
+    if check and result.returncode != 0:
+        raise AssertionError(f"lerobot-train failed ({result.returncode}):\n{result.stderr[-6000:]}")
+    return result
+
+
+def dataset_args(root: Path, skill: str) -> list[str]:
+    return [f"--dataset.repo_id=orthoskill/{skill}", f"--dataset.root={root / skill}"]
+
+
+def last_checkpoint(output_dir: Path) -> Path:
+    return output_dir / "checkpoints" / "last" / "pretrained_model"
+
+
+def weights(checkpoint: Path) -> dict:
+    return load_file(checkpoint / "model.safetensors")
+
+
+def state(checkpoint: Path) -> dict:
+    return json.loads((checkpoint / "orthoskill_state.json").read_text())
+
+
+def copy_checkpoint_for_resume(source_run: Path, step: str, target_run: Path) -> Path:
+    """What a run killed right after its ``step`` checkpoint leaves on disk."""
+    (target_run / "checkpoints").mkdir(parents=True)
+    shutil.copytree(source_run / "checkpoints" / step, target_run / "checkpoints" / step)
+    (target_run / "checkpoints" / "last").symlink_to(step)
+    return target_run / "checkpoints" / step / "pretrained_model" / "train_config.json"
