@@ -11,10 +11,15 @@ freezes it. Module replacement lives in :mod:`lerobot_orthoskill.surgery`.
 
 from __future__ import annotations
 
+import warnings
+
 import torch
-from peft import LoraConfig
-from peft.tuners.lora import Linear as PeftLoraLinear
-from torch import Tensor, nn
+
+# LeRobot 0.6 pins transformers < 5.6, which peft 0.22 flags on import; the pairing is the supported one.
+warnings.filterwarnings("ignore", message="Support for Transformers < 5.6", category=FutureWarning)
+from peft import LoraConfig  # noqa: E402
+from peft.tuners.lora import Linear as PeftLoraLinear  # noqa: E402
+from torch import Tensor, nn  # noqa: E402
 
 from .subspace import orthonormalize_against, project_off
 

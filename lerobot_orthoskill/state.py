@@ -12,8 +12,10 @@ live in the model's own weight file. A checkpoint taken during a skill keeps the
 unmerged (for an exact resume) *and* carries the consolidation computed at save time, so loading it
 for inference or for the next skill gives a consolidated model (see :meth:`AdapterState.restore`).
 
-Every file is written to a temporary name and renamed into place; a ``save_id`` shared by the state
-and the model file exposes a checkpoint whose save was interrupted between files.
+All files of a save are first written in full under temporary names, then renamed into place
+(:class:`AtomicFileGroup`): a save that fails or is killed while writing leaves the folder's previous
+checkpoint untouched. A ``save_id`` shared by the state and the model file exposes the one remaining
+window, a kill between the final renames, as a clear error instead of a silently mixed checkpoint.
 """
 
 from __future__ import annotations
@@ -44,19 +46,50 @@ class OrthoSkillStateError(ValueError):
     """An OrthoSkill state file is missing, corrupted, or belongs to another model."""
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so a reader sees either the old file or the whole new one."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
+class AtomicFileGroup:
+    """Write several files so that none of them changes until all are fully written.
+
+    ``path(name)`` gives a temporary path in the target folder to write to; :meth:`commit` renames
+    them all into place (fast renames, after every slow write is done); on error nothing is renamed
+    and the temporaries are removed, leaving the folder's previous files untouched.
+    """
+
+    def __init__(self, directory: str | Path) -> None:
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self._pending: dict[Path, Path] = {}
+
+    def path(self, name: str) -> Path:
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=self.directory)
+        os.close(fd)
+        self._pending[self.directory / name] = Path(tmp)
+        return Path(tmp)
+
+    def write_bytes(self, name: str, data: bytes) -> None:
+        with open(self.path(name), "wb") as handle:
             handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+
+    def commit(self) -> None:
+        for tmp in self._pending.values():
+            with open(tmp, "rb") as handle:
+                os.fsync(handle.fileno())
+        for target, tmp in self._pending.items():
+            os.replace(tmp, target)
+        self._pending.clear()
+
+    def abort(self) -> None:
+        for tmp in self._pending.values():
+            tmp.unlink(missing_ok=True)
+        self._pending.clear()
+
+    def __enter__(self) -> AtomicFileGroup:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.commit()
+        else:
+            self.abort()
 
 
 def fingerprint(adapter: OrthoSkillAdapter) -> dict[str, Any]:
@@ -123,12 +156,15 @@ class AdapterState:
         }
         return cls(meta=meta, tensors=tensors)
 
-    def write(self, directory: str | Path) -> None:
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
+    def write(self, directory: str | Path | AtomicFileGroup) -> None:
+        """Write both files (into an :class:`AtomicFileGroup` to commit them with other files)."""
+        if not isinstance(directory, AtomicFileGroup):
+            with AtomicFileGroup(directory) as group:
+                self.write(group)
+            return
         metadata = {"format_version": str(FORMAT_VERSION), "save_id": str(self.meta.get("save_id"))}
-        atomic_write_bytes(directory / STATE_TENSORS, save_safetensors(self.tensors, metadata=metadata))
-        atomic_write_bytes(directory / STATE_JSON, (json.dumps(self.meta, indent=2) + "\n").encode())
+        directory.write_bytes(STATE_TENSORS, save_safetensors(self.tensors, metadata=metadata))
+        directory.write_bytes(STATE_JSON, (json.dumps(self.meta, indent=2) + "\n").encode())
 
     # ---------------------------------------------------------------- reading
     @classmethod

@@ -49,7 +49,7 @@ from torch import Tensor
 
 from lerobot_orthoskill import OrthoSkillAdapter, SubspaceCapacityWarning, distributed
 from lerobot_orthoskill.orthoskill import Consolidation
-from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, OrthoSkillStateError, atomic_write_bytes
+from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, AtomicFileGroup, OrthoSkillStateError
 
 from .configuration_orthoskill import OrthoSkillConfig
 from .role_maps import resolve_roles
@@ -199,16 +199,15 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                 "dataset": dataset_identity(self._stage.data.meta) if self._stage.data else None,
             }
         state = AdapterState.capture(self.adapter, consolidation, stage_info, save_id)
-        # Everything that can fail has run: now write, each file through a temporary name.
-        with _staging_dir(save_directory) as staging:
-            self.config._save_pretrained(staging)
-            os.replace(staging / "config.json", save_directory / "config.json")
         tensors = state_dict if state_dict is not None else _dedup_shared(self.state_dict())
-        atomic_write_bytes(
-            save_directory / MODEL_FILE,
-            safetensors.torch.save({k: v.contiguous() for k, v in tensors.items()}, metadata={"format": "pt", _SAVE_ID_KEY: save_id}),
-        )
-        state.write(save_directory)
+        # Every file is written in full before any of them replaces the folder's previous one.
+        with AtomicFileGroup(save_directory) as files, _staging_dir(save_directory) as staging:
+            self.config._save_pretrained(staging)
+            os.replace(staging / "config.json", files.path("config.json"))
+            safetensors.torch.save_file(
+                {k: v.contiguous() for k, v in tensors.items()}, files.path(MODEL_FILE), metadata={"format": "pt", _SAVE_ID_KEY: save_id}
+            )
+            state.write(files)
 
     # ------------------------------------------------------------------ the continual stage
     def _start_training(self, dataset_meta: Any, saved: AdapterState | None, resume: bool) -> None:

@@ -1,0 +1,141 @@
+"""``orthoskill``: inspect and export skill checkpoints.
+
+* ``orthoskill info <checkpoint>`` — the learned skills (dataset, steps, ``m_k`` and SOR per role),
+  the open stage, the expert bank and the footprint against the base. Reads only file headers and
+  the JSON state: no model is built, nothing is executed from the checkpoint.
+* ``orthoskill export <checkpoint> <out_dir>`` — a deployment copy with the stage closed: LoRA merged,
+  routing basis bound, no training state. It loads in LeRobot like any skill checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from safetensors import safe_open
+
+from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, OrthoSkillStateError
+
+MODEL_FILE = "model.safetensors"
+
+
+def _shapes(path: Path) -> dict[str, tuple[int, ...]]:
+    with safe_open(str(path), framework="pt") as handle:
+        return {key: tuple(handle.get_slice(key).get_shape()) for key in handle.keys()}  # noqa: SIM118
+
+
+def _numel(shape: tuple[int, ...]) -> int:
+    n = 1
+    for d in shape:
+        n *= d
+    return n
+
+
+def checkpoint_summary(checkpoint: str | Path) -> dict:
+    """Everything ``orthoskill info`` prints, as a dict."""
+    checkpoint = Path(checkpoint)
+    if not (checkpoint / MODEL_FILE).is_file():
+        raise FileNotFoundError(f"{checkpoint} has no {MODEL_FILE}: pass a pretrained_model folder (e.g. out/flip/checkpoints/last/pretrained_model)")
+    saved = AdapterState.read(checkpoint / STATE_JSON, checkpoint / STATE_TENSORS)
+    meta = saved.meta
+    decoder_name, d_in, d_out, n_basis = meta["fingerprint"]["decoder"]
+    shapes = _shapes(checkpoint / MODEL_FILE)
+    counts = {"base": 0, "experts": 0, "routing": 0, "lora": 0}
+    for key, shape in shapes.items():
+        if ".experts." in key:
+            counts["experts"] += _numel(shape)
+        elif key.endswith("routing_bases"):
+            counts["routing"] += _numel(shape)
+        elif key.endswith("has_routing_basis"):
+            continue
+        elif ".lora_" in key:
+            counts["lora"] += _numel(shape)
+        else:
+            counts["base"] += _numel(shape)
+    bases = sum(_numel(t.shape) for k, t in saved.tensors.items() if k.startswith("subspace/"))
+    skills = [dict(r, status="learned") for r in meta["skills"]]
+    if saved.stage:
+        skills.append(dict(saved.stage["record"], status=f"open (consolidated at save, {saved.stage.get('steps', 0)} steps)"))
+    per_skill = d_in * d_out + d_in * n_basis
+    return {
+        "checkpoint": str(checkpoint),
+        "skills": skills,
+        "open_stage": saved.stage["skill"] if saved.stage else None,
+        "expert_bank": {"decoder": decoder_name, "experts": meta["num_experts"], "d_in": d_in, "d_out": d_out, "n_basis": n_basis},
+        "adapted_layers": len(meta["fingerprint"]["layers"]),
+        "parameters": counts,
+        "floats_per_skill_at_inference": per_skill,
+        "inference_overhead_vs_base": (counts["experts"] + counts["routing"]) / max(counts["base"], 1),
+        "subspace_basis_floats": bases,
+    }
+
+
+def _print_info(summary: dict) -> None:
+    bank = summary["expert_bank"]
+    params = summary["parameters"]
+    print(f"checkpoint: {summary['checkpoint']}")
+    print(f"skills ({len(summary['skills'])}):")
+    for record in summary["skills"]:
+        data = record.get("metadata", {}).get("dataset") or {}
+        dims = ", ".join(f"{role} {m}" for role, m in record["added_dims_by_role"].items())
+        sor = ", ".join(f"{role} {v:.3f}" for role, v in record["sor_by_role"].items())
+        print(f"  [{record['index']}] {record['name']:<16} {record['status']}")
+        print(f"      dataset {data.get('repo_id')} (revision {data.get('revision')}), steps {record.get('metadata', {}).get('steps')}")
+        print(f"      m_k: {dims}   SOR after: {sor}   routing rank {record['routing_rank']}")
+        if record.get("saturated_layers"):
+            print(f"      saturated layers: {len(record['saturated_layers'])}")
+    print(f"expert bank: {bank['experts']} experts on {bank['decoder']} ({bank['d_in']} → {bank['d_out']}), n_basis {bank['n_basis']}")
+    print(f"adapted layers: {summary['adapted_layers']}")
+    print(
+        f"parameters: base {params['base']:,}; experts {params['experts']:,}; routing bases {params['routing']:,}"
+        + (f"; open-stage LoRA {params['lora']:,}" if params["lora"] else "")
+    )
+    print(
+        f"inference footprint: +{summary['floats_per_skill_at_inference']:,} floats per skill "
+        f"(d_h·(d_a + n_basis)); total {summary['inference_overhead_vs_base']:.4%} of the base"
+    )
+    print(f"subspace bases (training-time state, not needed for inference): {summary['subspace_basis_floats']:,} floats")
+
+
+def export_checkpoint(checkpoint: str | Path, out_dir: str | Path) -> Path:
+    """Write a closed (merged) copy of ``checkpoint`` with its processor files to ``out_dir``."""
+    from .modeling_orthoskill import OrthoSkillPolicy
+
+    checkpoint, out_dir = Path(checkpoint), Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()):
+        raise FileExistsError(f"{out_dir} is not empty; choose a new folder for the export")
+    policy = OrthoSkillPolicy.from_pretrained(checkpoint)  # closes the open stage
+    policy.save_pretrained(out_dir)
+    for file in checkpoint.iterdir():
+        if file.name.startswith(("policy_preprocessor", "policy_postprocessor")):
+            shutil.copy2(file, out_dir / file.name)
+    return out_dir
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="orthoskill", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    info = sub.add_parser("info", help="print a skill checkpoint's skills, m_k, SOR and footprint")
+    info.add_argument("checkpoint")
+    info.add_argument("--json", action="store_true", help="print the summary as JSON")
+    export = sub.add_parser("export", help="write a closed, merged copy of a checkpoint for deployment")
+    export.add_argument("checkpoint")
+    export.add_argument("out_dir")
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "info":
+            summary = checkpoint_summary(args.checkpoint)
+            print(json.dumps(summary, indent=2)) if args.json else _print_info(summary)
+        else:
+            print(f"exported to {export_checkpoint(args.checkpoint, args.out_dir)}")
+    except (OrthoSkillStateError, FileNotFoundError, FileExistsError) as err:
+        print(f"orthoskill: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
