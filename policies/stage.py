@@ -8,7 +8,7 @@ the gradients ``G′`` / ``G_k`` are those of the training loss.
 
 Which samples: ``grad_max_batches`` batches (or ``grad_data_fraction`` of the dataset) of
 ``grad_batch_size`` frames, drawn by a generator seeded with ``grad_seed`` — the same frames at
-every save, whatever the training RNG did. Under ``torch.distributed`` the pre-skill pass splits the
+every save, whatever the training RNG did, with the same noise (seeded per batch). Under ``torch.distributed`` the pre-skill pass splits the
 batches across ranks and the sums are all-reduced; the save-time pass runs on the saving rank alone
 over all of them, so both passes see the same frames.
 """
@@ -95,23 +95,28 @@ class StageData:
         return [order[i * batch_size : (i + 1) * batch_size] for i in range(count)]
 
     def batches(self, *, shard: bool) -> _Batches:
-        indices = self.batch_indices()
+        numbered = list(enumerate(self.batch_indices()))
         if shard:
-            if len(indices) < distributed.world_size():
+            if len(numbered) < distributed.world_size():
                 raise ValueError(
-                    f"the gradient pass has {len(indices)} batches for {distributed.world_size()} processes; raise "
+                    f"the gradient pass has {len(numbered)} batches for {distributed.world_size()} processes; raise "
                     "--policy.grad_max_batches or lower --policy.grad_batch_size"
                 )
-            indices = distributed.shard(indices)
-        return _Batches(self, indices)
+            numbered = distributed.shard(numbered)
+        return _Batches(self, numbered)
 
 
 @dataclass
 class _Batches:
-    """A sized iterable of preprocessed batches."""
+    """A sized iterable of preprocessed batches.
+
+    The global RNG is seeded per batch (``grad_seed`` + the batch's number) right before it is
+    yielded, so the flow-matching noise the loss draws for a batch is the same whichever rank or
+    process count handles it: the pass is a function of data and seed only.
+    """
 
     data: StageData
-    indices: list[list[int]]
+    indices: list[tuple[int, list[int]]]
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -119,10 +124,12 @@ class _Batches:
     def __iter__(self) -> Iterator[dict[str, Any]]:
         dataset = self.data.dataset
         camera_keys = set(self.data.meta.camera_keys)
-        for frames in self.indices:
+        for number, frames in self.indices:
             items = [dataset[i] for i in frames]
             batch = torch.utils.data.default_collate(items)
             for key in camera_keys:  # as lerobot-train does before its preprocessor
                 if key in batch and batch[key].dtype == torch.uint8:
                     batch[key] = batch[key].to(torch.float32) / 255.0
-            yield self.data.preprocessor(batch)
+            batch = self.data.preprocessor(batch)
+            torch.manual_seed(self.data.config.grad_seed + number)
+            yield batch
