@@ -58,7 +58,7 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     bases = sum(_numel(t.shape) for k, t in saved.tensors.items() if k.startswith("subspace/"))
     skills = [dict(r, status="learned") for r in meta["skills"]]
     if saved.stage:
-        skills.append(dict(saved.stage["record"], status=f"open (consolidated at save, {saved.stage.get('steps', 0)} steps)"))
+        skills.append(dict(saved.stage["record"], status="learned in this checkpoint's run (merged on load; LoRA kept for --resume=true)"))
     per_skill = d_in * d_out + d_in * n_basis
     return {
         "checkpoint": str(checkpoint),

@@ -16,6 +16,17 @@ from lerobot_orthoskill.roles import DEFAULT_THRESHOLDS, BudgetConfig, Role
 logger = logging.getLogger(__name__)
 
 
+def _override(base: PreTrainedConfig, overrides: dict[str, Any]) -> PreTrainedConfig:
+    encoded = draccus.encode(base, PreTrainedConfig)
+    unknown = sorted(set(overrides) - set(encoded))
+    if unknown:
+        raise ValueError(
+            f"--policy.base_overrides names fields the {base.type!r} config does not have: {unknown}; "
+            f"its fields are {sorted(encoded)}"
+        )
+    return draccus.decode(PreTrainedConfig, {**encoded, **overrides})
+
+
 def _valid_skill_name(name: str) -> bool:
     return bool(name) and all(c.isalnum() or c in "_-." for c in name)
 
@@ -32,13 +43,16 @@ class OrthoSkillConfig(PreTrainedConfig):
 
     Why a dict and not a nested ``PreTrainedConfig`` field: a choice field of the registry inside a
     member of the same registry makes draccus' argument parser recurse without end, so
-    ``--policy.base.type=...`` cannot exist; override base fields with
-    ``--policy.base_config='{"type": "xvla", ...}'`` or edit the base's folder instead.
+    ``--policy.base.type=...`` cannot exist. Override single fields of the base with
+    ``--policy.base_overrides='{"num_denoising_steps": 10}'`` (applied on top of ``base_path``'s config),
+    or give a whole config with ``--policy.base_config='{"type": "xvla", ...}'``.
     """
 
     # ---- the base
     base_path: str | None = None
     base_config: dict[str, Any] | None = None
+    # Fields of the base's config to change, e.g. --policy.base_overrides='{"num_denoising_steps": 10}'
+    base_overrides: dict[str, Any] = field(default_factory=dict)
 
     # ---- the skill being learned in this run
     skill: str | None = None
@@ -101,6 +115,8 @@ class OrthoSkillConfig(PreTrainedConfig):
             self._base = draccus.decode(PreTrainedConfig, dict(self.base_config))
         elif self.base_path is not None:
             self._base = PreTrainedConfig.from_pretrained(self.base_path)
+        if self._base is not None and self.base_overrides:
+            self._base = _override(self._base, self.base_overrides)
         if self._base is not None:
             if isinstance(self._base, OrthoSkillConfig):
                 raise ValueError("the base of an orthoskill policy must be a plain flow-matching policy, not orthoskill")

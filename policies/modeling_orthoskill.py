@@ -241,6 +241,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                 "--policy.overwrite_skill=true to learn it again as a new expert"
             )
         data = StageData(config, dataset_meta)
+        if learned:
+            self._warn_about_normalization()
         if saved is not None:
             saved.restore(self.adapter, keep_stage_open=False)
         if skill in learned:
@@ -307,6 +309,19 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                 )
         self._consolidation = (self._version, result)
         return result
+
+    def _warn_about_normalization(self) -> None:
+        from lerobot.configs.types import NormalizationMode
+
+        modes = {k: v for k, v in self.config.normalization_mapping.items() if v is not NormalizationMode.IDENTITY}
+        if modes:
+            warnings.warn(
+                f"the {self.config.base.type} base normalizes {sorted(modes)} with dataset statistics, and "
+                "lerobot-train replaces the checkpoint's statistics with this dataset's when a new stage starts: "
+                "earlier skills then see differently scaled inputs/actions. Keep one set of statistics for all "
+                "skills (e.g. pass the first stage's stats, or use a base with IDENTITY normalization such as xvla)",
+                stacklevel=2,
+            )
 
     def _check_dataset_fits(self, meta: Any, has_skills: bool) -> None:
         """A continual stage keeps the robot's I/O: same action and state shapes as earlier skills."""

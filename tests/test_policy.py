@@ -75,3 +75,15 @@ def test_unknown_base_without_a_role_map_says_how_to_write_one():
     assert custom.vlm == ("enc",) and custom.action_head == ("dec",) and custom.decoder == "dec.out"
     with pytest.raises(ValueError, match="unknown role map keys"):
         role_map_from_dict({"vlm": ["a"], "decoder": "b", "head": ["c"]})
+
+
+def test_base_fields_are_overridable_from_the_command_line(base_dir):
+    import draccus
+
+    config = draccus.parse(
+        OrthoSkillConfig, args=[f"--base_path={base_dir}", '--base_overrides={"num_denoising_steps": 2}', "--device=cpu"]
+    )
+    assert config.base.num_denoising_steps == 2 and config.base_config["num_denoising_steps"] == 2
+    assert config.base.hidden_size == 64  # everything else still comes from base_path
+    with pytest.raises(ValueError, match="does not have: \\['num_denoising_stepz'\\]"):
+        OrthoSkillConfig(base_path=str(base_dir), base_overrides={"num_denoising_stepz": 2}, device="cpu")
