@@ -9,3 +9,7 @@ draccus, and LeRobot then finds ``modeling_orthoskill.OrthoSkillPolicy`` and
 from .configuration_orthoskill import OrthoSkillConfig
 
 __all__ = ["OrthoSkillConfig"]
+
+# The bundled MuJoCo envs ship in the same distribution: registering their LeRobot env type here makes
+# `lerobot-eval --env.type=orthoskill` parse (LeRobot imports this package before parsing its CLI).
+from lerobot_orthoskill_envs import configs as _env_configs  # noqa: E402,F401

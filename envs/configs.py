@@ -1,0 +1,63 @@
+"""The LeRobot env type ``orthoskill``: ``lerobot-eval --env.type=orthoskill --env.task=flip --policy.path=…``.
+
+Feature names follow LeRobot: ``observation.images.wrist``, ``observation.images.third_person``,
+``observation.state`` (22), optionally ``observation.environment_state`` (16), ``action`` (15).
+Importing this module only registers the config (cheap); the MuJoCo env package is imported by LeRobot
+when it first makes an env (``package_name``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+from .robot import ACTION_DIM, STATE_DIM
+from .tasks import ENV_STATE_DIM, TASKS
+
+CAMERAS = ("wrist", "third_person")
+
+
+@EnvConfig.register_subclass("orthoskill")
+@dataclass
+class OrthoSkillEnv(EnvConfig):
+    task: str | None = "flip"
+    fps: int = 10
+    episode_length: int | None = None  # None: the task's own limit
+    obs_type: str = "pixels_agent_pos"  # or "pixels_agent_pos_env_state"
+    image_size: int = 64
+    render_mode: str = "rgb_array"
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"--env.task={self.task!r} is not a bundled task; choose one of {sorted(TASKS)}")
+        if self.obs_type not in ("pixels_agent_pos", "pixels_agent_pos_env_state"):
+            raise ValueError(f"--env.obs_type must be pixels_agent_pos or pixels_agent_pos_env_state, got {self.obs_type!r}")
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
+            **{f"pixels/{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)) for c in CAMERAS},
+        }
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, **{f"pixels/{c}": f"{OBS_IMAGES}.{c}" for c in CAMERAS}}
+        if self.obs_type == "pixels_agent_pos_env_state":
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(ENV_STATE_DIM,))
+            self.features_map["environment_state"] = OBS_ENV_STATE
+
+    @property
+    def package_name(self) -> str:
+        return "lerobot_orthoskill_envs"
+
+    @property
+    def gym_id(self) -> str:
+        return f"orthoskill/{self.task}-v0"
+
+    @property
+    def gym_kwargs(self) -> dict:
+        kwargs = {"obs_type": self.obs_type, "image_size": self.image_size, "render_mode": self.render_mode}
+        if self.episode_length is not None:
+            kwargs["max_episode_steps"] = self.episode_length
+        return kwargs

@@ -1,0 +1,176 @@
+"""Scripted experts: privileged waypoint plans in the same 15-dim action space a policy uses.
+
+An expert reads the scene at reset (object poses, the hand's fingertip geometry) and plans a list of
+waypoints ``(tcp position, tool rotation, hand closure, steps)``; :meth:`WaypointExpert.act` interpolates
+positions linearly between them, one env step at a time. They are open-loop over the plan, so a demo is
+a deterministic function of the seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .robot import DOWN
+
+
+def yawed(yaw: float) -> np.ndarray:
+    """The tool pointing down, turned by ``yaw`` about the world z axis."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ DOWN
+
+
+@dataclass
+class Waypoint:
+    position: np.ndarray
+    rotation: np.ndarray
+    closure: float
+    steps: int
+
+
+class WaypointExpert:
+    """Base class: subclasses implement :meth:`plan`."""
+
+    def __init__(self, env) -> None:
+        self.env = env.unwrapped
+        self.robot = self.env.robot
+        self._actions: list[np.ndarray] = []
+
+    # geometry of the open hand relative to the tcp, measured on the model (pointing down)
+    def finger_offsets(self) -> tuple[float, float]:
+        """(how far the lowest fingertip reaches below the tcp, the finger row's offset from the tcp along
+        the tool's y axis) for the open hand."""
+        model, data = self.env.model, self.env.data
+        tcp = data.site_xpos[self.robot.tcp]
+        rotation = data.site_xmat[self.robot.tcp].reshape(3, 3)
+        ends = []
+        for name in ("index_tip", "middle_tip", "ring_tip", "pinky_tip"):
+            geom = model.geom(name).id
+            center = data.geom_xpos[geom]
+            axis = data.geom_xmat[geom].reshape(3, 3)[:, 2]
+            half, radius = model.geom_size[geom][1], model.geom_size[geom][0]
+            both = [rotation.T @ (center + sign * axis * half - tcp) for sign in (1.0, -1.0)]
+            ends.append(max(both, key=lambda v: v[2]) + np.array([0, 0, radius]))
+        ends = np.array(ends)
+        return float(ends[:, 2].max()), float(ends[:, 1].mean())
+
+    def reset(self) -> None:
+        self._actions = []
+        position, rotation = self.robot.tcp_pose(self.env.data)
+        current = Waypoint(position, rotation, 0.0, 0)
+        for waypoint in self.plan():
+            for k in range(1, waypoint.steps + 1):
+                alpha = k / waypoint.steps
+                target = (1 - alpha) * current.position + alpha * waypoint.position
+                self._actions.append(self.robot.pose_action(target, waypoint.rotation, waypoint.closure))
+            current = waypoint
+
+    def act(self, step: int) -> np.ndarray:
+        if not self._actions:
+            self.reset()
+        if step >= len(self._actions):
+            feedback = self.feedback(step - len(self._actions))
+            if feedback is not None:
+                return feedback
+        return self._actions[min(step, len(self._actions) - 1)]
+
+    def feedback(self, step: int) -> np.ndarray | None:
+        """Closed-loop actions after the planned waypoints (None: hold the last waypoint)."""
+        return None
+
+    def plan(self) -> list[Waypoint]:
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return len(self._actions)
+
+
+class ReachExpert(WaypointExpert):
+    def plan(self):
+        return [Waypoint(self.env.task.target(self.env.model), DOWN, 0.0, 15), Waypoint(self.env.task.target(self.env.model), DOWN, 0.0, 5)]
+
+
+class TouchExpert(WaypointExpert):
+    def plan(self):
+        reach, row = self.finger_offsets()
+        rotation = DOWN
+        block = self.env.data.body("block").xpos.copy()
+        top = block[2] + self.env.model.geom("block").size[2]
+        fingers_over = block - rotation[:, 1] * row  # put the finger row over the block centre
+        above = np.array([fingers_over[0], fingers_over[1], top + reach + 0.08])
+        touch = np.array([fingers_over[0], fingers_over[1], top + reach - 0.01])
+        return [Waypoint(above, rotation, 0.0, 14), Waypoint(touch, rotation, 0.0, 10), Waypoint(touch, rotation, 0.0, 4)]
+
+
+class PressExpert(WaypointExpert):
+    def plan(self):
+        reach, row = self.finger_offsets()
+        rotation = DOWN
+        plan = []
+        for button in ("button_a", "button_b"):
+            center = self.env.data.body(button).xpos.copy()
+            top = center[2] + self.env.model.geom(button).size[1]
+            over = center - rotation[:, 1] * row
+            hover = np.array([over[0], over[1], top + reach + 0.06])
+            press = np.array([over[0], over[1], top + reach - 0.04])
+            plan += [Waypoint(hover, rotation, 0.0, 12), Waypoint(press, rotation, 0.0, 8), Waypoint(press, rotation, 0.0, 5),
+                     Waypoint(hover, rotation, 0.0, 6)]  # fmt: skip
+        return plan
+
+
+class PushExpert(WaypointExpert):
+    """Line the finger row up behind the tripod, just above the table, then push it closed-loop: each step
+    the row aims at the point behind the tripod's current position on the line to the sponge."""
+
+    object_radius = 0.05
+    lead = 0.03  # how far past the contact point each step aims (sets the push speed)
+
+    def plan(self):
+        reach, row = self.finger_offsets()
+        tripod, sponge = self._positions()
+        direction = (sponge - tripod) / max(np.linalg.norm(sponge - tripod), 1e-6)
+        # the finger row (tool x) across the push direction; the palm side (tool y) facing it
+        rotation = yawed(np.arctan2(direction[1], direction[0]) + np.pi / 2)
+        if rotation[:2, 1] @ direction < 0:
+            rotation = yawed(np.arctan2(direction[1], direction[0]) - np.pi / 2)
+        self._rotation, self._offset, self._height = rotation, rotation[:, 1] * row, 0.012 + reach
+        start = np.array([*(tripod - direction * (self.object_radius + 0.04)), self._height]) - self._offset
+        return [Waypoint(start + np.array([0, 0, 0.1]), rotation, 0.0, 14), Waypoint(start, rotation, 0.0, 8)]
+
+    def _positions(self):
+        data = self.env.data
+        return data.body("tripod").xpos[:2].copy(), data.body("sponge").xpos[:2].copy()
+
+    def feedback(self, step):
+        tripod, sponge = self._positions()
+        gap = sponge - tripod
+        if np.linalg.norm(gap) < 0.015:  # on target: lift away
+            position = self.robot.tcp_pose(self.env.data)[0] + np.array([0, 0, 0.05])
+            return self.robot.pose_action(position, self._rotation, 0.0)
+        direction = gap / np.linalg.norm(gap)
+        row = tripod - direction * (self.object_radius - self.lead)
+        return self.robot.pose_action(np.array([*row, self._height]) - self._offset, self._rotation, 0.0)
+
+
+EXPERTS = {"reach": ReachExpert, "touch": TouchExpert, "press": PressExpert, "push": PushExpert}
+
+
+def make_expert(env) -> WaypointExpert:
+    task = env.unwrapped.task.name
+    if task not in EXPERTS:
+        raise NotImplementedError(f"no scripted expert for task {task!r} yet (have {sorted(EXPERTS)})")
+    return EXPERTS[task](env)
+
+
+def run_expert(env, seed: int, expert: WaypointExpert | None = None) -> tuple[bool, int]:
+    """One expert episode; returns (success, steps)."""
+    env.reset(seed=seed)
+    expert = expert or make_expert(env)
+    expert.reset()
+    limit = env.unwrapped.task.max_steps
+    for step in range(limit):
+        _, _, terminated, truncated, info = env.step(expert.act(step))
+        if terminated or truncated:
+            return bool(info["is_success"]), step + 1
+    return bool(env.unwrapped.success()), limit

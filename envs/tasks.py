@@ -1,0 +1,238 @@
+"""The tasks: scene, instruction, seeded initial conditions, success from physics state, object state.
+
+Skills (the paper's four real-world skills): ``flip``, ``pick``, ``push``, ``press``. Warm-up tasks (none of
+the four, for warming a base up before continual learning): ``reach``, ``touch``.
+
+``environment_state`` has a fixed layout for every task (so multi-task data stacks):
+``[object₁ pos(3) quat(4), object₂ pos(3) quat(4), aux(2)]`` — see each task's ``objects`` and ``aux``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from .robot import quat_to_matrix
+
+SCENES = Path(__file__).parent / "assets" / "scenes"
+ENV_STATE_DIM = 16
+
+
+@dataclass
+class Task:
+    """Base class; subclasses fill in the scene specifics."""
+
+    name: str = ""
+    instruction: str = ""
+    max_steps: int = 100
+    objects: tuple[str, ...] = ()  # bodies whose poses go into environment_state
+    _progress: dict = field(default_factory=dict)
+
+    @property
+    def scene(self) -> Path:
+        return SCENES / f"{self.name}.xml"
+
+    def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
+        """Place the objects (data.qpos / model.body_pos) from ``rng``; mj_forward is called afterwards."""
+        self._progress = {}
+
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData, closure: np.ndarray) -> None:
+        """Called after every env step (for sequence tasks)."""
+
+    def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        raise NotImplementedError
+
+    def aux(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        return np.zeros(2)
+
+    def environment_state(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        slots = []
+        for name in (*self.objects, None, None)[:2]:
+            if name is None:
+                slots.append(np.zeros(7))
+            else:
+                body = data.body(name)
+                slots.append(np.concatenate([body.xpos, body.xquat]))
+        return np.concatenate([*slots, self.aux(model, data)]).astype(np.float32)
+
+
+def _place_free(model, data, joint: str, xy: np.ndarray, z: float, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
+    adr = model.joint(joint).qposadr[0]
+    data.qpos[adr : adr + 3] = [xy[0], xy[1], z]
+    data.qpos[adr + 3 : adr + 7] = quat
+
+
+def _at_rest(data, joint_dof: int, limit: float = 0.05) -> bool:
+    return bool(np.linalg.norm(data.qvel[joint_dof : joint_dof + 6]) < limit)
+
+
+def _separated_xy(rng, low, high, min_distance, count=2):
+    while True:
+        points = rng.uniform(low, high, size=(count, 2))
+        if count < 2 or np.linalg.norm(points[0] - points[1]) >= min_distance:
+            return points
+
+
+# ---------------------------------------------------------------------- warm-up
+@dataclass
+class Reach(Task):
+    name: str = "reach"
+    instruction: str = "reach the green target"
+    max_steps: int = 40
+    objects: tuple[str, ...] = ("world",)
+
+    def reset(self, model, data, rng):
+        super().reset(model, data, rng)
+        model.site("target").pos = rng.uniform([0.3, -0.25, 0.12], [0.6, 0.25, 0.35])
+
+    def target(self, model) -> np.ndarray:
+        return model.site("target").pos.copy()
+
+    def success(self, model, data):
+        return bool(np.linalg.norm(data.site("tcp").xpos - self.target(model)) < 0.03)
+
+    def environment_state(self, model, data):
+        return np.concatenate([self.target(model), [1, 0, 0, 0], np.zeros(9)]).astype(np.float32)
+
+
+@dataclass
+class Touch(Task):
+    name: str = "touch"
+    instruction: str = "touch the orange block with the fingers"
+    max_steps: int = 50
+    objects: tuple[str, ...] = ("block",)
+
+    def reset(self, model, data, rng):
+        super().reset(model, data, rng)
+        model.body("block").pos[:2] = rng.uniform([0.32, -0.25], [0.58, 0.25])
+
+    def success(self, model, data):
+        block = model.geom("block").id
+        tips = {model.geom(f"{f}_tip").id for f in ("index", "middle", "ring", "pinky")}
+        return any(
+            {c.geom1, c.geom2} & tips and block in (c.geom1, c.geom2) for c in data.contact[: data.ncon]
+        )
+
+
+# ---------------------------------------------------------------------- skills
+@dataclass
+class Press(Task):
+    """Press the red button, then the blue one, with the fingers open (closure ≤ 0.3)."""
+
+    name: str = "press"
+    instruction: str = "press two buttons in sequence red then blue"
+    max_steps: int = 80
+    objects: tuple[str, ...] = ("button_a", "button_b")
+    pressed_depth: float = 0.005
+    max_closure: float = 0.3
+
+    def reset(self, model, data, rng):
+        super().reset(model, data, rng)
+        a, b = _separated_xy(rng, [0.33, -0.25], [0.57, 0.25], 0.15)
+        model.body("button_a_base").pos[:2] = a
+        model.body("button_b_base").pos[:2] = b
+        self._progress = {"a": False, "b": False, "closed": False}
+
+    def depth(self, data, button: str) -> float:
+        return float(-data.joint(button).qpos[0])
+
+    def update(self, model, data, closure):
+        if closure.max() > self.max_closure and (self.depth(data, "button_a") > 0.002 or self.depth(data, "button_b") > 0.002):
+            self._progress["closed"] = True
+        if self.depth(data, "button_a") > self.pressed_depth:
+            self._progress["a"] = True
+        if self.depth(data, "button_b") > self.pressed_depth and self._progress["a"]:
+            self._progress["b"] = True
+
+    def success(self, model, data):
+        return bool(self._progress.get("a") and self._progress.get("b") and not self._progress.get("closed"))
+
+    def aux(self, model, data):
+        return np.array([float(self._progress.get("a", False)), float(self._progress.get("b", False))])
+
+
+@dataclass
+class Push(Task):
+    """Push the tripod until its centre is over the sponge."""
+
+    name: str = "push"
+    instruction: str = "push tripod onto sponge"
+    max_steps: int = 100
+    objects: tuple[str, ...] = ("tripod", "sponge")
+
+    def reset(self, model, data, rng):
+        super().reset(model, data, rng)
+        sponge_y = rng.uniform(0.05, 0.25) * rng.choice([-1, 1])
+        sponge = np.array([rng.uniform(0.38, 0.55), sponge_y])
+        tripod = np.array([rng.uniform(0.38, 0.55), -np.sign(sponge_y) * rng.uniform(0.0, 0.12)])
+        model.body("sponge").pos[:2] = sponge
+        yaw = rng.uniform(-np.pi, np.pi)
+        _place_free(model, data, "tripod", tripod, 0.0355, (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)))
+
+    def success(self, model, data):
+        offset = data.body("tripod").xpos[:2] - data.body("sponge").xpos[:2]
+        return bool(np.all(np.abs(offset) < 0.055))
+
+
+@dataclass
+class Pick(Task):
+    """Put the apple on the plate (resting on it, released)."""
+
+    name: str = "pick"
+    instruction: str = "pick up apple and place it on plate"
+    max_steps: int = 100
+    objects: tuple[str, ...] = ("apple", "plate")
+
+    def reset(self, model, data, rng):
+        super().reset(model, data, rng)
+        apple, plate = _separated_xy(rng, [0.35, -0.25], [0.55, 0.25], 0.2)
+        model.body("plate").pos[:2] = plate
+        _place_free(model, data, "apple", apple, 0.035)
+
+    def success(self, model, data):
+        apple = data.body("apple").xpos
+        offset = np.linalg.norm(apple[:2] - data.body("plate").xpos[:2])
+        dof = model.joint("apple").dofadr[0]
+        return bool(offset < 0.07 and apple[2] < 0.06 and _at_rest(data, dof))
+
+
+@dataclass
+class Flip(Task):
+    """Stand the cup (lying on its side) upright."""
+
+    name: str = "flip"
+    instruction: str = "flip the cup upright"
+    max_steps: int = 100
+    objects: tuple[str, ...] = ("cup",)
+
+    def reset(self, model, data, rng):
+        super().reset(model, data, rng)
+        xy = rng.uniform([0.38, -0.2], [0.55, 0.2])
+        yaw = rng.uniform(-np.pi / 3, np.pi / 3)
+        # lying on its side: cup axis horizontal, rotated about world z by yaw
+        q_side = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])
+        q_yaw = np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+        quat = np.zeros(4)
+        mujoco.mju_mulQuat(quat, q_yaw, q_side)
+        _place_free(model, data, "cup", xy, 0.036, quat)
+
+    def upright(self, data) -> float:
+        return float(quat_to_matrix(data.body("cup").xquat)[2, 2])
+
+    def success(self, model, data):
+        dof = model.joint("cup").dofadr[0]
+        return bool(self.upright(data) > 0.95 and data.body("cup").xpos[2] < 0.07 and _at_rest(data, dof))
+
+
+TASKS: dict[str, type[Task]] = {t.name: t for t in (Flip, Pick, Push, Press, Reach, Touch)}  # type: ignore[misc]
+SKILLS = ("flip", "pick", "push", "press")
+WARMUP_TASKS = ("reach", "touch")
+
+
+def make_task(name: str) -> Task:
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; the bundled tasks are {sorted(TASKS)}")
+    return TASKS[name]()
