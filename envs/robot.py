@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-from gymnasium_robotics.utils import rotations
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 HAND_ACTUATORS = ("thumb_rotation", "thumb_bend", "index", "middle", "ring", "pinky")
@@ -146,9 +145,15 @@ class ArmHand:
         return np.concatenate([np.asarray(position, np.float32), rotation_to_6d(rotation), closure]).astype(np.float32)
 
 
+# gymnasium-robotics' rotation utilities, imported on first use: importing gymnasium_robotics registers its
+# own envs and prints a notice, which every LeRobot command would show if the plugin imported it eagerly.
 def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
+    from gymnasium_robotics.utils import rotations
+
     return rotations.quat2mat(np.asarray(quat, dtype=float))
 
 
 def matrix_to_quat(matrix: np.ndarray) -> np.ndarray:
+    from gymnasium_robotics.utils import rotations
+
     return rotations.mat2quat(np.asarray(matrix, dtype=float))

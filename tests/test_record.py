@@ -1,0 +1,64 @@
+"""orthoskill-record: expert demos as LeRobotDataset v3 that load and train with lerobot-train unmodified."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from lerobot_orthoskill_envs.record import main, record_dataset
+from train_cli import ORTHOSKILL, run_train
+
+SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    root = tmp_path_factory.mktemp("recorded")
+    assert main(["--root", str(root), "--tasks", "press", "--warmup", "--episodes", "2", "--image-size", str(SIZE)]) == 0
+    return root
+
+
+def test_recorded_datasets_round_trip_with_the_declared_features(recorded):
+    press = LeRobotDataset("orthoskill/press", root=recorded / "press")
+    assert press.meta.total_episodes == 2 and press.meta.fps == 10
+    assert set(press.meta.tasks.index) == {"press two buttons in sequence red then blue"}
+    frame = press[0]
+    assert frame["observation.images.wrist"].shape == (3, SIZE, SIZE) and frame["observation.images.wrist"].dtype == torch.float32
+    assert frame["observation.images.third_person"].shape == (3, SIZE, SIZE)
+    assert frame["observation.state"].shape == (22,) and frame["observation.environment_state"].shape == (16,)
+    assert frame["action"].shape == (15,) and torch.isfinite(frame["action"]).all()
+    warmup = LeRobotDataset("orthoskill/warmup", root=recorded / "warmup")
+    assert warmup.meta.total_episodes == 4 and len(warmup.meta.tasks) == 2  # reach + touch
+
+
+def test_bad_requests_write_nothing(recorded, tmp_path):
+    with pytest.raises(FileExistsError, match="already exists"):
+        record_dataset(recorded / "press", "orthoskill/press", ["press"], 1, SIZE, progress=False)
+    with pytest.raises(ValueError, match="no scripted expert for \\['flip'\\]"):
+        record_dataset(tmp_path / "flip", "orthoskill/flip", ["flip"], 1, SIZE, progress=False)
+    assert not list(tmp_path.iterdir())
+
+
+def test_lerobot_train_learns_a_skill_from_a_recorded_dataset(recorded, tmp_path):
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_policy_orthoskill.tiny_bases import build_tiny_xvla, write_xvla_base
+
+    inputs = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)) for c in ("wrist", "third_person")}
+    inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (22,))
+    base = write_xvla_base(build_tiny_xvla(tmp_path, input_features=inputs), tmp_path / "base")
+    run_train("--policy.type=orthoskill", f"--policy.base_path={base}", "--policy.skill=press", *ORTHOSKILL,
+              "--dataset.repo_id=orthoskill/press", f"--dataset.root={recorded / 'press'}", f"--output_dir={tmp_path / 'out'}",
+              "--steps=2", "--save_freq=2")  # fmt: skip
+    assert (tmp_path / "out" / "checkpoints" / "last" / "pretrained_model" / "orthoskill_state.json").is_file()
+
+
+def test_view_writes_a_rerun_recording_of_an_episode(recorded, tmp_path, capsys):
+    from lerobot_orthoskill_envs.view import main as view
+
+    assert view(["--root", str(recorded / "press"), "--episode", "1", "--out", str(tmp_path / "press.rrd")]) == 0
+    episode_length = LeRobotDataset("orthoskill/press", root=recorded / "press").meta.episodes["length"][1]
+    assert f"logged {episode_length} frames" in capsys.readouterr().out
+    assert (tmp_path / "press.rrd").stat().st_size > 10_000
+    assert view(["--task", "reach", "--image-size", "32", "--out", str(tmp_path / "reach.rrd")]) == 0
