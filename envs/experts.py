@@ -124,7 +124,7 @@ class PushExpert(WaypointExpert):
     the row aims at the point behind the tripod's current position on the line to the sponge."""
 
     object_radius = 0.05
-    lead = 0.03  # how far past the contact point each step aims (sets the push speed)
+    lead = 0.05  # how far past the contact point each step aims (sets the push speed)
 
     def plan(self):
         reach, row = self.finger_offsets()

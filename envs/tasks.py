@@ -170,7 +170,7 @@ class Push(Task):
         tripod = np.array([rng.uniform(0.38, 0.55), -np.sign(sponge_y) * rng.uniform(0.0, 0.12)])
         model.body("sponge").pos[:2] = sponge
         yaw = rng.uniform(-np.pi, np.pi)
-        _place_free(model, data, "tripod", tripod, 0.0355, (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)))
+        _place_free(model, data, "tripod", tripod, 0.0385, (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)))
 
     def success(self, model, data):
         offset = data.body("tripod").xpos[:2] - data.body("sponge").xpos[:2]
