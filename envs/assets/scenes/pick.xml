@@ -8,7 +8,7 @@
     </body>
     <body name="apple" pos="0.45 -0.1 0.036">
       <freejoint name="apple"/>
-      <geom name="apple" type="sphere" size="0.034" rgba="0.8 0.1 0.1 1" mass="0.15" friction="1.5 0.02 0.002" condim="4"/>
+      <geom name="apple" type="sphere" size="0.034" rgba="0.8 0.1 0.1 1" mass="0.1" friction="1.5 0.02 0.002" condim="6"/>
       <geom type="capsule" fromto="0 0 0.03 0 0 0.045" size="0.003" rgba="0.35 0.2 0.1 1" mass="0.002" contype="0" conaffinity="0"/>
     </body>
   </worldbody>
