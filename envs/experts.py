@@ -25,7 +25,7 @@ def yawed(yaw: float) -> np.ndarray:
 class Waypoint:
     position: np.ndarray
     rotation: np.ndarray
-    closure: float
+    closure: float | np.ndarray  # one value for all six hand actuators, or six
     steps: int
 
 
@@ -125,6 +125,7 @@ class PushExpert(WaypointExpert):
 
     object_radius = 0.05
     lead = 0.05  # how far past the contact point each step aims (sets the push speed)
+    hand = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # thumb swung over the palm, out of the way; fingers straight
 
     def plan(self):
         reach, row = self.finger_offsets()
@@ -136,7 +137,7 @@ class PushExpert(WaypointExpert):
             rotation = yawed(np.arctan2(direction[1], direction[0]) - np.pi / 2)
         self._rotation, self._offset, self._height = rotation, rotation[:, 1] * row, 0.012 + reach
         start = np.array([*(tripod - direction * (self.object_radius + 0.04)), self._height]) - self._offset
-        return [Waypoint(start + np.array([0, 0, 0.1]), rotation, 0.0, 14), Waypoint(start, rotation, 0.0, 8)]
+        return [Waypoint(start + np.array([0, 0, 0.1]), rotation, self.hand, 14), Waypoint(start, rotation, self.hand, 8)]
 
     def _positions(self):
         data = self.env.data
@@ -147,10 +148,10 @@ class PushExpert(WaypointExpert):
         gap = sponge - tripod
         if np.linalg.norm(gap) < 0.015:  # on target: lift away
             position = self.robot.tcp_pose(self.env.data)[0] + np.array([0, 0, 0.05])
-            return self.robot.pose_action(position, self._rotation, 0.0)
+            return self.robot.pose_action(position, self._rotation, self.hand)
         direction = gap / np.linalg.norm(gap)
         row = tripod - direction * (self.object_radius - self.lead)
-        return self.robot.pose_action(np.array([*row, self._height]) - self._offset, self._rotation, 0.0)
+        return self.robot.pose_action(np.array([*row, self._height]) - self._offset, self._rotation, self.hand)
 
 
 EXPERTS = {"reach": ReachExpert, "touch": TouchExpert, "press": PressExpert, "push": PushExpert}

@@ -5,7 +5,8 @@
     (d1 = 0.267, a3 = 0.0525, a4 = 0.0775, d5 = 0.3425, a6 = 0.076, d7 = 0.097, link offset 0.293 m),
     joint limits and link masses from the same URDF; geometry is primitives sized to the links;
   * hand: thumb rotation + thumb bend, one actuator per other finger; each finger's distal joint is
-    coupled to its proximal one by an equality constraint (the real hand uses linkages).
+    coupled to its proximal one by an equality constraint (the real hand uses linkages). The thumb
+    stands 7 cm out of the palm face so that, bent, it opposes the fingers around a ~7 cm object.
   Frames: world z up; the arm base is at the origin. The tool site "tcp" is the grasp point in front of the palm at mid-finger height, z pointing
   out of the flange (approach direction), y pointing out of the palm face (where the fingers close).
 -->
@@ -59,10 +60,10 @@
                   <body name="link7" pos="0.076 0.097 0" quat="0.7071068 -0.7071068 0 0" gravcomp="1">
                     <joint name="joint7" axis="0 0 1" range="-6.2832 6.2832"/>
                     <geom type="cylinder" size="0.04 0.01" pos="0 0 0.005" mass="0.17"/>
-                    <camera name="wrist" pos="0 0.075 0.04" xyaxes="1 0 0 0 -0.95 0.3" fovy="80"/>
+                    <camera name="wrist" pos="-0.03 0.075 0.04" xyaxes="1 0 0 0 -0.95 0.3" fovy="80"/>
                     <body name="palm" pos="0 0 0.012" childclass="hand" gravcomp="1">
                       <geom name="palm" type="box" size="0.042 0.016 0.048" pos="0 0 0.048" mass="0.35" rgba="0.25 0.25 0.28 1"/>
-                      <site name="tcp" pos="0 0.035 0.13" size="0.006" rgba="1 0 0 0.5" group="3"/>
+                      <site name="tcp" pos="0 0.045 0.13" size="0.006" rgba="1 0 0 0.5" group="3"/>
                       <!-- four fingers on the palm's top edge, closing toward +y -->
                       <body name="index" pos="0.03 0 0.096" gravcomp="1">
                         <joint name="index_proximal" axis="-1 0 0" range="0 1.5"/>
@@ -96,16 +97,16 @@
                           <geom name="pinky_tip" fromto="0 0 0 0 0 0.03" size="0.0075" mass="0.006"/>
                         </body>
                       </body>
-                      <!-- thumb at the palm face: rotation about the palm's z axis, then bend toward the fingers -->
-                      <body name="thumb" pos="0.03 0.018 0.03" gravcomp="1">
+                      <!-- thumb: out of the palm face by 7 cm, then along the fingers; bending closes it toward them -->
+                      <body name="thumb" pos="0.02 0.02 0.07" gravcomp="1">
                         <joint name="thumb_rotation" axis="0 0 1" range="0 1.4"/>
-                        <geom fromto="0 0 0 0 0.03 0" size="0.01" mass="0.015"/>
-                        <body name="thumb_proximal" pos="0 0.03 0" gravcomp="1">
+                        <geom fromto="0 0 0 0 0.07 0" size="0.01" mass="0.02"/>
+                        <body name="thumb_proximal" pos="0 0.07 0" gravcomp="1">
                           <joint name="thumb_bend" axis="1 0 0" range="0 1.0"/>
-                          <geom fromto="0 0 0 0 0.01 0.035" size="0.009" mass="0.01"/>
-                          <body name="thumb_distal" pos="0 0.01 0.035" gravcomp="1">
+                          <geom fromto="0 0 0 0 0 0.065" size="0.0095" mass="0.012"/>
+                          <body name="thumb_distal" pos="0 0 0.065" gravcomp="1">
                             <joint name="thumb_distal" axis="1 0 0" range="0 1.2"/>
-                            <geom name="thumb_tip" fromto="0 0 0 0 -0.004 0.03" size="0.0085" mass="0.008"/>
+                            <geom name="thumb_tip" fromto="0 0 0 0 -0.004 0.045" size="0.009" mass="0.008"/>
                           </body>
                         </body>
                       </body>
