@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
-from .robot import ACTION_HIGH, ACTION_LOW, STATE_DIM, ArmHand
+from .robot import ACTION_HIGH, ACTION_LOW, STATE_DIM, ArmHand, rotation_from_6d
 from .tasks import ENV_STATE_DIM, make_task
 
 CAMERAS = ("wrist", "third_person")
@@ -90,7 +90,7 @@ class XArmHandEnv(MujocoEnv):
 
     def step(self, action):
         action = self.robot.check_action(action)
-        target_rot = _rotation(action[3:9])
+        target_rot = rotation_from_6d(action[3:9])
         self._q_command = self.robot.solve_ik(self._q_command, action[:3], target_rot)
         closure = action[9:]
         ctrl = self.data.ctrl.copy()
@@ -128,12 +128,6 @@ class XArmHandEnv(MujocoEnv):
 
     def success(self) -> bool:
         return self.task.success(self.model, self.data)
-
-
-def _rotation(r6d: np.ndarray) -> np.ndarray:
-    from .robot import rotation_from_6d
-
-    return rotation_from_6d(r6d)
 
 
 def _require_gl() -> None:
