@@ -28,6 +28,7 @@ class OrthoSkillEnv(EnvConfig):
     episode_length: int | None = None  # None: the task's own limit
     obs_type: str = "pixels_agent_pos"  # or "pixels_agent_pos_env_state"
     image_size: int = 64
+    control_mode: str = "ee"  # "ee" (15-dim end-effector pose + hand) or "joint" (13-dim joint targets + hand)
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
@@ -35,10 +36,12 @@ class OrthoSkillEnv(EnvConfig):
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ValueError(f"--env.task={self.task!r} is not a bundled task; choose one of {sorted(TASKS)}")
+        if self.control_mode not in ("ee", "joint"):
+            raise ValueError(f"--env.control_mode must be ee or joint, got {self.control_mode!r}")
         if self.obs_type not in ("pixels_agent_pos", "pixels_agent_pos_env_state"):
             raise ValueError(f"--env.obs_type must be pixels_agent_pos or pixels_agent_pos_env_state, got {self.obs_type!r}")
         self.features = {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM if self.control_mode == "ee" else 13,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
             **{f"pixels/{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)) for c in CAMERAS},
         }
@@ -57,7 +60,8 @@ class OrthoSkillEnv(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        kwargs = {"obs_type": self.obs_type, "image_size": self.image_size, "render_mode": self.render_mode}
+        kwargs = {"obs_type": self.obs_type, "image_size": self.image_size, "render_mode": self.render_mode,
+                  "control_mode": self.control_mode}  # fmt: skip
         if self.episode_length is not None:
             kwargs["max_episode_steps"] = self.episode_length
         return kwargs

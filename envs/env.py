@@ -8,7 +8,9 @@ Observation (``obs_type``):
 * ``pixels_agent_pos_env_state``: the same plus ``"environment_state": float32[16]`` (object poses,
   ``observation.environment_state``), for fast state-based experiments.
 
-Action: 15-dim end-effector pose + hand closure, see :mod:`lerobot_orthoskill_envs.robot`. Control runs at
+Action (``control_mode``): ``"ee"`` (default) — 15-dim end-effector pose + hand closure, see
+:mod:`lerobot_orthoskill_envs.robot`; ``"joint"`` — 13-dim: the seven arm joint targets (rad, within the joint
+limits) + the six hand closures, straight to the servos (no IK). Control runs at
 10 Hz (50 physics steps of 2 ms per env step). ``terminated`` is true when the task's success detector
 fires; ``info["is_success"]`` carries it, as LeRobot's rollout expects. Reward: 1 on success, else 0.
 """
@@ -27,6 +29,7 @@ from .tasks import ENV_STATE_DIM, make_task
 
 CAMERAS = ("wrist", "third_person")
 OBS_TYPES = ("pixels_agent_pos", "pixels_agent_pos_env_state")
+CONTROL_MODES = ("ee", "joint")
 
 
 class XArmHandEnv(MujocoEnv):
@@ -37,11 +40,14 @@ class XArmHandEnv(MujocoEnv):
         task: str = "reach",
         obs_type: str = "pixels_agent_pos",
         image_size: int = 64,
+        control_mode: str = "ee",
         render_mode: str | None = "rgb_array",
         render_size: int = 256,
     ) -> None:
         if obs_type not in OBS_TYPES:
             raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
+        if control_mode not in CONTROL_MODES:
+            raise ValueError(f"control_mode must be one of {CONTROL_MODES}, got {control_mode!r}")
         if image_size < 16:
             raise ValueError(f"image_size must be at least 16 pixels, got {image_size}")
         self.task = make_task(task)
@@ -64,8 +70,10 @@ class XArmHandEnv(MujocoEnv):
             height=render_size,
             camera_name="third_person",
         )
-        self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
         self.robot = ArmHand(self.model)
+        self.control_mode = control_mode
+        low, high = (ACTION_LOW, ACTION_HIGH) if control_mode == "ee" else self.robot.joint_action_bounds
+        self.action_space = spaces.Box(low, high, dtype=np.float32)
         self._cameras = None
         self._q_command = self.robot.home.copy()
         self.task_description = self.task.instruction
@@ -89,10 +97,12 @@ class XArmHandEnv(MujocoEnv):
         return self._observation()
 
     def step(self, action):
-        action = self.robot.check_action(action)
-        target_rot = rotation_from_6d(action[3:9])
-        self._q_command = self.robot.solve_ik(self._q_command, action[:3], target_rot)
-        closure = action[9:]
+        action = self.robot.check_action(action, self.action_space.low, self.action_space.high)
+        if self.control_mode == "ee":
+            self._q_command = self.robot.solve_ik(self._q_command, action[:3], rotation_from_6d(action[3:9]))
+        else:
+            self._q_command = action[:7].copy()
+        closure = action[-6:]
         ctrl = self.data.ctrl.copy()
         ctrl[self.robot.arm_actuators] = self._q_command
         ctrl[self.robot.hand_actuators] = self.robot.hand_ctrl(closure)

@@ -113,16 +113,25 @@ class ArmHand:
 
     # ------------------------------------------------------------------ action and state
     @staticmethod
-    def check_action(action: np.ndarray) -> np.ndarray:
+    def check_action(action: np.ndarray, low: np.ndarray = ACTION_LOW, high: np.ndarray = ACTION_HIGH) -> np.ndarray:
+        """Shape and finiteness checked (``ValueError``), then clipped to ``[low, high]``."""
         action = np.asarray(action, dtype=np.float64)
-        if action.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},) = [xyz(3), rot6d(6), hand(6)], got {action.shape}")
+        if action.shape != low.shape:
+            layout = "[xyz(3), rot6d(6), hand(6)]" if low.shape == (ACTION_DIM,) else "[arm joints(7), hand(6)]"
+            raise ValueError(f"action must have shape {low.shape} = {layout}, got {action.shape}")
         if not np.isfinite(action).all():
             raise ValueError(
                 f"action has non-finite entries at {np.flatnonzero(~np.isfinite(action)).tolist()}: the policy "
                 "produced NaN/inf; check its inputs and normalization"
             )
-        return np.clip(action, ACTION_LOW, ACTION_HIGH)
+        return np.clip(action, low, high)
+
+    @property
+    def joint_action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of the joint-space action: the arm's joint limits (rad) and hand closure in [0, 1]."""
+        low = np.concatenate([self.arm_range[:, 0], np.zeros(6)]).astype(np.float32)
+        high = np.concatenate([self.arm_range[:, 1], np.ones(6)]).astype(np.float32)
+        return low, high
 
     def hand_ctrl(self, closure: np.ndarray) -> np.ndarray:
         low, high = self.hand_range[:, 0], self.hand_range[:, 1]

@@ -181,3 +181,20 @@ def test_lerobot_eval_runs_an_orthoskill_checkpoint_in_the_bundled_env(tmp_path)
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-4000:]
     assert "pc_success" in result.stderr + result.stdout
+
+
+def test_joint_space_mode_drives_the_servos_directly():
+    env = make("reach", control_mode="joint")
+    env.reset(seed=0)
+    robot = env.unwrapped.robot
+    assert env.action_space.shape == (13,)
+    target = robot.home + np.array([0.3, -0.2, 0.1, 0.2, 0.0, -0.2, 0.4])
+    for _ in range(10):
+        obs, *_ = env.step(np.concatenate([target, np.zeros(6)]).astype(np.float32))
+    np.testing.assert_allclose(obs["agent_pos"][:7], target, atol=0.02)
+    with pytest.raises(ValueError, match=r"shape \(13,\) = \[arm joints\(7\), hand\(6\)\]"):
+        env.step(np.zeros(15, np.float32))
+    env.close()
+    from lerobot_orthoskill_envs.configs import OrthoSkillEnv
+
+    assert OrthoSkillEnv(task="reach", control_mode="joint").features["action"].shape == (13,)
