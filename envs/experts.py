@@ -15,10 +15,29 @@ import numpy as np
 from .robot import DOWN
 
 
+def _rx(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def yawed(yaw: float) -> np.ndarray:
     """The tool pointing down, turned by ``yaw`` about the world z axis."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ DOWN
+    return _rz(yaw) @ DOWN
+
+
+def tilted(pitch: float, roll: float, yaw: float = 0.0) -> np.ndarray:
+    """The tool pointing down, tilted by ``pitch`` about world y and ``roll`` about world x (then ``yaw``)."""
+    return _rz(yaw) @ _ry(pitch) @ _rx(roll) @ DOWN
 
 
 @dataclass
@@ -58,13 +77,20 @@ class WaypointExpert:
     def reset(self) -> None:
         self._actions = []
         position, rotation = self.robot.tcp_pose(self.env.data)
-        current = Waypoint(position, rotation, 0.0, 0)
+        current = Waypoint(position, rotation, np.zeros(6), 0)
         for waypoint in self.plan():
-            for k in range(1, waypoint.steps + 1):
-                alpha = k / waypoint.steps
-                target = (1 - alpha) * current.position + alpha * waypoint.position
-                self._actions.append(self.robot.pose_action(target, waypoint.rotation, waypoint.closure))
+            self._actions += self.segment(current, waypoint)
             current = waypoint
+
+    def segment(self, start: Waypoint, end: Waypoint) -> list[np.ndarray]:
+        """Actions moving linearly from ``start`` to ``end`` (position and hand closure) in ``end.steps``."""
+        actions = []
+        for k in range(1, end.steps + 1):
+            alpha = k / end.steps
+            position = (1 - alpha) * start.position + alpha * end.position
+            closure = (1 - alpha) * np.broadcast_to(start.closure, (6,)) + alpha * np.broadcast_to(end.closure, (6,))
+            actions.append(self.robot.pose_action(position, end.rotation, closure))
+        return actions
 
     def act(self, step: int) -> np.ndarray:
         if not self._actions:
@@ -154,7 +180,51 @@ class PushExpert(WaypointExpert):
         return self.robot.pose_action(np.array([*row, self._height]) - self._offset, self._rotation, self.hand)
 
 
-EXPERTS = {"reach": ReachExpert, "touch": TouchExpert, "press": PressExpert, "push": PushExpert}
+class PickExpert(WaypointExpert):
+    """A tilted top-down enveloping grasp: fingers and thumb straddle the apple, close, lift; then carry so the
+    *apple* (not the tcp) ends over the plate, lower it to ~2 cm above the plate and let go.
+
+    The tilt (pitch 0.35 rad, roll −0.7 rad) and the grasp height (4.5 cm above the apple's centre) were found by a
+    grid search over grasps that hold the apple through a sideways move; the scene's noslip solver keeps it held.
+    """
+
+    rotation = tilted(0.35, -0.7)
+    grasp_height = 0.045
+    closed = np.array([0.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    carry_steps, lower_steps, release_steps, retreat_steps = 40, 10, 6, 8
+    drop_height = 0.02
+
+    def plan(self):
+        apple = self.env.data.body("apple").xpos.copy()
+        grasp = apple + np.array([0.0, 0.0, self.grasp_height])
+        before = grasp - self.rotation[:, 2] * 0.08  # back off along the tool axis
+        rot, shut = self.rotation, self.closed
+        self._carry: list[np.ndarray] | None = None
+        return [Waypoint(before + [0, 0, 0.05], rot, 0.0, 12), Waypoint(before, rot, 0.0, 6), Waypoint(grasp, rot, 0.0, 8),
+                Waypoint(grasp, rot, shut, 8), Waypoint(grasp + [0, 0, 0.15], rot, shut, 12)]  # fmt: skip
+
+    def feedback(self, step):
+        if self._carry is None:  # after the lift: aim the apple, wherever it sits in the hand, at the plate
+            data = self.env.data
+            tcp = self.robot.tcp_pose(data)[0]
+            apple, plate = data.body("apple").xpos.copy(), data.body("plate").xpos.copy()
+            offset = tcp - apple
+            carry = np.array([plate[0] + offset[0], plate[1] + offset[1], tcp[2]])
+            plate_top = plate[2] + self.env.model.geom("plate").size[1]
+            radius = self.env.model.geom("apple").size[0]
+            put = carry - np.array([0.0, 0.0, apple[2] - (plate_top + radius + self.drop_height)])
+            rot, shut = self.rotation, self.closed
+            lifted = Waypoint(tcp, rot, shut, 0)
+            route = [Waypoint(carry, rot, shut, self.carry_steps), Waypoint(put, rot, shut, self.lower_steps),
+                     Waypoint(put, rot, 0.0, self.release_steps), Waypoint(put + [0, 0, 0.1], rot, 0.0, self.retreat_steps)]  # fmt: skip
+            self._carry = []
+            for waypoint in route:
+                self._carry += self.segment(lifted, waypoint)
+                lifted = waypoint
+        return self._carry[min(step, len(self._carry) - 1)]
+
+
+EXPERTS = {"reach": ReachExpert, "touch": TouchExpert, "press": PressExpert, "push": PushExpert, "pick": PickExpert}
 
 
 def make_expert(env) -> WaypointExpert:

@@ -183,7 +183,7 @@ class Pick(Task):
 
     name: str = "pick"
     instruction: str = "pick up apple and place it on plate"
-    max_steps: int = 100
+    max_steps: int = 130
     objects: tuple[str, ...] = ("apple", "plate")
 
     def reset(self, model, data, rng):

@@ -19,7 +19,7 @@ from lerobot_orthoskill_envs.tasks import TASKS
 
 ALL_TASKS = sorted(TASKS)
 #: Tasks whose scripted expert meets the ≥ 90 % bar (README table); the others are still being tuned.
-EXPERT_TASKS = ("press", "push", "reach", "touch")
+EXPERT_TASKS = ("pick", "press", "push", "reach", "touch")
 
 
 def make(task, **kwargs):

@@ -1,6 +1,8 @@
 <mujoco model="flip">
   <include file="../xarm7_hand/xarm7_hand.xml"/>
   <include file="common.xml"/>
+  <!-- grasps: the noslip solver stops the slow slip creep of soft contacts under a sustained squeeze -->
+  <option noslip_iterations="5"/>
   <worldbody>
     <!-- a cup lying on its side; its local z axis is the cup's axis (bottom at -z) -->
     <body name="cup" pos="0.45 0 0.035" quat="0.7071068 0.7071068 0 0">

@@ -1,6 +1,8 @@
 <mujoco model="pick">
   <include file="../xarm7_hand/xarm7_hand.xml"/>
   <include file="common.xml"/>
+  <!-- grasps: the noslip solver stops the slow slip creep of soft contacts under a sustained squeeze -->
+  <option noslip_iterations="5"/>
   <worldbody>
     <body name="plate" pos="0.45 0.15 0.005">
       <geom name="plate" type="cylinder" size="0.09 0.005" rgba="0.95 0.95 0.95 1"/>
