@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .robot import DOWN
+from .robot import DOWN, quat_to_matrix
 
 
 def _rx(a: float) -> np.ndarray:
@@ -224,7 +224,82 @@ class PickExpert(WaypointExpert):
         return self._carry[min(step, len(self._carry) - 1)]
 
 
-EXPERTS = {"reach": ReachExpert, "touch": TouchExpert, "press": PressExpert, "push": PushExpert, "pick": PickExpert}
+def axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues: the rotation by ``angle`` about ``axis``."""
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+class FlipExpert(PickExpert):
+    """Pick's grasp with the finger row along the lying cup's axis; lift; turn the hand about the horizontal axis
+    that brings the cup's bottom down; lower it to just above the table and let go.
+
+    Below the 90 % bar (see the README table): it misses or flings the cup mostly in the far half of the
+    workspace. ``orthoskill-record`` keeps only successful episodes, so its demos are still valid.
+    """
+
+    turn_steps = 20
+    clearance = 0.012
+
+    def plan(self):
+        data = self.env.data
+        axis = quat_to_matrix(data.body("cup").xquat)[:, 2].copy()
+        axis[2] = 0.0
+        row = self.rotation[:, 0].copy()
+        row[2] = 0.0
+        yaw = np.arctan2(axis[1], axis[0]) - np.arctan2(row[1], row[0])
+        self._grip = _rz(yaw) @ self.rotation
+        cup = data.body("cup").xpos.copy()
+        grasp = cup + np.array([0.0, 0.0, self.grasp_height])
+        before = grasp - self._grip[:, 2] * 0.08
+        rot, shut = self._grip, self.closed
+        self._carry = None
+        return [Waypoint(before + [0, 0, 0.05], rot, 0.0, 12), Waypoint(before, rot, 0.0, 6), Waypoint(grasp, rot, 0.0, 8),
+                Waypoint(grasp, rot, shut, 8), Waypoint(grasp + [0, 0, 0.15], rot, shut, 12)]  # fmt: skip
+
+    def feedback(self, step):
+        if self._carry is None:
+            data, shut = self.env.data, self.closed
+            bottom = -quat_to_matrix(data.body("cup").xquat)[:, 2]
+            down = np.array([0.0, 0.0, -1.0])
+            turn_axis = np.cross(bottom, down)
+            if np.linalg.norm(turn_axis) < 1e-6:
+                turn_axis = np.array([1.0, 0.0, 0.0])
+            angle = float(np.arccos(np.clip(bottom @ down, -1.0, 1.0)))
+            tcp = self.robot.tcp_pose(data)[0]
+            current = Waypoint(tcp, self._grip, shut, 0)
+            self._carry = []
+            for k in range(1, self.turn_steps + 1):
+                waypoint = Waypoint(tcp, axis_rotation(turn_axis, angle * k / self.turn_steps) @ self._grip, shut, 1)
+                self._carry += self.segment(current, waypoint)
+                current = waypoint
+            self._turned = current.rotation
+            self._stand = None
+        if step < len(self._carry):
+            return self._carry[step]
+        if self._stand is None:  # upright now: lower so the bottom clears the table by `clearance`, then let go
+            data, shut, rot = self.env.data, self.closed, self._turned
+            half = self.env.model.geom("cup_wall").size[1] + self.env.model.geom("cup_bottom").size[1]
+            tcp = self.robot.tcp_pose(data)[0]
+            put = tcp - np.array([0.0, 0.0, data.body("cup").xpos[2] - (half + self.clearance)])
+            current = Waypoint(tcp, rot, shut, 0)
+            self._stand = []
+            for waypoint in (Waypoint(put, rot, shut, 12), Waypoint(put, rot, 0.0, 6),
+                             Waypoint(put - rot[:, 2] * 0.05 + [0, 0, 0.05], rot, 0.0, 8)):  # fmt: skip
+                self._stand += self.segment(current, waypoint)
+                current = waypoint
+        return self._stand[min(step - len(self._carry), len(self._stand) - 1)]
+
+
+EXPERTS = {
+    "reach": ReachExpert,
+    "touch": TouchExpert,
+    "press": PressExpert,
+    "push": PushExpert,
+    "pick": PickExpert,
+    "flip": FlipExpert,
+}
 
 
 def make_expert(env) -> WaypointExpert:

@@ -127,7 +127,7 @@ def _record_episode(env, dataset, seed: int) -> bool:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="orthoskill-record", description=__doc__.split("\n\n")[0])
     parser.add_argument("--root", type=Path, required=True, help="folder to write the datasets under")
-    parser.add_argument("--tasks", nargs="*", default=[t for t in SKILLS if t in EXPERTS],
+    parser.add_argument("--tasks", nargs="*", default=list(SKILLS),
                         help=f"skills, one dataset each (choices {sorted(TASKS)})")  # fmt: skip
     parser.add_argument("--warmup", action="store_true", help=f"also write orthoskill/warmup from {list(WARMUP_TASKS)}")
     parser.add_argument("--episodes", type=int, default=20, help="successful episodes per task")

@@ -205,7 +205,7 @@ class Flip(Task):
 
     name: str = "flip"
     instruction: str = "flip the cup upright"
-    max_steps: int = 100
+    max_steps: int = 130
     objects: tuple[str, ...] = ("cup",)
 
     def reset(self, model, data, rng):

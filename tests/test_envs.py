@@ -117,10 +117,14 @@ def test_the_expert_succeeds_and_the_detector_fires_at_its_end(task):
     env.close()
 
 
-def test_experts_are_known_or_refused_clearly():
-    assert set(EXPERT_TASKS) <= set(EXPERTS)
-    with pytest.raises(NotImplementedError, match="no scripted expert for task 'flip'"):
-        make_expert(make("flip"))
+def test_every_task_has_an_expert_and_flip_stands_the_cup_up():
+    assert set(EXPERTS) == set(ALL_TASKS) and set(EXPERT_TASKS) <= set(EXPERTS)
+    env = make("flip")
+    # Flip's expert is below the 90 % bar (README table); seed 0 is one it solves, deterministically.
+    success, steps = run_expert(env, 0)
+    assert success and env.unwrapped.task.upright(env.unwrapped.data) > 0.95
+    assert isinstance(make_expert(env), EXPERTS["flip"])
+    env.close()
 
 
 def test_missing_gl_backend_is_a_clear_error(monkeypatch):

@@ -35,8 +35,8 @@ def test_recorded_datasets_round_trip_with_the_declared_features(recorded):
 def test_bad_requests_write_nothing(recorded, tmp_path):
     with pytest.raises(FileExistsError, match="already exists"):
         record_dataset(recorded / "press", "orthoskill/press", ["press"], 1, SIZE, progress=False)
-    with pytest.raises(ValueError, match="no scripted expert for \\['flip'\\]"):
-        record_dataset(tmp_path / "flip", "orthoskill/flip", ["flip"], 1, SIZE, progress=False)
+    with pytest.raises(ValueError, match="no scripted expert for \\['juggle'\\]"):
+        record_dataset(tmp_path / "juggle", "orthoskill/juggle", ["juggle"], 1, SIZE, progress=False)
     assert not list(tmp_path.iterdir())
 
 
