@@ -195,13 +195,17 @@ class PickExpert(WaypointExpert):
     drop_height = 0.02
 
     def plan(self):
-        apple = self.env.data.body("apple").xpos.copy()
-        grasp = apple + np.array([0.0, 0.0, self.grasp_height])
-        before = grasp - self.rotation[:, 2] * 0.08  # back off along the tool axis
-        rot, shut = self.rotation, self.closed
         self._carry: list[np.ndarray] | None = None
-        return [Waypoint(before + [0, 0, 0.05], rot, 0.0, 12), Waypoint(before, rot, 0.0, 6), Waypoint(grasp, rot, 0.0, 8),
-                Waypoint(grasp, rot, shut, 8), Waypoint(grasp + [0, 0, 0.15], rot, shut, 12)]  # fmt: skip
+        return self.grasp_and_lift(self.env.data.body("apple").xpos.copy(), self.rotation)
+
+    def grasp_and_lift(self, center: np.ndarray, rotation: np.ndarray) -> list[Waypoint]:
+        """Approach along the tool axis, close around ``center`` from ``grasp_height`` above it, lift 15 cm."""
+        grasp = center + np.array([0.0, 0.0, self.grasp_height])
+        before = grasp - rotation[:, 2] * 0.08  # back off along the tool axis
+        shut = self.closed
+        return [Waypoint(before + [0, 0, 0.05], rotation, 0.0, 12), Waypoint(before, rotation, 0.0, 6),
+                Waypoint(grasp, rotation, 0.0, 8), Waypoint(grasp, rotation, shut, 8),
+                Waypoint(grasp + [0, 0, 0.15], rotation, shut, 12)]  # fmt: skip
 
     def feedback(self, step):
         if self._carry is None:  # after the lift: aim the apple, wherever it sits in the hand, at the plate
@@ -250,13 +254,8 @@ class FlipExpert(PickExpert):
         row[2] = 0.0
         yaw = np.arctan2(axis[1], axis[0]) - np.arctan2(row[1], row[0])
         self._grip = _rz(yaw) @ self.rotation
-        cup = data.body("cup").xpos.copy()
-        grasp = cup + np.array([0.0, 0.0, self.grasp_height])
-        before = grasp - self._grip[:, 2] * 0.08
-        rot, shut = self._grip, self.closed
         self._carry = None
-        return [Waypoint(before + [0, 0, 0.05], rot, 0.0, 12), Waypoint(before, rot, 0.0, 6), Waypoint(grasp, rot, 0.0, 8),
-                Waypoint(grasp, rot, shut, 8), Waypoint(grasp + [0, 0, 0.15], rot, shut, 12)]  # fmt: skip
+        return self.grasp_and_lift(data.body("cup").xpos.copy(), self._grip)
 
     def feedback(self, step):
         if self._carry is None:
