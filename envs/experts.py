@@ -238,9 +238,6 @@ def axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
 class FlipExpert(PickExpert):
     """Pick's grasp with the finger row along the lying cup's axis; lift; turn the hand about the horizontal axis
     that brings the cup's bottom down; lower it to just above the table and let go.
-
-    Below the 90 % bar (see the README table): it misses or flings the cup mostly in the far half of the
-    workspace. ``orthoskill-record`` keeps only successful episodes, so its demos are still valid.
     """
 
     turn_steps = 20
@@ -311,7 +308,7 @@ def make_expert(env) -> WaypointExpert:
 def run_expert(env, seed: int, expert: WaypointExpert | None = None) -> tuple[bool, int]:
     """One expert episode; returns (success, steps)."""
     env.reset(seed=seed)
-    expert = expert or make_expert(env)
+    expert = make_expert(env) if expert is None else expert  # not `or`: an unplanned expert has len 0
     expert.reset()
     limit = env.unwrapped.task.max_steps
     for step in range(limit):

@@ -210,7 +210,7 @@ class Flip(Task):
 
     def reset(self, model, data, rng):
         super().reset(model, data, rng)
-        xy = rng.uniform([0.38, -0.2], [0.55, 0.2])
+        xy = rng.uniform([0.36, -0.2], [0.48, 0.2])
         yaw = rng.uniform(-np.pi / 3, np.pi / 3)
         # lying on its side: cup axis horizontal, rotated about world z by yaw
         q_side = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])

@@ -19,7 +19,7 @@ from lerobot_orthoskill_envs.tasks import TASKS
 
 ALL_TASKS = sorted(TASKS)
 #: Tasks whose scripted expert meets the ≥ 90 % bar (README table); the others are still being tuned.
-EXPERT_TASKS = ("pick", "press", "push", "reach", "touch")
+EXPERT_TASKS = ("flip", "pick", "press", "push", "reach", "touch")
 
 
 def make(task, **kwargs):
@@ -117,10 +117,24 @@ def test_the_expert_succeeds_and_the_detector_fires_at_its_end(task):
     env.close()
 
 
+def test_run_expert_uses_the_expert_it_is_given():
+    # an expert that has not planned yet has len 0, so `expert or default` would silently swap it
+    env = make("reach")
+    calls = []
+
+    class Counting(EXPERTS["reach"]):
+        def act(self, step):
+            calls.append(step)
+            return super().act(step)
+
+    run_expert(env, 0, Counting(env))
+    assert calls and calls[0] == 0
+    env.close()
+
+
 def test_every_task_has_an_expert_and_flip_stands_the_cup_up():
     assert set(EXPERTS) == set(ALL_TASKS) and set(EXPERT_TASKS) <= set(EXPERTS)
     env = make("flip")
-    # Flip's expert is below the 90 % bar (README table); seed 0 is one it solves, deterministically.
     success, steps = run_expert(env, 0)
     assert success and env.unwrapped.task.upright(env.unwrapped.data) > 0.95
     assert isinstance(make_expert(env), EXPERTS["flip"])
