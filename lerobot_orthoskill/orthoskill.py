@@ -44,7 +44,7 @@ class SkillRecord:
     """What learning one skill did to the model."""
 
     name: str
-    index: int
+    index: int | None  # the skill's decoder expert; None with a frozen decoder
     added_dims: dict[str, int]
     added_dims_by_role: dict[str, int]
     sor_by_role: dict[str, float]
@@ -61,7 +61,7 @@ class Consolidation:
     """The result of consolidating a skill: grown bases, routing basis, record (see :meth:`OrthoSkillAdapter.consolidate`)."""
 
     subspaces: dict[str, SkillSubspace]
-    routing_basis: Tensor
+    routing_basis: Tensor | None  # None when the adapter adds no decoder experts
     record: SkillRecord
 
 
@@ -77,7 +77,11 @@ class OrthoSkillAdapter:
         rank: int = 64,
         lora_alpha: float | None = None,
         n_basis: int | None = None,
+        decoder_experts: bool = True,
     ) -> None:
+        """``decoder_experts=False`` keeps the velocity decoder frozen and adds no expert per skill (the
+        paper's "Frozen" decoder ablation, e.g. KeepLoRA); the decoder is still wrapped, with an empty bank,
+        so its output is exactly the base decoder's."""
         if rank <= 0:
             raise ValueError(f"LoRA rank must be positive, got {rank}")
         too_small = [layer.name for layer in layers if layer.in_features < rank]
@@ -88,6 +92,7 @@ class OrthoSkillAdapter:
         self.decoder_name = decoder_name
         self.rank = rank
         self.lora_alpha = lora_alpha
+        self.decoder_experts = decoder_experts
         decoder = get_submodule(model, decoder_name)
         if not isinstance(decoder, FeatureAwareMoEDecoder):
             decoder = FeatureAwareMoEDecoder(decoder, n_basis=n_basis)
@@ -163,7 +168,7 @@ class OrthoSkillAdapter:
             raise ValueError("pass exactly one of `gradients` (G′) or `lora_inits`")
         inits = self.lora_inits(gradients) if lora_inits is None else lora_inits
         self.install_adapters(inits)
-        index = self.decoder.add_expert()
+        index = self.decoder.add_expert() if self.decoder_experts else None
         self.activate_stage(name, index)
 
     def install_adapters(self, lora_inits: Mapping[str, Tensor]) -> None:
@@ -176,12 +181,13 @@ class OrthoSkillAdapter:
                 raise ValueError(f"A of {layer.name} must be ({layer.in_features}, {self.rank}), got {tuple(down.shape)}")
             replace_submodule(self.model, layer.name, OrthogonalLoraLinear(base, down, self.lora_alpha))
 
-    def activate_stage(self, name: str, expert_index: int) -> None:
-        """Mark skill ``name`` as being learned with decoder expert ``expert_index`` (trainable)."""
+    def activate_stage(self, name: str, expert_index: int | None) -> None:
+        """Mark skill ``name`` as being learned with decoder expert ``expert_index`` (trainable; None: no expert)."""
         self.decoder.active_expert = expert_index
         for expert in self.decoder.experts:
             expert.requires_grad_(False)
-        self.decoder.experts[expert_index].requires_grad_(True)
+        if expert_index is not None:
+            self.decoder.experts[expert_index].requires_grad_(True)
         self.current_skill = name
 
     def trainable_parameters(self) -> dict[str, nn.Parameter]:
@@ -194,7 +200,8 @@ class OrthoSkillAdapter:
             if isinstance(module, OrthogonalLoraLinear):
                 params[f"{layer.name}.lora_B.weight"] = module.up_projection
         index = self.decoder.active_expert
-        params[f"{self.decoder_name}.experts.{index}"] = self.decoder.experts[index]
+        if index is not None:
+            params[f"{self.decoder_name}.experts.{index}"] = self.decoder.experts[index]
         return params
 
     def merge_adapters(self) -> None:
@@ -218,7 +225,8 @@ class OrthoSkillAdapter:
         for layer in self.layers:
             module = get_submodule(self.model, layer.name)
             targets[layer.name] = module.get_base_layer().weight if isinstance(module, OrthogonalLoraLinear) else module.weight
-        targets[DECODER_EXPERT_KEY] = self.decoder.experts[self.decoder.active_expert]
+        if self.decoder.active_expert is not None:
+            targets[DECODER_EXPERT_KEY] = self.decoder.experts[self.decoder.active_expert]
         return targets
 
     def consolidate(self, gradients: Mapping[str, Tensor], metadata: Mapping[str, Any] | None = None) -> Consolidation:
@@ -228,7 +236,9 @@ class OrthoSkillAdapter:
         """
         if not self.in_skill:
             raise RuntimeError("no skill is being learned: call begin_skill first")
-        missing = [k for k in [*self.subspaces, DECODER_EXPERT_KEY] if k not in gradients]
+        index = self.decoder.active_expert
+        needed = [*self.subspaces, *([DECODER_EXPERT_KEY] if index is not None else [])]
+        missing = [k for k in needed if k not in gradients]
         if missing:
             raise ValueError(f"post-skill gradients are missing for {missing[:3]}")
         added, saturated, grown = {}, [], {}
@@ -239,8 +249,7 @@ class OrthoSkillAdapter:
             added[layer.name] = report.added
             if report.saturated:
                 saturated.append(layer.name)
-        index = self.decoder.active_expert
-        routing = self.decoder.routing_basis_for(gradients[DECODER_EXPERT_KEY])
+        routing = None if index is None else self.decoder.routing_basis_for(gradients[DECODER_EXPERT_KEY])
         by_role = {role.value: sum(added[s.name] for s in specs) for role, specs in layers_by_role(self.layers).items()}
         sor = {
             role.value: subspace_occupancy_ratio([grown[s.name] for s in specs])
@@ -253,7 +262,7 @@ class OrthoSkillAdapter:
             added_dims_by_role=by_role,
             sor_by_role=sor,
             saturated_layers=saturated,
-            routing_rank=int((routing.norm(dim=0) > 0).sum()),
+            routing_rank=0 if routing is None else int((routing.norm(dim=0) > 0).sum()),
             metadata=dict(metadata or {}),
         )
         return Consolidation(subspaces=grown, routing_basis=routing, record=record)
@@ -271,8 +280,9 @@ class OrthoSkillAdapter:
             )
         for name, subspace in consolidation.subspaces.items():
             self.subspaces[name] = subspace
-        self.decoder.set_routing_basis(record.index, consolidation.routing_basis)
-        self.decoder.experts[record.index].requires_grad_(False)
+        if record.index is not None:
+            self.decoder.set_routing_basis(record.index, consolidation.routing_basis)
+            self.decoder.experts[record.index].requires_grad_(False)
         self.decoder.active_expert = None
         self.skills.append(record)
         self.current_skill = None

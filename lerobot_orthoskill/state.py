@@ -94,11 +94,14 @@ class AtomicFileGroup:
 
 def fingerprint(adapter: OrthoSkillAdapter) -> dict[str, Any]:
     """What a state file must match to be loaded into ``adapter``."""
-    return {
+    found = {
         "layers": [[spec.name, spec.role.value, spec.in_features, spec.out_features] for spec in adapter.layers],
         "decoder": [adapter.decoder_name, adapter.decoder.in_features, adapter.decoder.out_features, adapter.decoder.n_basis],
         "rank": adapter.rank,
     }
+    if not adapter.decoder_experts:  # only when set, so format-1 files written before the option still match
+        found["decoder_experts"] = False
+    return found
 
 
 def _record_from_dict(data: Mapping[str, Any]) -> SkillRecord:
@@ -137,7 +140,8 @@ class AdapterState:
             for name, grown in consolidation.subspaces.items():
                 tensors[f"consolidated/{name}"] = grown.basis.detach().to("cpu", torch.float32).contiguous()
                 grown_dims[name] = list(grown.skill_dims)
-            tensors["consolidated/routing_basis"] = consolidation.routing_basis.detach().to("cpu", torch.float32).contiguous()
+            if consolidation.routing_basis is not None:
+                tensors["consolidated/routing_basis"] = consolidation.routing_basis.detach().to("cpu", torch.float32).contiguous()
             stage = {
                 "skill": adapter.current_skill,
                 "expert_index": adapter.decoder.active_expert,
@@ -257,7 +261,8 @@ class AdapterState:
         stage = self.stage
         if stage is None:
             return None
-        adapter.activate_stage(stage["skill"], int(stage["expert_index"]))
+        expert = stage["expert_index"]
+        adapter.activate_stage(stage["skill"], None if expert is None else int(expert))
         if keep_stage_open:
             return None
         grown = {
@@ -268,7 +273,7 @@ class AdapterState:
             )
             for spec in adapter.layers
         }
-        routing = self._tensor("consolidated/routing_basis", tuple(adapter.decoder.routing_bases.shape[1:]))
+        routing = None if expert is None else self._tensor("consolidated/routing_basis", tuple(adapter.decoder.routing_bases.shape[1:]))
         consolidation = Consolidation(subspaces=grown, routing_basis=routing, record=_record_from_dict(stage["record"]))
         adapter.merge_adapters()
         return adapter.apply_consolidation(consolidation)

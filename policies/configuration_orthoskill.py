@@ -75,6 +75,9 @@ class OrthoSkillConfig(PreTrainedConfig):
     role_map: dict[str, Any] | None = None
 
     # ---- MoE decoder
+    # "moe": one expert + routing basis per skill (the method); "frozen": the base decoder untouched, no
+    # experts (the paper's Frozen-decoder ablation cells, e.g. KeepLoRA = eps_vlm = eps_head = 0.999 + frozen)
+    decoder: str = "moe"
     n_basis: int | None = None  # routing basis size per skill; None: the decoder's output dim
     routing: str = "router"  # "router" (no skill id at inference) or "oracle" (ablation; needs skill ids)
 
@@ -105,6 +108,8 @@ class OrthoSkillConfig(PreTrainedConfig):
                 f"--policy.skill={self.skill!r} is not a usable skill name: use letters, digits, '_', '-' or '.' "
                 "(no '@', which marks overwritten skills)"
             )
+        if self.decoder not in ("moe", "frozen"):
+            raise ValueError(f"--policy.decoder must be 'moe' or 'frozen', got {self.decoder!r}")
         if self.routing not in ("router", "oracle"):
             raise ValueError(f"--policy.routing must be 'router' or 'oracle', got {self.routing!r}")
         self.budget()  # validates the thresholds now, not after a long model load

@@ -104,6 +104,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             rank=config.lora_rank,
             lora_alpha=config.lora_alpha,
             n_basis=config.n_basis,
+            decoder_experts=config.decoder == "moe",
         )
         self.base.requires_grad_(False)
         self._stage: _Stage | None = None
@@ -260,12 +261,13 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         self._consolidation = None
 
     def _retire_skill(self, skill: str) -> None:
-        for record in self.adapter.skills:
+        for position, record in enumerate(self.adapter.skills):
             if record.name == skill:
-                record.name = f"{skill}@{record.index}"
+                record.name = f"{skill}@{position if record.index is None else record.index}"
                 record.metadata["retired"] = True
-                self.adapter.decoder.has_routing_basis[record.index] = False
-                logger.warning("skill %r is learned again; the old expert %d leaves routing", skill, record.index)
+                if record.index is not None:
+                    self.adapter.decoder.has_routing_basis[record.index] = False
+                logger.warning("skill %r is learned again; the old one is kept as %r, out of routing", skill, record.name)
 
     def _gradient_pass(self, phase: str, data: StageData, *, shard: bool) -> dict[str, Tensor]:
         devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []

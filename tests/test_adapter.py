@@ -147,3 +147,24 @@ def test_consolidating_unmerged_equals_merged_and_changes_nothing():
     record = adapter.apply_consolidation(preview)
     assert record.name == "b" and not adapter.in_skill and len(adapter.skills) == 2
     assert sum(record.added_dims.values()) == sum(s.rank for s in adapter.subspaces.values()) - sum(ranks.values())
+
+
+def test_frozen_decoder_adds_no_expert_and_keeps_the_decoder_exact():
+    torch.manual_seed(0)
+    model = ToyVLA()
+    adapter = OrthoSkillAdapter.from_role_map(model, ROLE_MAP, min_dim=16, rank=4, n_basis=2, decoder_experts=False)
+    decoder_weight = adapter.decoder.base.weight.detach().clone()
+    data = skill_data(0)
+    adapter.begin_skill("a", adapter.learn_skill_gradients("pre", data, loss_fn(model), progress=False))
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert trainable and all("lora_B" in n for n in trainable)  # only B: no expert
+    train(model, adapter, data)
+    adapter.merge_adapters()
+    record = adapter.end_skill(adapter.learn_skill_gradients("post", data, loss_fn(model), progress=False))
+    assert record.index is None and record.routing_rank == 0 and record.added_dims_by_role["vlm"] > 0
+    assert adapter.decoder.num_experts == 0
+    assert torch.equal(adapter.decoder.base.weight, decoder_weight)
+    features = torch.randn(5, 16)
+    assert torch.equal(adapter.decoder(features), adapter.decoder.base(features))
+    learn(model, adapter, "b", skill_data(1))  # a second skill protects the first's bases the same way
+    assert [s.index for s in adapter.skills] == [None, None]

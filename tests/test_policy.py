@@ -87,3 +87,27 @@ def test_base_fields_are_overridable_from_the_command_line(base_dir):
     assert config.base.hidden_size == 64  # everything else still comes from base_path
     with pytest.raises(ValueError, match="does not have: \\['num_denoising_stepz'\\]"):
         OrthoSkillConfig(base_path=str(base_dir), base_overrides={"num_denoising_stepz": 2}, device="cpu")
+
+
+def test_frozen_decoder_checkpoints_close_and_continue_without_experts(base_dir, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_policy_orthoskill.tiny_bases import write_skill_dataset
+
+    fast = {"lora_rank": 4, "grad_max_batches": 2, "device": "cpu", "decoder": "frozen"}
+    for skill in ("flip", "pick"):
+        write_skill_dataset(tmp_path / skill, skill, episodes=2, frames=12)
+    flip_meta = LeRobotDatasetMetadata("orthoskill/flip", root=tmp_path / "flip")
+    policy = OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base_dir), skill="flip", **fast), dataset_meta=flip_meta)
+    assert all("lora_B" in n for n, p in policy.named_parameters() if p.requires_grad)
+    policy.save_pretrained(tmp_path / "flip_ckpt")
+    closed = OrthoSkillPolicy.from_pretrained(tmp_path / "flip_ckpt")  # no dataset: the skill is closed
+    assert [(s.name, s.index) for s in closed.adapter.skills] == [("flip", None)]
+    assert closed.adapter.decoder.num_experts == 0
+    config = OrthoSkillConfig.from_pretrained(tmp_path / "flip_ckpt")
+    config.skill = "pick"
+    pick_meta = LeRobotDatasetMetadata("orthoskill/pick", root=tmp_path / "pick")
+    second = OrthoSkillPolicy.from_pretrained(tmp_path / "flip_ckpt", config=config, dataset_meta=pick_meta, resume=False)
+    assert [s.name for s in second.adapter.skills] == ["flip"] and second.adapter.current_skill == "pick"
+    with pytest.raises(ValueError, match="'moe' or 'frozen'"):
+        OrthoSkillConfig(base_path=str(base_dir), decoder="shared")
