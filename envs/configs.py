@@ -1,7 +1,8 @@
 """The LeRobot env type ``orthoskill``: ``lerobot-eval --env.type=orthoskill --env.task=flip --policy.path=…``.
 
 Feature names follow LeRobot: ``observation.images.wrist``, ``observation.images.third_person``,
-``observation.state`` (22), optionally ``observation.environment_state`` (16), ``action`` (15).
+``observation.state`` (22; 38 with ``obs_type=pixels_agent_pos_objects``), optionally
+``observation.environment_state`` (16), ``action`` (15).
 Importing this module only registers the config (cheap); the MuJoCo env package is imported by LeRobot
 when it first makes an env (``package_name``).
 """
@@ -14,7 +15,8 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from .robot import ACTION_DIM, STATE_DIM
+from .env import OBS_TYPES, state_dim
+from .robot import ACTION_DIM
 from .tasks import ENV_STATE_DIM, TASKS
 
 CAMERAS = ("wrist", "third_person")
@@ -26,7 +28,7 @@ class OrthoSkillEnv(EnvConfig):
     task: str | None = "flip"
     fps: int = 10
     episode_length: int | None = None  # None: the task's own limit
-    obs_type: str = "pixels_agent_pos"  # or "pixels_agent_pos_env_state"
+    obs_type: str = "pixels_agent_pos"  # or "pixels_agent_pos_env_state", "pixels_agent_pos_objects" (see env.py)
     image_size: int = 64
     control_mode: str = "ee"  # "ee" (15-dim end-effector pose + hand) or "joint" (13-dim joint targets + hand)
     render_mode: str = "rgb_array"
@@ -38,11 +40,11 @@ class OrthoSkillEnv(EnvConfig):
             raise ValueError(f"--env.task={self.task!r} is not a bundled task; choose one of {sorted(TASKS)}")
         if self.control_mode not in ("ee", "joint"):
             raise ValueError(f"--env.control_mode must be ee or joint, got {self.control_mode!r}")
-        if self.obs_type not in ("pixels_agent_pos", "pixels_agent_pos_env_state"):
-            raise ValueError(f"--env.obs_type must be pixels_agent_pos or pixels_agent_pos_env_state, got {self.obs_type!r}")
+        if self.obs_type not in OBS_TYPES:
+            raise ValueError(f"--env.obs_type must be one of {OBS_TYPES}, got {self.obs_type!r}")
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM if self.control_mode == "ee" else 13,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim(self.obs_type),)),
             **{f"pixels/{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)) for c in CAMERAS},
         }
         self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, **{f"pixels/{c}": f"{OBS_IMAGES}.{c}" for c in CAMERAS}}

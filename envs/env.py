@@ -6,7 +6,10 @@ Observation (``obs_type``):
   "agent_pos": float32[22]}`` — LeRobot maps these to ``observation.images.wrist``,
   ``observation.images.third_person`` and ``observation.state``;
 * ``pixels_agent_pos_env_state``: the same plus ``"environment_state": float32[16]`` (object poses,
-  ``observation.environment_state``), for fast state-based experiments.
+  ``observation.environment_state``), for fast state-based experiments;
+* ``pixels_agent_pos_objects``: the pixels, and ``"agent_pos": float32[38]`` = proprio (22) followed by the
+  object poses (16), for policies that read only ``observation.state`` (X-VLA, SmolVLA, pi0 ignore
+  ``observation.environment_state``).
 
 Action (``control_mode``): ``"ee"`` (default) — 15-dim end-effector pose + hand closure, see
 :mod:`lerobot_orthoskill_envs.robot`; ``"joint"`` — 13-dim: the seven arm joint targets (rad, within the joint
@@ -28,7 +31,12 @@ from .robot import ACTION_HIGH, ACTION_LOW, STATE_DIM, ArmHand, rotation_from_6d
 from .tasks import ENV_STATE_DIM, make_task
 
 CAMERAS = ("wrist", "third_person")
-OBS_TYPES = ("pixels_agent_pos", "pixels_agent_pos_env_state")
+OBS_TYPES = ("pixels_agent_pos", "pixels_agent_pos_env_state", "pixels_agent_pos_objects")
+
+
+def state_dim(obs_type: str) -> int:
+    """Size of ``agent_pos`` (``observation.state``) for an observation type."""
+    return STATE_DIM + ENV_STATE_DIM if obs_type == "pixels_agent_pos_objects" else STATE_DIM
 CONTROL_MODES = ("ee", "joint")
 
 
@@ -56,7 +64,7 @@ class XArmHandEnv(MujocoEnv):
         image = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
         observation = {
             "pixels": spaces.Dict({name: image for name in CAMERAS}),
-            "agent_pos": spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+            "agent_pos": spaces.Box(-np.inf, np.inf, (state_dim(obs_type),), np.float32),
         }
         if obs_type == "pixels_agent_pos_env_state":
             observation["environment_state"] = spaces.Box(-np.inf, np.inf, (ENV_STATE_DIM,), np.float32)
@@ -134,6 +142,9 @@ class XArmHandEnv(MujocoEnv):
         observation = {"pixels": pixels, "agent_pos": self.robot.state(self.data)}
         if self.obs_type == "pixels_agent_pos_env_state":
             observation["environment_state"] = self.task.environment_state(self.model, self.data)
+        elif self.obs_type == "pixels_agent_pos_objects":
+            objects = self.task.environment_state(self.model, self.data)
+            observation["agent_pos"] = np.concatenate([observation["agent_pos"], objects]).astype(np.float32)
         return observation
 
     def success(self) -> bool:

@@ -24,18 +24,18 @@ from tqdm.auto import tqdm
 
 import lerobot_orthoskill_envs
 
-from .env import CAMERAS
+from .env import CAMERAS, state_dim
 from .experts import EXPERTS, make_expert
-from .robot import ACTION_DIM, STATE_DIM
+from .robot import ACTION_DIM
 from .tasks import ENV_STATE_DIM, SKILLS, TASKS, WARMUP_TASKS
 
 
-def dataset_features(image_size: int) -> dict:
+def dataset_features(image_size: int, obs_type: str = "pixels_agent_pos_env_state") -> dict:
     features = {
         f"observation.images.{camera}": {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
         for camera in CAMERAS
     }
-    features["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": None}
+    features["observation.state"] = {"dtype": "float32", "shape": (state_dim(obs_type),), "names": None}
     features["observation.environment_state"] = {"dtype": "float32", "shape": (ENV_STATE_DIM,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": None}
     return features
@@ -50,8 +50,12 @@ def record_dataset(
     seed: int = 0,
     max_attempts: int | None = None,
     progress: bool = True,
+    obs_type: str = "pixels_agent_pos_env_state",
 ):
-    """Write ``repo_id`` under ``root`` with ``episodes_per_task`` successful expert episodes per task."""
+    """Write ``repo_id`` under ``root`` with ``episodes_per_task`` successful expert episodes per task.
+
+    Every dataset has ``observation.environment_state``; with ``obs_type="pixels_agent_pos_objects"`` its
+    ``observation.state`` also carries the object poses (38 dims), matching that env observation type."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = Path(root)
@@ -60,19 +64,21 @@ def record_dataset(
         raise ValueError(f"no scripted expert for {missing} yet; tasks with experts: {sorted(EXPERTS)}")
     if root.exists():
         raise FileExistsError(f"{root} already exists; remove it or choose another --root")
+    if obs_type not in ("pixels_agent_pos_env_state", "pixels_agent_pos_objects"):
+        raise ValueError(f"obs_type must be pixels_agent_pos_env_state or pixels_agent_pos_objects, got {obs_type!r}")
     if episodes_per_task <= 0:
         raise ValueError(f"--episodes must be positive, got {episodes_per_task}")
     partial = root.with_name(f".{root.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
     max_attempts = max_attempts or 3 * episodes_per_task
     dataset = LeRobotDataset.create(
-        repo_id, fps=10, features=dataset_features(image_size), root=partial, robot_type="xarm7_inspire_hand",
+        repo_id, fps=10, features=dataset_features(image_size, obs_type), root=partial, robot_type="xarm7_inspire_hand",
         use_videos=False, image_writer_threads=4,
     )  # fmt: skip
     try:
         bar = tqdm(total=episodes_per_task * len(tasks), desc=f"recording {repo_id}", disable=not progress)
         for task in tasks:
-            env = gym.make(lerobot_orthoskill_envs.gym_id(task), image_size=image_size, obs_type="pixels_agent_pos_env_state")
+            env = gym.make(lerobot_orthoskill_envs.gym_id(task), image_size=image_size, obs_type=obs_type)
             kept = 0
             for attempt in range(max_attempts):
                 if kept == episodes_per_task:
@@ -108,7 +114,7 @@ def _record_episode(env, dataset, seed: int) -> bool:
             {
                 **{f"observation.images.{c}": observation["pixels"][c] for c in CAMERAS},
                 "observation.state": observation["agent_pos"],
-                "observation.environment_state": observation["environment_state"],
+                "observation.environment_state": observation.get("environment_state", observation["agent_pos"][-ENV_STATE_DIM:]),
                 "action": action.astype(np.float32),
                 "task": instruction,
             }
@@ -134,13 +140,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-attempts", type=int, default=None)
+    parser.add_argument("--obs-type", default="pixels_agent_pos_env_state", choices=["pixels_agent_pos_env_state", "pixels_agent_pos_objects"],
+                        help="pixels_agent_pos_objects: observation.state = proprio + object poses (38), as the env's obs type of that name")  # fmt: skip
     args = parser.parse_args(argv)
     jobs = [(f"orthoskill/{t}", args.root / t, [t]) for t in args.tasks]
     if args.warmup:
         jobs.append(("orthoskill/warmup", args.root / "warmup", list(WARMUP_TASKS)))
     for repo_id, root, tasks in jobs:
         try:
-            dataset = record_dataset(root, repo_id, tasks, args.episodes, args.image_size, args.seed, args.max_attempts)
+            dataset = record_dataset(root, repo_id, tasks, args.episodes, args.image_size, args.seed, args.max_attempts,
+                                     obs_type=args.obs_type)  # fmt: skip
         except (ValueError, FileExistsError, RuntimeError) as err:
             print(f"orthoskill-record: error: {err}", file=sys.stderr)
             return 2

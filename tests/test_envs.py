@@ -216,3 +216,20 @@ def test_joint_space_mode_drives_the_servos_directly():
     from lerobot_orthoskill_envs.configs import OrthoSkillEnv
 
     assert OrthoSkillEnv(task="reach", control_mode="joint").features["action"].shape == (13,)
+
+
+def test_objects_obs_type_puts_the_object_poses_in_the_state():
+    from lerobot.envs.utils import env_to_policy_features
+
+    from lerobot_orthoskill_envs.configs import OrthoSkillEnv
+
+    plain = make("pick", obs_type="pixels_agent_pos_env_state")
+    joined = make("pick", obs_type="pixels_agent_pos_objects")
+    a, _ = plain.reset(seed=5)
+    b, _ = joined.reset(seed=5)
+    assert b["agent_pos"].shape == (38,) and joined.observation_space["agent_pos"].shape == (38,)
+    assert np.array_equal(b["agent_pos"], np.concatenate([a["agent_pos"], a["environment_state"]]))
+    assert "environment_state" not in b
+    assert env_to_policy_features(OrthoSkillEnv(task="pick", obs_type="pixels_agent_pos_objects"))["observation.state"].shape == (38,)
+    plain.close()
+    joined.close()

@@ -32,6 +32,13 @@ def test_recorded_datasets_round_trip_with_the_declared_features(recorded):
     assert warmup.meta.total_episodes == 4 and len(warmup.meta.tasks) == 2  # reach + touch
 
 
+def test_objects_datasets_carry_the_object_poses_in_the_state(tmp_path):
+    dataset = record_dataset(tmp_path / "reach", "orthoskill/reach", ["reach"], 1, SIZE, obs_type="pixels_agent_pos_objects", progress=False)
+    frame = dataset[3]
+    assert frame["observation.state"].shape == (38,)
+    assert torch.equal(frame["observation.state"][-16:], frame["observation.environment_state"])
+
+
 def test_bad_requests_write_nothing(recorded, tmp_path):
     with pytest.raises(FileExistsError, match="already exists"):
         record_dataset(recorded / "press", "orthoskill/press", ["press"], 1, SIZE, progress=False)
