@@ -57,3 +57,24 @@ def continual_metrics(success) -> dict[str, float]:
         "auc": area_under_curve(success),
         "final_sr": final_success_rate(success),
     }
+
+
+def over_orderings(matrices: Sequence) -> dict[str, dict[str, float]]:
+    """Each metric as mean and (population) std over the success matrices of several skill orderings."""
+    if not matrices:
+        raise ValueError("no success matrices to summarize")
+    values = [continual_metrics(m) for m in matrices]
+    return {
+        key: {"mean": float(np.mean([v[key] for v in values])), "std": float(np.std([v[key] for v in values]))}
+        for key in values[0]
+    }
+
+
+def routing_confusion(counts) -> np.ndarray:
+    """Row-normalize routing counts: ``counts[i][k]`` = decoder calls on skill ``i``'s episodes sent to expert
+    ``k``. Rows with no calls stay zero."""
+    matrix = np.asarray(counts, dtype=np.float64)
+    if matrix.ndim != 2:
+        raise ValueError(f"routing counts must be a 2-D matrix, got shape {matrix.shape}")
+    totals = matrix.sum(axis=1, keepdims=True)
+    return np.divide(matrix, totals, out=np.zeros_like(matrix), where=totals > 0)

@@ -59,7 +59,8 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     skills = [dict(r, status="learned") for r in meta["skills"]]
     if saved.stage:
         skills.append(dict(saved.stage["record"], status="learned in this checkpoint's run (merged on load; LoRA kept for --resume=true)"))
-    per_skill = d_in * d_out + d_in * n_basis
+    # a frozen decoder (--policy.decoder=frozen) adds nothing per skill
+    per_skill = d_in * d_out + d_in * n_basis if meta["fingerprint"].get("decoder_experts", True) else 0
     return {
         "checkpoint": str(checkpoint),
         "skills": skills,

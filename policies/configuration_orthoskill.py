@@ -86,6 +86,9 @@ class OrthoSkillConfig(PreTrainedConfig):
     grad_data_fraction: float | None = None
     grad_batch_size: int = 8
     grad_seed: int = 0  # which frames the passes read; the training RNG is left untouched
+    # Episodes the passes read (None: all). The policy does not see --dataset.episodes, so when training on a
+    # subset of a dataset pass the same list here too, or G′/G_k would be taken over other skills' episodes.
+    grad_episodes: list[int] | None = None
     # Warn when a role's subspace occupancy (SOR) passes this after a skill: later skills are running out of room.
     sor_warn_limit: float = 0.9
 

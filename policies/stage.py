@@ -71,6 +71,7 @@ class StageData:
                 root=self.meta.root,
                 revision=getattr(self.meta, "revision", None),
                 delta_timestamps=resolve_delta_timestamps(self.config, self.meta),
+                episodes=self.config.grad_episodes,
                 # Image-only datasets decode nothing; naming a backend skips LeRobot's noisy torchcodec probe.
                 video_backend=None if self.meta.video_keys else "pyav",
             )

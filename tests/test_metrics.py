@@ -52,3 +52,24 @@ def test_bad_matrices_are_refused():
         forward_transfer([[1.0, 0.5]])
     with pytest.raises(ValueError, match="non-finite"):
         forward_transfer([[NAN, NAN], [0.5, 0.5]])
+
+
+def test_mean_and_std_over_orderings():
+    from lerobot_orthoskill.metrics import over_orderings
+
+    a = [[1.0, np.nan], [0.5, 1.0]]  # NBT 0.5, Final 0.75
+    b = [[1.0, np.nan], [1.0, 0.5]]  # NBT 0.0, Final 0.75
+    summary = over_orderings([a, b])
+    assert summary["nbt"] == {"mean": 0.25, "std": 0.25}
+    assert summary["final_sr"]["mean"] == 0.75 and summary["final_sr"]["std"] == 0.0
+    with pytest.raises(ValueError):
+        over_orderings([])
+
+
+def test_routing_confusion_rows_are_shares():
+    from lerobot_orthoskill.metrics import routing_confusion
+
+    matrix = routing_confusion([[9, 1], [0, 0]])
+    assert matrix.tolist() == [[0.9, 0.1], [0.0, 0.0]]
+    with pytest.raises(ValueError):
+        routing_confusion([1, 2])

@@ -111,3 +111,17 @@ def test_frozen_decoder_checkpoints_close_and_continue_without_experts(base_dir,
     assert [s.name for s in second.adapter.skills] == ["flip"] and second.adapter.current_skill == "pick"
     with pytest.raises(ValueError, match="'moe' or 'frozen'"):
         OrthoSkillConfig(base_path=str(base_dir), decoder="shared")
+
+
+def test_gradient_passes_read_only_the_given_episodes(tmp_path, base_dir):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_policy_orthoskill.stage import StageData
+    from lerobot_policy_orthoskill.tiny_bases import write_skill_dataset
+
+    write_skill_dataset(tmp_path / "flip", "flip", episodes=3, frames=10)
+    meta = LeRobotDatasetMetadata("orthoskill/flip", root=tmp_path / "flip")
+    every = StageData(OrthoSkillConfig(base_path=str(base_dir), device="cpu"), meta)
+    one = StageData(OrthoSkillConfig(base_path=str(base_dir), device="cpu", grad_episodes=[1]), meta)
+    assert len(every.dataset) == 30 and len(one.dataset) == 10
+    assert {int(one.dataset[i]["episode_index"]) for i in range(len(one.dataset))} == {1}

@@ -16,7 +16,7 @@ def test_readme_has_exactly_two_setup_commands():
     commands = readme_commands()
     assert len(commands) == 2, commands
     install, tests = commands
-    assert 'pip install -e ".[test]"' in install and "orthoskill-demo" in install
+    assert 'pip install -e ".[test]"' in install and "MUJOCO_GL=egl orthoskill-bench" in install
     assert tests.strip() == "python -m pytest -q"
 
 
@@ -24,5 +24,5 @@ def test_ci_runs_the_readme_commands():
     ci = (ROOT / ".ci" / "run").read_text()
     install, tests = readme_commands()
     assert 'python -m pip install -e ".[test]"' in ci
-    assert "\northoskill-demo" in ci
+    assert "\northoskill-bench" in ci and "MUJOCO_GL=egl" in ci
     assert ci.rstrip().endswith(tests.strip())

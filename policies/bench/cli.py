@@ -1,0 +1,106 @@
+"""``orthoskill-bench``: the continual-skill-learning benchmark on the bundled MuJoCo envs, end to end.
+
+    MUJOCO_GL=egl orthoskill-bench                      # the quick preset (2 CPU cores, ~20 min)
+    MUJOCO_GL=egl orthoskill-bench --preset=full        # every method, three orderings (GPU recommended)
+    MUJOCO_GL=egl orthoskill-bench --methods='[orthoskill,seqlora]' --stage_steps=300 --workdir=/tmp/b
+
+Writes ``<report_dir>/report.md``, ``results.json``, PNG plots and ``rollouts.rrd``; prints the main table.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import warnings
+from pathlib import Path
+
+import draccus
+import draccus.utils
+
+from .config import BenchConfig
+
+
+def honesty_notes(summary: dict) -> list[str]:
+    """Plain statements the numbers support, computed (not typed) from the summary."""
+    methods, notes = summary["methods"], []
+    joint = methods.get("joint")
+    if joint is not None:
+        if joint["final_sr"] < 0.8:
+            notes.append(
+                f"- The joint multi-task upper bound reaches {joint['final_sr']:.0%} sim success, below the 80 % this "
+                "benchmark should be sized for: with this preset's demos and steps on a CPU-sized base the policies do not "
+                "learn the skills to completion, so the sim success matrices cannot rank the methods. The held-out "
+                "action-error matrices still measure what each method keeps and forgets; use the `full` preset (GPU) "
+                "for success rates that mean something."
+            )
+        else:
+            notes.append(f"- The joint multi-task upper bound reaches {joint['final_sr']:.0%} sim success.")
+    ours = methods.get("orthoskill")
+    if ours is not None and "metrics" in ours:
+        for name, other in methods.items():
+            if name == "orthoskill" or "metrics" not in other:
+                continue
+            sr = ours["metrics"]["final_sr"]["mean"] - other["metrics"]["final_sr"]["mean"]
+            mse = other["retention"]["final_fvu"]["mean"] - ours["retention"]["final_fvu"]["mean"]
+            rise = other["retention"]["mean_increase"]["mean"] - ours["retention"]["mean_increase"]["mean"]
+            verdict = lambda d, what: f"{'beats' if d > 0 else 'ties' if d == 0 else 'does worse than'} it on {what}"  # noqa: E731
+            notes.append(f"- OrthoSkill vs {other['label']}: {verdict(sr, 'Final SR')} ({sr * 100:+.1f} points), "
+                         f"{verdict(mse, 'final held-out FVU')} ({-mse:+.4g}), {verdict(rise, 'forgetting of old skills (FVU rise)')} ({-rise:+.4g}).")  # fmt: skip
+    return notes
+
+
+def summary_train_minutes(result: dict) -> float:
+    seconds = sum(s["train_seconds"] for chains in result["continual"].values() for c in chains for s in c["stages"])
+    return (seconds + sum(s["train_seconds"] for s in result["single"].values())) / 60
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .report import inference_latency, record_rollouts, summarize, write_report
+    from .run import Pipeline
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    logging.basicConfig(level=logging.WARNING)
+    warnings.filterwarnings("ignore", message=".*torchcodec.*")
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        cfg = draccus.parse(BenchConfig, args=argv)
+    except (ValueError, draccus.utils.ParsingError, draccus.utils.DecodingError) as err:
+        print(f"orthoskill-bench: error: {err}", file=sys.stderr)
+        return 2
+    result = Pipeline(cfg).run()
+    summary = summarize(result)
+    extras: dict = {"cpu_count": os.cpu_count(), "train_minutes": summary_train_minutes(result)}
+    from lerobot_policy_orthoskill.cli import _numel, _shapes
+
+    base = Path(result["base_checkpoint"])
+    extras["base_parameters"] = sum(_numel(s) for s in _shapes(base / "model.safetensors").values())
+    chains = result["continual"].get("orthoskill")
+    cfg.report_dir.mkdir(parents=True, exist_ok=True)
+    if chains:
+        from .evaluate import env_config
+
+        final = Path(chains[0]["stages"][-1]["checkpoint"])
+        extras["latency"] = inference_latency(final, base, env_config(cfg.skills[0], cfg.image_size, cfg.obs_type))
+        extras["latency_skills"] = len(chains[0]["ordering"])
+        if cfg.rerun:
+            record_rollouts(final, chains[0]["ordering"], cfg, cfg.report_dir / "rollouts.rrd")
+            extras["rerun"] = "rollouts.rrd"
+    extras["notes"] = honesty_notes(summary)
+    command = "orthoskill-bench " + " ".join(argv) if argv else "orthoskill-bench"
+    report = write_report(cfg, result, cfg.report_dir, command, extras)
+    print(f"\n{'method':<36}{'Final SR':>10}{'NBT':>8}{'final FVU':>12}{'FVU rise':>10}")
+    for name, entry in summary["methods"].items():
+        if "metrics" in entry:
+            print(f"{entry['label']:<36}{entry['metrics']['final_sr']['mean']:>10.0%}{entry['metrics']['nbt']['mean']:>8.2f}"
+                  f"{entry['retention']['final_fvu']['mean']:>12.4g}{entry['retention']['mean_increase']['mean']:>10.4g}")  # fmt: skip
+        else:
+            print(f"{entry['label']:<36}{entry['final_sr']:>10.0%}{'—':>8}{entry['final_fvu']:>12.4g}{'—':>10}")
+    print("\n".join(extras["notes"]))
+    print(f"\nreport: {report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

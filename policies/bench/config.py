@@ -1,0 +1,152 @@
+"""``orthoskill-bench`` configuration: a draccus dataclass like LeRobot's, with two presets.
+
+Fields left at ``None`` take the preset's value (``--preset=quick`` by default), so
+``orthoskill-bench --preset=full --stage_steps=5000`` changes one thing of a preset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from lerobot_orthoskill_envs.tasks import SKILLS
+
+from .methods import METHODS, resolve
+
+#: Three orderings of the four skills for ``full`` (the paper's real-world order first; the others put a
+#: different skill first and last, as the paper's three simulated orderings do for its three skills).
+ORDERINGS = (("flip", "pick", "push", "press"), ("press", "push", "pick", "flip"), ("pick", "flip", "press", "push"))
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Sized for 2 CPU cores in about 20 minutes, recording included (see the README for the measured time).
+    "quick": {
+        "orderings": [list(ORDERINGS[0])],
+        "methods": ["orthoskill", "keeplora", "seqlora", "peft_osf", "joint", "base"],
+        "obs_type": "pixels_agent_pos_objects",
+        "image_size": 32,
+        "episodes": 16,
+        "heldout_episodes": 3,
+        "warmup_episodes": 16,
+        "warmup_steps": 500,
+        "stage_steps": 150,
+        "batch_size": 8,
+        "lr": 1e-3,
+        "lora_rank": 8,
+        "n_basis": 3,
+        "eval_rollouts": 5,
+        "heldout_frames": 48,
+        "grad_max_batches": 16,
+    },
+    # Every method, the three orderings, more data, steps and rollouts: hours on CPU, a GPU recommended.
+    "full": {
+        "orderings": [list(o) for o in ORDERINGS],
+        "methods": sorted(METHODS),
+        "obs_type": "pixels_agent_pos_objects",
+        "image_size": 64,
+        "episodes": 50,
+        "heldout_episodes": 10,
+        "warmup_episodes": 50,
+        "warmup_steps": 5000,
+        "stage_steps": 3000,
+        "batch_size": 16,
+        "lr": 1e-3,
+        "lora_rank": 16,
+        "n_basis": 3,
+        "eval_rollouts": 20,
+        "heldout_frames": 256,
+        "grad_max_batches": 64,
+    },
+}
+
+
+@dataclass
+class BenchConfig:
+    preset: str = "quick"
+    # Everything the run writes (datasets, checkpoints, evaluations) goes under here, keyed by config hashes,
+    # so a killed run continues where it stopped and a changed setting reruns only what it affects.
+    workdir: Path = Path("outputs/orthoskill-bench")
+    # Where report.md and the plots go (default: <workdir>/report).
+    report_dir: Path | None = None
+    methods: list[str] | None = None
+    orderings: list[list[str]] | None = None
+    # "pixels_agent_pos_objects": both cameras + proprio with the object poses appended (X-VLA reads only
+    # observation.state); "pixels_agent_pos": both cameras + proprio only.
+    obs_type: str | None = None
+    image_size: int | None = None
+    episodes: int | None = None  # training demos per skill
+    heldout_episodes: int | None = None  # held-out demos per skill (offline retention matrix)
+    warmup_episodes: int | None = None  # demos per warm-up task
+    warmup_steps: int | None = None
+    stage_steps: int | None = None  # lerobot-train steps per skill (joint: K × this)
+    batch_size: int | None = None
+    lr: float | None = None
+    lora_rank: int | None = None
+    n_basis: int | None = None
+    eval_rollouts: int | None = None  # sim episodes per (stage, skill)
+    heldout_frames: int | None = None
+    grad_max_batches: int | None = None  # orthoskill's gradient passes
+    seed: int = 0
+    eval_seed: int = 100_000  # first sim seed of the evaluation (disjoint from the demo seeds)
+    device: str = "cpu"
+    rerun: bool = True  # also write a rerun recording of sample rollouts
+    num_workers: int = 1  # lerobot-train dataloader workers per stage
+    jobs: int = 2  # method chains trained at the same time (each stage is its own lerobot-train process)
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        for key, value in PRESETS[self.preset].items():
+            if getattr(self, key) is None:
+                setattr(self, key, value)
+        resolve(self.methods)
+        if not self.orderings:
+            raise ValueError("--orderings needs at least one skill ordering")
+        for ordering in self.orderings:
+            unknown = [s for s in ordering if s not in SKILLS]
+            if unknown or len(set(ordering)) != len(ordering) or not ordering:
+                raise ValueError(f"ordering {ordering} must list distinct skills from {list(SKILLS)}")
+        if len({frozenset(o) for o in self.orderings}) != 1:
+            raise ValueError("every ordering must contain the same skills (they are averaged over)")
+        if self.obs_type not in ("pixels_agent_pos_objects", "pixels_agent_pos"):
+            raise ValueError(f"--obs_type must be pixels_agent_pos_objects or pixels_agent_pos, got {self.obs_type!r}")
+        positive = ("image_size", "episodes", "heldout_episodes", "warmup_episodes", "warmup_steps", "stage_steps",
+                    "batch_size", "lora_rank", "n_basis", "eval_rollouts", "heldout_frames", "grad_max_batches")  # fmt: skip
+        bad = [k for k in positive if getattr(self, k) <= 0]
+        if bad:
+            raise ValueError(f"these settings must be positive: {bad}")
+        self.workdir = Path(self.workdir)
+        if self.report_dir is None:
+            self.report_dir = self.workdir / "report"
+
+    @property
+    def skills(self) -> list[str]:
+        return list(self.orderings[0])
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        return {k: str(v) if isinstance(v, Path) else v for k, v in data.items()}
+
+
+def config_hash(payload: Any) -> str:
+    """A short stable hash of a JSON-able payload (cache keys)."""
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def data_key(cfg: BenchConfig) -> dict[str, Any]:
+    return {"v": 1, "obs_type": cfg.obs_type, "image_size": cfg.image_size, "episodes": cfg.episodes,
+            "heldout": cfg.heldout_episodes, "warmup": cfg.warmup_episodes, "seed": cfg.seed,
+            "skills": sorted(cfg.skills)}  # fmt: skip
+
+
+def base_key(cfg: BenchConfig) -> dict[str, Any]:
+    return {"v": 1, "data": data_key(cfg), "steps": cfg.warmup_steps, "batch": cfg.batch_size, "lr": cfg.lr, "seed": cfg.seed}
+
+
+def training_key(cfg: BenchConfig) -> dict[str, Any]:
+    """What every stage of every method shares."""
+    return {"base": base_key(cfg), "steps": cfg.stage_steps, "batch": cfg.batch_size, "lr": cfg.lr,
+            "rank": cfg.lora_rank, "n_basis": cfg.n_basis, "grad_max_batches": cfg.grad_max_batches, "seed": cfg.seed}  # fmt: skip
+

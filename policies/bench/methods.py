@@ -1,0 +1,78 @@
+"""The compared methods, each a recipe of ``lerobot-train`` arguments per stage.
+
+Every continual method runs the same stages through the same CLI the user runs: stage 1 starts from the warm
+base, stage k from stage k−1's last checkpoint, each on that skill's dataset only (no replay), with the same
+steps, batch, learning-rate schedule, LoRA rank and adapted layers. Only the recipe differs:
+
+============================  =================================================================================
+``orthoskill``                ``--policy.type=orthoskill``, ε_VLM 0.99 / ε_Head 0.9999, MoE decoder (the paper)
+``keeplora``                  the same plugin, unified ε = 0.999 (paper Table 5), frozen decoder (Unified-Frozen)
+``separated_frozen``          ε 0.99 / 0.9999, frozen decoder (ablation)
+``unified_moe``               ε 0.999 / 0.999, MoE decoder (ablation)
+``seqlora``                   LeRobot's ``--peft.method_type=LORA``: one adapter, trained on skill after skill
+``inclora``                   LeRobot's ``--peft.method_type=LORA``: a fresh adapter per skill, merged after it
+``peft_osf``                  LeRobot's ``--peft.method_type=OSF`` (peft's Orthogonal Subspace Fine-tuning)
+``joint``                     not continual: LoRA on all skills' data at once, K × the stage steps (the ceiling)
+``base``                      the warm base alone, no skill training (the floor)
+============================  =================================================================================
+
+EWC (λ = 30 000, Fisher over the stage's data) and O-LoRA (λ = 100) from the paper's Table 5 are not
+implemented yet; :data:`PLANNED` names them so asking for them is a clear error, not a silent skip.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    label: str
+    family: str  # "orthoskill" | "peft" | "joint" | "base"
+    eps_vlm: float | None = None
+    eps_head: float | None = None
+    decoder: str | None = None  # orthoskill: "moe" | "frozen"
+    peft_type: str | None = None  # peft: "LORA" | "OSF"
+    fresh_adapter_per_skill: bool = False  # IncLoRA: merge after each skill, start a new adapter
+
+    @property
+    def continual(self) -> bool:
+        return self.family in ("orthoskill", "peft")
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("orthoskill", "OrthoSkill (Separated-MoE)", "orthoskill", 0.99, 0.9999, "moe"),
+        Method("keeplora", "KeepLoRA (Unified-Frozen)", "orthoskill", 0.999, 0.999, "frozen"),
+        Method("separated_frozen", "Separated-Frozen", "orthoskill", 0.99, 0.9999, "frozen"),
+        Method("unified_moe", "Unified-MoE", "orthoskill", 0.999, 0.999, "moe"),
+        Method("seqlora", "SeqLoRA (peft LORA)", "peft", peft_type="LORA"),
+        Method("inclora", "IncLoRA (fresh LoRA per skill)", "peft", peft_type="LORA", fresh_adapter_per_skill=True),
+        Method("peft_osf", "peft OSF", "peft", peft_type="OSF"),
+        Method("joint", "Joint multi-task (upper bound)", "joint", peft_type="LORA"),
+        Method("base", "Warm base (floor)", "base"),
+    )
+}
+
+#: The paper's baselines not implemented yet (see the module docstring).
+PLANNED = ("ewc", "olora")
+
+#: The paper's ablation table: (threshold, decoder) -> method.
+ABLATION_CELLS = {
+    ("Unified", "Frozen"): "keeplora",
+    ("Separated", "Frozen"): "separated_frozen",
+    ("Unified", "MoE"): "unified_moe",
+    ("Separated", "MoE"): "orthoskill",
+}
+
+
+def resolve(names: list[str]) -> list[Method]:
+    unknown = [n for n in names if n not in METHODS]
+    planned = [n for n in unknown if n in PLANNED]
+    if planned:
+        raise ValueError(f"methods {planned} are planned but not implemented yet; available: {sorted(METHODS)}")
+    if unknown:
+        raise ValueError(f"unknown methods {unknown}; available: {sorted(METHODS)}")
+    return [METHODS[n] for n in names]

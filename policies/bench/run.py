@@ -1,0 +1,203 @@
+"""The benchmark pipeline: demos → warm base → every method's stages → evaluations → metrics → report.
+
+Each step is cached under ``--workdir`` by a hash of the settings it depends on (see :mod:`.config`), and each
+finished piece (dataset, stage, one skill's evaluation) is committed atomically, so a killed run picks up at
+the first unfinished piece. Method chains run ``--jobs`` at a time (each stage is its own ``lerobot-train``
+process); evaluations run one at a time in this process.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from .config import BenchConfig, base_key, config_hash, training_key
+from .data import BenchData, prepare_data
+from .methods import METHODS, Method, resolve
+from .train import adapted_layer_regex, common_args, merge_peft_checkpoint, stage_args, train_stage
+
+logger = logging.getLogger(__name__)
+
+
+def _write_json(path: Path, payload: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=float))
+    tmp.replace(path)
+
+
+def base_features(cfg: BenchConfig):
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_orthoskill_envs.env import state_dim
+
+    image = PolicyFeature(FeatureType.VISUAL, (3, cfg.image_size, cfg.image_size))
+    return {
+        "observation.images.wrist": image,
+        "observation.images.third_person": image,
+        "observation.state": PolicyFeature(FeatureType.STATE, (state_dim(cfg.obs_type),)),
+    }
+
+
+def prepare_base(cfg: BenchConfig, data: BenchData) -> Path:
+    """A small LeRobot X-VLA (random init, local tokenizer), warmed up with plain ``lerobot-train`` on the
+    warm-up tasks — the stand-in for a pretrained base; every method starts from this checkpoint."""
+    from lerobot_policy_orthoskill.tiny_bases import build_tiny_xvla, write_xvla_base
+
+    folder = cfg.workdir / "base" / config_hash(base_key(cfg))
+    init = folder / "init"
+    if not (init / "config.json").exists():
+        policy = build_tiny_xvla(folder, seed=cfg.seed, input_features=base_features(cfg), action_dim=15,
+                                 chunk_size=10, n_action_steps=5, max_state_dim=64)  # fmt: skip
+        partial = init.with_name(".init.partial")
+        write_xvla_base(policy, partial)
+        partial.rename(init)
+    args = [f"--policy.path={init}", *common_args(cfg, data.warmup, folder / "warmup" / "run", cfg.warmup_steps)]
+    record = train_stage(folder / "warmup", args)
+    return Path(record["checkpoint"])
+
+
+# ---------------------------------------------------------------------- evaluation of one checkpoint
+def eval_key(cfg: BenchConfig) -> dict[str, Any]:
+    return {"v": 2, "rollouts": cfg.eval_rollouts, "seed": cfg.eval_seed, "frames": cfg.heldout_frames}
+
+
+def evaluate_checkpoint(cfg: BenchConfig, checkpoint: Path, skills: list[str], data: BenchData, cache: Path,
+                        oracle_experts: dict[str, int] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Sim success and held-out action error of ``checkpoint`` on each of ``skills`` (and, with
+    ``oracle_experts``, sim success with the router replaced by the given expert per skill)."""
+    from .evaluate import heldout_action_error, sim_success
+
+    key = config_hash(eval_key(cfg))
+    result = json.loads(cache.read_text()) if cache.exists() else {}
+    if result.get("key") != key:
+        result = {"key": key, "sim": {}, "heldout_fvu": {}, "oracle": {}}
+    common = {"image_size": cfg.image_size, "obs_type": cfg.obs_type, "device": cfg.device}
+    for skill in skills:
+        if skill not in result["sim"]:
+            result["sim"][skill] = sim_success(checkpoint, skill, rollouts=cfg.eval_rollouts, start_seed=cfg.eval_seed, **common)
+            _write_json(cache, result)
+        if skill not in result["heldout_fvu"]:
+            repo_id, root = data.heldout(skill)
+            result["heldout_fvu"][skill] = heldout_action_error(checkpoint, root, repo_id, task=skill, frames=cfg.heldout_frames, **common)
+            _write_json(cache, result)
+    for skill, expert in (oracle_experts or {}).items():
+        if skill not in result["oracle"]:
+            result["oracle"][skill] = sim_success(checkpoint, skill, rollouts=cfg.eval_rollouts, start_seed=cfg.eval_seed,
+                                                  oracle_expert=expert, **common)  # fmt: skip
+            _write_json(cache, result)
+    return result
+
+
+# ---------------------------------------------------------------------- one method on one ordering
+class Pipeline:
+    def __init__(self, cfg: BenchConfig, progress: bool = True) -> None:
+        self.cfg = cfg
+        self.progress = progress
+        self.eval_lock = threading.Lock()
+        self.runs = cfg.workdir / "runs" / config_hash(training_key(cfg))
+        self.data: BenchData | None = None
+        self.base: Path | None = None
+        self.targets: str | None = None
+        self.bar: tqdm | None = None
+
+    def _tick(self, what: str) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str(what, refresh=False)
+            self.bar.update(1)
+
+    def threads_per_job(self) -> int | None:
+        import os
+
+        jobs = max(1, self.cfg.jobs)
+        return None if jobs == 1 else max(1, (os.cpu_count() or 2) // jobs)
+
+    def chain(self, method: Method, order_index: int, ordering: list[str]) -> dict[str, Any]:
+        cfg, data = self.cfg, self.data
+        folder = self.runs / method.name / f"order{order_index}"
+        stages, previous = [], None
+        for i, skill in enumerate(ordering):
+            stage = folder / f"{i + 1}_{skill}"
+            args = common_args(cfg, data.train(skill), stage / "run", cfg.stage_steps)
+            args += stage_args(cfg, method, skill, previous, self.base, self.targets)
+            record = train_stage(stage, args, self.threads_per_job())
+            checkpoint = Path(record["checkpoint"])
+            oracle = None
+            if method.decoder == "moe" and i == len(ordering) - 1:  # router vs oracle, after the last skill
+                oracle = {s: k for k, s in enumerate(ordering)}
+            with self.eval_lock:
+                evaluation = evaluate_checkpoint(cfg, checkpoint, ordering[: i + 1], data, stage / "eval.json", oracle)
+            stages.append({"skill": skill, "checkpoint": str(checkpoint), "train_seconds": record["seconds"],
+                           "eval": evaluation, "orthoskill": _orthoskill_info(checkpoint)})  # fmt: skip
+            self._tick(f"{method.name} {skill}")
+            previous = merge_peft_checkpoint(checkpoint, stage / "merged") if method.fresh_adapter_per_skill else checkpoint
+        return {"method": method.name, "ordering": ordering, "stages": stages}
+
+    def single(self, method: Method) -> dict[str, Any]:
+        """The joint upper bound (one run on all skills) or the warm base (no run): one evaluation row."""
+        cfg, skills = self.cfg, self.cfg.skills
+        folder = self.runs / method.name
+        if method.family == "joint":
+            args = common_args(cfg, self.data.joint, folder / "run", cfg.stage_steps * len(skills))
+            args += stage_args(cfg, METHODS["seqlora"], "joint", None, self.base, self.targets)
+            record = train_stage(folder, args, self.threads_per_job())
+            checkpoint, seconds = Path(record["checkpoint"]), record["seconds"]
+        else:
+            folder.mkdir(parents=True, exist_ok=True)
+            checkpoint, seconds = self.base, 0.0
+        with self.eval_lock:
+            evaluation = evaluate_checkpoint(cfg, checkpoint, skills, self.data, folder / "eval.json")
+        self._tick(method.name)
+        return {"method": method.name, "checkpoint": str(checkpoint), "train_seconds": seconds, "eval": evaluation}
+
+    def run(self) -> dict[str, Any]:
+        cfg = self.cfg
+        started = time.perf_counter()
+        self.data = prepare_data(cfg, progress=self.progress)
+        self.base = prepare_base(cfg, self.data)
+        self.targets = adapted_layer_regex(self.base)
+        methods = resolve(cfg.methods)
+        jobs = [(m, i, o) for m in methods if m.continual for i, o in enumerate(cfg.orderings)]
+        singles = [m for m in methods if not m.continual]
+        total = sum(len(o) for _, _, o in jobs) + len(singles)
+        results: dict[str, Any] = {"continual": {}, "single": {}}
+        with tqdm(total=total, desc="orthoskill-bench stages", disable=not self.progress) as self.bar:
+            with ThreadPoolExecutor(max_workers=max(1, cfg.jobs)) as pool:
+                futures = {pool.submit(self.chain, m, i, o): (m, i) for m, i, o in jobs}
+                futures.update({pool.submit(self.single, m): (m, None) for m in singles})
+                try:
+                    for future in as_completed(futures):
+                        future.result()  # fail fast: the first error stops the run (finished pieces stay cached)
+                except BaseException:
+                    for pending in futures:
+                        pending.cancel()
+                    raise
+            for future, (method, index) in futures.items():  # in submission order, for a stable report
+                if index is None:
+                    results["single"][method.name] = future.result()
+                else:
+                    results["continual"].setdefault(method.name, []).append(future.result())
+        self.bar = None
+        results["base_checkpoint"] = str(self.base)
+        results["seconds"] = time.perf_counter() - started
+        return results
+
+
+def _orthoskill_info(checkpoint: Path) -> dict[str, Any] | None:
+    if not (checkpoint / "orthoskill_state.json").exists():
+        return None
+    from lerobot_policy_orthoskill.cli import checkpoint_summary
+
+    summary = checkpoint_summary(checkpoint)
+    return {
+        "skills": [{k: r[k] for k in ("name", "index", "added_dims_by_role", "sor_by_role")} for r in summary["skills"]],
+        "floats_per_skill_at_inference": summary["floats_per_skill_at_inference"],
+        "base_parameters": summary["parameters"]["base"],
+        "subspace_basis_floats": summary["subspace_basis_floats"],
+    }

@@ -1,0 +1,114 @@
+"""orthoskill-bench: a tiny end-to-end run (2 skills, few steps and rollouts), its cache, config and protocol."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from lerobot_policy_orthoskill.bench import libero
+from lerobot_policy_orthoskill.bench.cli import main
+from lerobot_policy_orthoskill.bench.config import PRESETS, BenchConfig
+from lerobot_policy_orthoskill.bench.methods import METHODS
+
+TINY = ["--orderings=[[press,push]]", "--methods=[orthoskill,keeplora,seqlora,joint,base]", "--episodes=2",
+        "--heldout_episodes=1", "--warmup_episodes=2", "--warmup_steps=6", "--stage_steps=6", "--eval_rollouts=2",
+        "--heldout_frames=6", "--grad_max_batches=2", "--jobs=2"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("bench")
+    assert main([f"--workdir={workdir}", *TINY]) == 0
+    return workdir
+
+
+def results(workdir):
+    return json.loads((workdir / "report" / "results.json").read_text())
+
+
+def test_the_run_writes_the_report_the_plots_and_a_rerun_recording(bench):
+    report = (bench / "report" / "report.md").read_text()
+    for section in ("## Main table", "## Ablation", "## Thresholds and subspace occupancy", "## Router", "## Footprint and latency"):
+        assert section in report, section
+    for name in ("success_matrices.png", "retention_matrices.png", "average_over_stages.png", "sor_curves.png",
+                 "routing_confusion.png", "rollouts.rrd"):  # fmt: skip
+        assert (bench / "report" / name).stat().st_size > 0, name
+    assert "OrthoSkill vs SeqLoRA" in report  # the verdicts are computed and written
+
+
+def test_matrices_have_the_paper_layout(bench):
+    summary = results(bench)["summary"]["methods"]
+    assert set(summary) == {"orthoskill", "keeplora", "seqlora", "joint", "base"}
+    for name in ("orthoskill", "keeplora", "seqlora"):
+        for key in ("success_matrices", "retention_matrices"):
+            (matrix,) = summary[name][key]
+            matrix = np.asarray(matrix, dtype=float)
+            assert matrix.shape == (2, 2) and math.isnan(matrix[0, 1]), (name, key)
+            assert np.isfinite(matrix[np.tril_indices(2)]).all()
+        assert set(summary[name]["metrics"]) == {"fwt", "nbt", "auc", "final_sr"}
+    confusion = np.asarray(summary["orthoskill"]["routing_confusion"][0])
+    assert confusion.shape == (2, 2) and np.allclose(confusion.sum(axis=1), 1.0)
+    assert summary["orthoskill"]["floats_per_skill"] > 0 and "routing_confusion" not in summary["keeplora"]
+    sor = summary["orthoskill"]["sor_curves"][0]
+    assert set(sor) == {"vlm", "action_head"} and all(len(v) == 2 for v in sor.values())
+    assert sor["vlm"][1] >= sor["vlm"][0]  # bases only grow
+    assert set(summary["joint"]["per_skill_sr"]) == {"press", "push"}
+
+
+def test_a_second_run_reuses_everything_and_a_lost_stage_is_redone(bench):
+    stage = next((bench / "runs").glob("*/seqlora/order0/2_push"))
+    kept = {p: p.stat().st_mtime for p in (bench / "runs").rglob("stage.json") if p.parent != stage}
+    (stage / "stage.json").unlink()  # as if the run was killed during this stage
+    assert main([f"--workdir={bench}", *TINY]) == 0
+    assert (stage / "stage.json").exists()
+    assert all(p.stat().st_mtime == t for p, t in kept.items())
+
+
+def test_config_presets_and_errors():
+    quick = BenchConfig()
+    assert quick.preset == "quick" and {"orthoskill", "keeplora", "seqlora", "peft_osf", "joint"} <= set(quick.methods)
+    assert len(quick.orderings) == 1 and len(BenchConfig(preset="full").orderings) == 3
+    assert set(BenchConfig(preset="full").methods) == set(METHODS)
+    assert BenchConfig(stage_steps=7).stage_steps == 7 and BenchConfig().stage_steps == PRESETS["quick"]["stage_steps"]
+    with pytest.raises(ValueError, match="--preset"):
+        BenchConfig(preset="huge")
+    with pytest.raises(ValueError, match="planned but not implemented"):
+        BenchConfig(methods=["orthoskill", "ewc"])
+    with pytest.raises(ValueError, match="unknown methods"):
+        BenchConfig(methods=["lora++"])
+    with pytest.raises(ValueError, match="distinct skills"):
+        BenchConfig(orderings=[["flip", "flip"]])
+    with pytest.raises(ValueError, match="same skills"):
+        BenchConfig(orderings=[["flip", "pick"], ["flip", "push"]])
+    assert main(["--preset=huge"]) == 2
+
+
+def test_osf_runs_through_lerobot_train_without_lora_keys():
+    from lerobot.policies.pretrained import PreTrainedPolicy
+    from peft import PeftType
+
+    from lerobot_policy_orthoskill.bench.lerobot_train_compat import drop_foreign_peft_keys
+
+    overrides = {"method_type": "OSF", "r": 16, "target_modules": "x", "lora_alpha": None}
+    drop_foreign_peft_keys()
+    osf = PreTrainedPolicy._preprocess_peft_cli_overrides(None, overrides, PeftType.OSF)
+    lora = PreTrainedPolicy._preprocess_peft_cli_overrides(None, overrides, PeftType.LORA)
+    assert "r" not in osf and osf["target_modules"] == "x" and lora["r"] == 16
+
+
+def test_libero_protocol_is_the_papers():
+    assert {g: len(t) for g, t in libero.SKILL_GROUPS.items()} == {"OpenClose": 4, "PickPlace": 4, "Turn": 2}
+    instructions = [t for tasks in libero.SKILL_GROUPS.values() for t in tasks]
+    assert len(set(instructions)) == 10
+    assert libero.ORDERINGS[0] == ("OpenClose", "PickPlace", "Turn") and len(set(libero.ORDERINGS)) == 3
+    assert all(sorted(o) == sorted(libero.SKILL_GROUPS) for o in libero.ORDERINGS)
+    episodes = [(0, ["Turn on the stove"]), (1, ["open the microwave"]), (2, ["turn off  the stove"]), (3, ["put the bowl on the stove"])]
+    assert libero.episodes_for(episodes, "Turn") == [0, 2] and libero.episodes_for(episodes, "OpenClose") == [1]
+    with pytest.raises(ValueError, match="unknown skill group"):
+        libero.episodes_for(episodes, "Pour")
+    commands = libero.stage_commands(libero.ORDERINGS[0], "lib/ds", "base", {"OpenClose": [1], "PickPlace": [5], "Turn": [0, 2]})
+    assert "--policy.type=orthoskill" in commands[0] and "--policy.grad_episodes=[0,2]" in commands[2]
+    assert "--policy.path=out/libero/OpenClose-PickPlace-Turn/PickPlace/checkpoints/last/pretrained_model" in commands[2]
