@@ -76,7 +76,7 @@ def record_dataset(
         use_videos=False, image_writer_threads=4,
     )  # fmt: skip
     try:
-        bar = tqdm(total=episodes_per_task * len(tasks), desc=f"recording {repo_id}", disable=not progress)
+        bar = tqdm(total=episodes_per_task * len(tasks), desc=f"recording {repo_id}", **({} if progress else {"disable": True}))
         for task in tasks:
             env = gym.make(lerobot_orthoskill_envs.gym_id(task), image_size=image_size, obs_type=obs_type)
             kept = 0

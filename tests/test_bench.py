@@ -7,13 +7,12 @@ import math
 
 import numpy as np
 import pytest
-
 from lerobot_policy_orthoskill.bench import libero
 from lerobot_policy_orthoskill.bench.cli import main
 from lerobot_policy_orthoskill.bench.config import PRESETS, BenchConfig
 from lerobot_policy_orthoskill.bench.methods import METHODS
 
-TINY = ["--orderings=[[press,push]]", "--methods=[orthoskill,keeplora,seqlora,joint,base]", "--episodes=2",
+TINY = ["--orderings=[[press,push]]", "--methods=[orthoskill,keeplora,seqlora,ewc,olora,joint,base]", "--episodes=2",
         "--heldout_episodes=1", "--warmup_episodes=2", "--warmup_steps=6", "--stage_steps=6", "--eval_rollouts=2",
         "--heldout_frames=6", "--grad_max_batches=2", "--jobs=2"]  # fmt: skip
 
@@ -41,8 +40,8 @@ def test_the_run_writes_the_report_the_plots_and_a_rerun_recording(bench):
 
 def test_matrices_have_the_paper_layout(bench):
     summary = results(bench)["summary"]["methods"]
-    assert set(summary) == {"orthoskill", "keeplora", "seqlora", "joint", "base"}
-    for name in ("orthoskill", "keeplora", "seqlora"):
+    assert set(summary) == {"orthoskill", "keeplora", "seqlora", "ewc", "olora", "joint", "base"}
+    for name in ("orthoskill", "keeplora", "seqlora", "ewc", "olora"):
         for key in ("success_matrices", "retention_matrices"):
             (matrix,) = summary[name][key]
             matrix = np.asarray(matrix, dtype=float)
@@ -75,8 +74,6 @@ def test_config_presets_and_errors():
     assert BenchConfig(stage_steps=7).stage_steps == 7 and BenchConfig().stage_steps == PRESETS["quick"]["stage_steps"]
     with pytest.raises(ValueError, match="--preset"):
         BenchConfig(preset="huge")
-    with pytest.raises(ValueError, match="planned but not implemented"):
-        BenchConfig(methods=["orthoskill", "ewc"])
     with pytest.raises(ValueError, match="unknown methods"):
         BenchConfig(methods=["lora++"])
     with pytest.raises(ValueError, match="distinct skills"):
@@ -88,9 +85,8 @@ def test_config_presets_and_errors():
 
 def test_osf_runs_through_lerobot_train_without_lora_keys():
     from lerobot.policies.pretrained import PreTrainedPolicy
-    from peft import PeftType
-
     from lerobot_policy_orthoskill.bench.lerobot_train_compat import drop_foreign_peft_keys
+    from peft import PeftType
 
     overrides = {"method_type": "OSF", "r": 16, "target_modules": "x", "lora_alpha": None}
     drop_foreign_peft_keys()
@@ -112,3 +108,36 @@ def test_libero_protocol_is_the_papers():
     commands = libero.stage_commands(libero.ORDERINGS[0], "lib/ds", "base", {"OpenClose": [1], "PickPlace": [5], "Turn": [0, 2]})
     assert "--policy.type=orthoskill" in commands[0] and "--policy.grad_episodes=[0,2]" in commands[2]
     assert "--policy.path=out/libero/OpenClose-PickPlace-Turn/PickPlace/checkpoints/last/pretrained_model" in commands[2]
+
+
+def test_the_regularizer_states_are_written_and_read_by_the_next_stage(bench):
+    from safetensors.torch import load_file
+
+    ewc = load_file(next((bench / "runs").glob("*/ewc/order0/1_press")) / "regularizer.safetensors")
+    olora = load_file(next((bench / "runs").glob("*/olora/order0/2_push")) / "regularizer.safetensors")
+    fisher = [k for k in ewc if k.startswith("fisher/")]
+    assert fisher and all(f"anchor/{k[7:]}" in ewc for k in fisher) and all(bool((ewc[k] >= 0).all()) for k in fisher)
+    past = [k for k in olora if k.startswith("past_A/")]
+    assert past and all(olora[k].shape[0] == 2 * 8 for k in past)  # two skills' A, rank 8 each
+    second = json.loads((next((bench / "runs").glob("*/ewc/order0/2_push")) / "stage.json").read_text())
+    assert second["entry"] == "lerobot_policy_orthoskill.bench.regularizers"
+    assert second["env"]["ORTHOSKILL_BENCH_REGULARIZER_STATE"].endswith("1_press/regularizer.safetensors")
+
+
+def test_penalties_vanish_at_the_anchor_and_grow_away_from_it():
+    import torch
+    from lerobot_policy_orthoskill.bench import regularizers as reg
+
+    assert reg.lora_key("base_model.model.vlm.q.lora_A.default.weight") == "vlm.q.lora_A.weight"
+    assert reg.lora_key("base_model.model.vlm.q.lora_B.weight") == "vlm.q.lora_B.weight"
+    theta = {"l.lora_A.weight": torch.ones(2, 4), "l.lora_B.weight": torch.ones(4, 2)}
+    state = {f"fisher/{k}": torch.full_like(v, 2.0) for k, v in theta.items()} | {f"anchor/{k}": v.clone() for k, v in theta.items()}
+    assert float(reg.penalty("ewc", theta, state, 10.0)) == 0.0
+    moved = {k: v + 0.5 for k, v in theta.items()}
+    assert float(reg.penalty("ewc", moved, state, 10.0)) == pytest.approx(0.5 * 10 * 2 * 0.25 * 16)
+    past = {"past_A/l.lora_A.weight": torch.eye(4)[:2]}  # rows e0, e1
+    orthogonal = {"l.lora_A.weight": torch.eye(4)[2:]}
+    assert float(reg.penalty("olora", orthogonal, past, 100.0)) == 0.0
+    assert float(reg.penalty("olora", {"l.lora_A.weight": torch.eye(4)[:2]}, past, 100.0)) == pytest.approx(200.0)
+    with pytest.raises(ValueError, match="unknown regularizer"):
+        reg.penalty("l2", theta, state, 1.0)

@@ -44,7 +44,7 @@ def honesty_notes(summary: dict) -> list[str]:
             sr = ours["metrics"]["final_sr"]["mean"] - other["metrics"]["final_sr"]["mean"]
             mse = other["retention"]["final_fvu"]["mean"] - ours["retention"]["final_fvu"]["mean"]
             rise = other["retention"]["mean_increase"]["mean"] - ours["retention"]["mean_increase"]["mean"]
-            verdict = lambda d, what: f"{'beats' if d > 0 else 'ties' if d == 0 else 'does worse than'} it on {what}"  # noqa: E731
+            verdict = lambda d, what: f"{'beats' if d > 0 else 'ties' if d == 0 else 'does worse than'} it on {what}"
             notes.append(f"- OrthoSkill vs {other['label']}: {verdict(sr, 'Final SR')} ({sr * 100:+.1f} points), "
                          f"{verdict(mse, 'final held-out FVU')} ({-mse:+.4g}), {verdict(rise, 'forgetting of old skills (FVU rise)')} ({-rise:+.4g}).")  # fmt: skip
     return notes
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     command = "orthoskill-bench " + " ".join(argv) if argv else "orthoskill-bench"
     report = write_report(cfg, result, cfg.report_dir, command, extras)
     print(f"\n{'method':<36}{'Final SR':>10}{'NBT':>8}{'final FVU':>12}{'FVU rise':>10}")
-    for name, entry in summary["methods"].items():
+    for entry in summary["methods"].values():
         if "metrics" in entry:
             print(f"{entry['label']:<36}{entry['metrics']['final_sr']['mean']:>10.0%}{entry['metrics']['nbt']['mean']:>8.2f}"
                   f"{entry['retention']['final_fvu']['mean']:>12.4g}{entry['retention']['mean_increase']['mean']:>10.4g}")  # fmt: skip

@@ -117,7 +117,8 @@ class BenchConfig:
         bad = [k for k in positive if getattr(self, k) <= 0]
         if bad:
             raise ValueError(f"these settings must be positive: {bad}")
-        self.workdir = Path(self.workdir)
+        # absolute: the saved base config and every stage's arguments hold paths under it
+        self.workdir = Path(self.workdir).resolve()
         if self.report_dir is None:
             self.report_dir = self.workdir / "report"
 

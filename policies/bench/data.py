@@ -46,7 +46,6 @@ def _fresh(path: Path) -> Path:
 def prepare_data(cfg: BenchConfig, progress: bool = True) -> BenchData:
     from lerobot.datasets.dataset_tools import merge_datasets, split_dataset
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     from lerobot_orthoskill_envs.record import record_dataset
 
     data = BenchData(cfg.workdir / "data" / config_hash(data_key(cfg)))

@@ -72,6 +72,10 @@ def sim_success(
     experts: list[int] = []
     with contextlib.ExitStack() as stack:
         stack.enter_context(torch.no_grad())
+        # the policy's sampling noise comes from torch's global RNG: seed it, so a cell's result depends on the
+        # checkpoint and the seeds only, not on what this process evaluated before
+        stack.enter_context(torch.random.fork_rng())
+        torch.manual_seed(start_seed)
         log = None
         if adapter is not None:
             if oracle_expert is not None:

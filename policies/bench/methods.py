@@ -12,12 +12,13 @@ steps, batch, learning-rate schedule, LoRA rank and adapted layers. Only the rec
 ``seqlora``                   LeRobot's ``--peft.method_type=LORA``: one adapter, trained on skill after skill
 ``inclora``                   LeRobot's ``--peft.method_type=LORA``: a fresh adapter per skill, merged after it
 ``peft_osf``                  LeRobot's ``--peft.method_type=OSF`` (peft's Orthogonal Subspace Fine-tuning)
+``ewc``                       SeqLoRA + EWC penalty (λ 30 000, Fisher over the stage's data; :mod:`.regularizers`)
+``olora``                     IncLoRA + O-LoRA orthogonality loss on the ``A`` matrices (λ 100)
 ``joint``                     not continual: LoRA on all skills' data at once, K × the stage steps (the ceiling)
 ``base``                      the warm base alone, no skill training (the floor)
 ============================  =================================================================================
 
-EWC (λ = 30 000, Fisher over the stage's data) and O-LoRA (λ = 100) from the paper's Table 5 are not
-implemented yet; :data:`PLANNED` names them so asking for them is a clear error, not a silent skip.
+λ values follow the paper's Table 5; KeepLoRA's ε = 0.999 too.
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ class Method:
     decoder: str | None = None  # orthoskill: "moe" | "frozen"
     peft_type: str | None = None  # peft: "LORA" | "OSF"
     fresh_adapter_per_skill: bool = False  # IncLoRA: merge after each skill, start a new adapter
+    regularizer: str | None = None  # "ewc" | "olora" (see .regularizers)
+    reg_lambda: float | None = None
 
     @property
     def continual(self) -> bool:
@@ -51,13 +54,13 @@ METHODS: dict[str, Method] = {
         Method("seqlora", "SeqLoRA (peft LORA)", "peft", peft_type="LORA"),
         Method("inclora", "IncLoRA (fresh LoRA per skill)", "peft", peft_type="LORA", fresh_adapter_per_skill=True),
         Method("peft_osf", "peft OSF", "peft", peft_type="OSF"),
+        Method("ewc", "EWC (on SeqLoRA)", "peft", peft_type="LORA", regularizer="ewc", reg_lambda=30_000.0),
+        Method("olora", "O-LoRA (on IncLoRA)", "peft", peft_type="LORA", fresh_adapter_per_skill=True,
+               regularizer="olora", reg_lambda=100.0),
         Method("joint", "Joint multi-task (upper bound)", "joint", peft_type="LORA"),
         Method("base", "Warm base (floor)", "base"),
     )
 }
-
-#: The paper's baselines not implemented yet (see the module docstring).
-PLANNED = ("ewc", "olora")
 
 #: The paper's ablation table: (threshold, decoder) -> method.
 ABLATION_CELLS = {
@@ -70,9 +73,6 @@ ABLATION_CELLS = {
 
 def resolve(names: list[str]) -> list[Method]:
     unknown = [n for n in names if n not in METHODS]
-    planned = [n for n in unknown if n in PLANNED]
-    if planned:
-        raise ValueError(f"methods {planned} are planned but not implemented yet; available: {sorted(METHODS)}")
     if unknown:
         raise ValueError(f"unknown methods {unknown}; available: {sorted(METHODS)}")
     return [METHODS[n] for n in names]

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_orthoskill.metrics import continual_metrics, over_orderings, routing_confusion
+from lerobot_orthoskill.metrics import over_orderings, routing_confusion
 
 from .config import BenchConfig
 from .methods import ABLATION_CELLS, METHODS
@@ -280,7 +280,7 @@ def _pm(entry: dict[str, float], percent: bool = False) -> str:
 def _matrix_table(matrix: list[list[float]], order: list[str], fmt: str) -> list[str]:
     lines = ["| after stage | " + " | ".join(order) + " |", "|---" * (len(order) + 1) + "|"]
     for i, row in enumerate(matrix):
-        cells = [fmt.format(v) if v == v else "—" for v in row]
+        cells = [fmt.format(v) if not math.isnan(v) else "—" for v in row]
         lines.append(f"| {i + 1}: {order[i]} | " + " | ".join(cells) + " |")
     return lines
 
@@ -317,7 +317,7 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
                          f"{r['final_fvu']['mean']:.3f} | {r['mean_increase']['mean']:+.3f} |")  # fmt: skip
     for name, entry in methods.items():
         if "final_sr" in entry:
-            lines.append(f"| {entry['label']} | — | — | — | {100 * entry['final_sr']:.2f} | {entry['final_fvu']:.4g} | — |")
+            lines.append(f"| {entry['label']} | — | — | — | {100 * entry['final_sr']:.2f} | {entry['final_fvu']:.3f} | — |")
     lines += ["", "FWT, NBT, AUC and Final SR are the paper's definitions (`lerobot_orthoskill.metrics`) on the sim success "
               "matrix. The last two columns come from the offline retention matrix: the held-out action error as the fraction "
               "of the expert actions' variance left unexplained (FVU; 0 exact, 1 = predicting their mean) — its last row's "

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -18,6 +19,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from . import regularizers
 from .config import BenchConfig, base_key, config_hash, training_key
 from .data import BenchData, prepare_data
 from .methods import METHODS, Method, resolve
@@ -34,7 +36,6 @@ def _write_json(path: Path, payload: Any) -> None:
 
 def base_features(cfg: BenchConfig):
     from lerobot.configs import FeatureType, PolicyFeature
-
     from lerobot_orthoskill_envs.env import state_dim
 
     image = PolicyFeature(FeatureType.VISUAL, (3, cfg.image_size, cfg.image_size))
@@ -65,7 +66,7 @@ def prepare_base(cfg: BenchConfig, data: BenchData) -> Path:
 
 # ---------------------------------------------------------------------- evaluation of one checkpoint
 def eval_key(cfg: BenchConfig) -> dict[str, Any]:
-    return {"v": 2, "rollouts": cfg.eval_rollouts, "seed": cfg.eval_seed, "frames": cfg.heldout_frames}
+    return {"v": 3, "rollouts": cfg.eval_rollouts, "seed": cfg.eval_seed, "frames": cfg.heldout_frames}
 
 
 def evaluate_checkpoint(cfg: BenchConfig, checkpoint: Path, skills: list[str], data: BenchData, cache: Path,
@@ -113,8 +114,6 @@ class Pipeline:
             self.bar.update(1)
 
     def threads_per_job(self) -> int | None:
-        import os
-
         jobs = max(1, self.cfg.jobs)
         return None if jobs == 1 else max(1, (os.cpu_count() or 2) // jobs)
 
@@ -126,8 +125,16 @@ class Pipeline:
             stage = folder / f"{i + 1}_{skill}"
             args = common_args(cfg, data.train(skill), stage / "run", cfg.stage_steps)
             args += stage_args(cfg, method, skill, previous, self.base, self.targets)
-            record = train_stage(stage, args, self.threads_per_job())
+            extra_env = None
+            if method.regularizer:
+                past = folder / f"{i}_{ordering[i - 1]}" / regularizers.STATE_FILE if i else None
+                extra_env = {regularizers.ENV_KIND: method.regularizer, regularizers.ENV_STATE: str(past or ""),
+                             regularizers.ENV_LAMBDA: str(method.reg_lambda)}  # fmt: skip
+            record = train_stage(stage, args, self.threads_per_job(), extra_env)
             checkpoint = Path(record["checkpoint"])
+            if method.regularizer and not (stage / regularizers.STATE_FILE).exists():
+                with self.eval_lock:  # torch work in this process, like the evaluations
+                    self.update_regularizer(method.regularizer, past, checkpoint, skill, stage / regularizers.STATE_FILE)
             oracle = None
             if method.decoder == "moe" and i == len(ordering) - 1:  # router vs oracle, after the last skill
                 oracle = {s: k for k, s in enumerate(ordering)}
@@ -138,6 +145,18 @@ class Pipeline:
             self._tick(f"{method.name} {skill}")
             previous = merge_peft_checkpoint(checkpoint, stage / "merged") if method.fresh_adapter_per_skill else checkpoint
         return {"method": method.name, "ordering": ordering, "stages": stages}
+
+    def update_regularizer(self, kind: str, past: Path | None, checkpoint: Path, skill: str, out: Path) -> None:
+        """Write the EWC / O-LoRA state after a stage (the next stage's penalty reads it)."""
+        previous = regularizers.read_state(past)
+        if kind == "olora":
+            regularizers.write_state(out, regularizers.olora_state(previous, checkpoint))
+            return
+        from .evaluate import env_config, load_policy
+
+        policy, pre, _ = load_policy(checkpoint, env_config(skill, self.cfg.image_size, self.cfg.obs_type), self.cfg.device)
+        batches = stage_batches(self.cfg, checkpoint, self.data.train(skill), pre)
+        regularizers.write_state(out, regularizers.ewc_state(previous, policy, batches, seed=self.cfg.seed))
 
     def single(self, method: Method) -> dict[str, Any]:
         """The joint upper bound (one run on all skills) or the warm base (no run): one evaluation row."""
@@ -156,9 +175,23 @@ class Pipeline:
         self._tick(method.name)
         return {"method": method.name, "checkpoint": str(checkpoint), "train_seconds": seconds, "eval": evaluation}
 
+    @staticmethod
+    def preload() -> None:
+        """Import what the worker threads use before they start: a module's first import racing in two
+        threads is a classic source of half-initialized-module errors."""
+        import lerobot.envs.factory
+        import lerobot.policies.factory
+        import lerobot.scripts.lerobot_eval  # noqa: F401
+        import lerobot_policy_orthoskill.cli
+        import lerobot_policy_orthoskill.modeling_orthoskill  # noqa: F401
+        import peft  # noqa: F401
+
+        from . import evaluate  # noqa: F401
+
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
         started = time.perf_counter()
+        self.preload()
         self.data = prepare_data(cfg, progress=self.progress)
         self.base = prepare_base(cfg, self.data)
         self.targets = adapted_layer_regex(self.base)
@@ -167,7 +200,7 @@ class Pipeline:
         singles = [m for m in methods if not m.continual]
         total = sum(len(o) for _, _, o in jobs) + len(singles)
         results: dict[str, Any] = {"continual": {}, "single": {}}
-        with tqdm(total=total, desc="orthoskill-bench stages", disable=not self.progress) as self.bar:
+        with tqdm(total=total, desc="orthoskill-bench stages", **({} if self.progress else {"disable": True})) as self.bar:
             with ThreadPoolExecutor(max_workers=max(1, cfg.jobs)) as pool:
                 futures = {pool.submit(self.chain, m, i, o): (m, i) for m, i, o in jobs}
                 futures.update({pool.submit(self.single, m): (m, None) for m in singles})
@@ -187,6 +220,25 @@ class Pipeline:
         results["base_checkpoint"] = str(self.base)
         results["seconds"] = time.perf_counter() - started
         return results
+
+
+def stage_batches(cfg: BenchConfig, checkpoint: Path, dataset: tuple[str, Path], preprocessor) -> list[dict]:
+    """``grad_max_batches`` preprocessed training batches of a stage's dataset (fixed frames from the seed),
+    the data orthoskill's gradient passes read too."""
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from torch.utils.data import default_collate
+
+    repo_id, root = dataset
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    policy_cfg = PreTrainedConfig.from_pretrained(checkpoint)
+    frames = LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(policy_cfg, meta))
+    order = torch.randperm(len(frames), generator=torch.Generator().manual_seed(cfg.seed)).tolist()
+    size = max(1, min(cfg.batch_size, len(frames)))
+    count = max(1, min(cfg.grad_max_batches, len(frames) // size))
+    return [preprocessor(default_collate([frames[i] for i in order[b * size : (b + 1) * size]])) for b in range(count)]
 
 
 def _orthoskill_info(checkpoint: Path) -> dict[str, Any] | None:

@@ -21,6 +21,8 @@ from .methods import Method
 LEROBOT_TRAIN = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
 # Non-LoRA PEFT methods need the compat entry point on LeRobot 0.6.1 (see lerobot_train_compat).
 LEROBOT_TRAIN_COMPAT = [sys.executable, "-m", "lerobot_policy_orthoskill.bench.lerobot_train_compat"]
+# EWC / O-LoRA stages: the same main plus the method's penalty (see regularizers).
+LEROBOT_TRAIN_REGULARIZED = [sys.executable, "-m", "lerobot_policy_orthoskill.bench.regularizers"]
 PROCESSOR_FILES = ("policy_preprocessor", "policy_postprocessor")
 
 
@@ -36,9 +38,9 @@ def adapted_layer_regex(base: Path) -> str:
     """The layers orthoskill adapts on this base (VLM + ActionHead, both dims ≥ hidden), as one regex for
     ``--peft.target_modules``, so the LoRA baselines adapt exactly the same layers."""
     from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+    from lerobot_policy_orthoskill.role_maps import resolve_roles
 
     from lerobot_orthoskill.roles import discover_layers
-    from lerobot_policy_orthoskill.role_maps import resolve_roles
 
     policy = XVLAPolicy.from_pretrained(base)
     role_map, min_dim = resolve_roles("xvla", policy)
@@ -75,20 +77,24 @@ def stage_args(cfg: BenchConfig, method: Method, skill: str, previous: Path | No
     return [f"--policy.path={previous or base}", *peft]
 
 
-def run_lerobot_train(args: list[str], log: Path, threads: int | None = None) -> None:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "WANDB_MODE": "disabled"}
+def run_lerobot_train(args: list[str], log: Path, threads: int | None = None, extra_env: dict[str, str] | None = None) -> str:
+    """Run one lerobot-train stage; returns the entry module that ran it."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "WANDB_MODE": "disabled", **(extra_env or {})}
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
     needs_compat = any(a.startswith("--peft.method_type=") and a.split("=", 1)[1].upper() != "LORA" for a in args)
     command = LEROBOT_TRAIN_COMPAT if needs_compat else LEROBOT_TRAIN
+    if extra_env:
+        command = LEROBOT_TRAIN_REGULARIZED
     with log.open("w") as out:
-        result = subprocess.run([*command, *args], stdout=out, stderr=subprocess.STDOUT, env=env)
+        result = subprocess.run([*command, *args], stdout=out, stderr=subprocess.STDOUT, env=env, check=False)
     if result.returncode != 0:
         tail = log.read_text()[-4000:]
         raise StageFailed(f"lerobot-train failed ({result.returncode}); log {log}:\n{tail}")
+    return command[-1]
 
 
-def train_stage(folder: Path, args: list[str], threads: int | None = None) -> dict:
+def train_stage(folder: Path, args: list[str], threads: int | None = None, extra_env: dict[str, str] | None = None) -> dict:
     """Run one stage into ``folder`` unless it already finished; returns its ``stage.json``."""
     marker = folder / "stage.json"
     if marker.exists():
@@ -96,8 +102,9 @@ def train_stage(folder: Path, args: list[str], threads: int | None = None) -> di
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
     started = time.perf_counter()
-    run_lerobot_train(args, folder / "train.log", threads)
-    record = {"args": args, "seconds": time.perf_counter() - started, "checkpoint": str(last_checkpoint(folder / "run"))}
+    entry = run_lerobot_train(args, folder / "train.log", threads, extra_env)
+    record = {"entry": entry, "args": args, "env": extra_env or {}, "seconds": time.perf_counter() - started,
+              "checkpoint": str(last_checkpoint(folder / "run"))}  # fmt: skip
     tmp = marker.with_suffix(".tmp")
     tmp.write_text(json.dumps(record, indent=2))
     tmp.replace(marker)
