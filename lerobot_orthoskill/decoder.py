@@ -118,6 +118,11 @@ class FeatureAwareMoEDecoder(nn.Module):
         self._oracle: Tensor | None = None
         self.last_decision: RoutingDecision | None = None
         self.routing_log: list[RoutingDecision] | None = None
+        self._routing_cache: tuple | None = None
+
+    def _apply(self, fn, *args, **kwargs):
+        self._routing_cache = None  # .to() / .cuda() / .half() make new buffers
+        return super()._apply(fn, *args, **kwargs)
 
     @property
     def num_experts(self) -> int:
@@ -133,6 +138,7 @@ class FeatureAwareMoEDecoder(nn.Module):
         self.experts.append(nn.Parameter(torch.zeros(self.out_features, self.in_features, dtype=dtype, device=device)))
         self.routing_bases = torch.cat([self.routing_bases, self.routing_bases.new_zeros(1, *self.routing_bases.shape[1:])])
         self.has_routing_basis = torch.cat([self.has_routing_basis, self.has_routing_basis.new_zeros(1)])
+        self._routing_cache = None
         return self.num_experts - 1
 
     def expert_gradient_target(self, index: int) -> nn.Parameter:
@@ -186,14 +192,31 @@ class FeatureAwareMoEDecoder(nn.Module):
             return RoutingDecision(ids, None, forced=True)
         if self.active_expert is not None:
             return RoutingDecision(torch.full((batch,), self.active_expert, dtype=torch.long, device=device), None, True)
-        bound = torch.nonzero(self.has_routing_basis).flatten()
+        bound, flat = self._routing_matrix()
         if bound.numel() == 0:
             raise RuntimeError(
                 "no decoder expert has a routing basis yet: set `active_expert` (training) or finish the skill "
                 "(bind_routing_basis) before routing"
             )
-        energies = routing_energies(features, self.routing_bases[bound])
+        x = features.to(torch.float32)
+        x = x.unsqueeze(1) if x.ndim == 2 else x
+        # one matmul against all bound bases side by side: (B, T, d) @ (d, K·n)
+        energies = (x @ flat).view(*x.shape[:2], bound.numel(), self.n_basis).square().sum(dim=(-1, 1))
         return RoutingDecision(bound[energies.argmax(dim=-1)], energies, forced=False)
+
+    def _routing_matrix(self) -> tuple[Tensor, Tensor]:
+        """(indices of experts with a routing basis, their bases side by side as one (d, K·n) float32 matrix),
+        cached until the bases change: in-place writes (set_routing_basis, load_state_dict, retiring a skill)
+        bump the tensors' versions; add_expert and device/dtype moves drop the cache."""
+        key = (self.routing_bases._version, self.has_routing_basis._version)
+        cached = getattr(self, "_routing_cache", None)
+        if cached is None or cached[0] != key:
+            bound = torch.nonzero(self.has_routing_basis).flatten()
+            bases = self.routing_bases[bound].to(torch.float32)  # (K, d, n)
+            flat = bases.permute(1, 0, 2).reshape(self.in_features, bound.numel() * self.n_basis)
+            cached = (key, bound, flat)
+            self._routing_cache = cached
+        return cached[1], cached[2]
 
     def forward(self, features: Tensor, *args, **kwargs) -> Tensor:
         output = self.base(features, *args, **kwargs)
@@ -203,10 +226,13 @@ class FeatureAwareMoEDecoder(nn.Module):
         self.last_decision = decision
         if self.routing_log is not None:
             self.routing_log.append(RoutingDecision(decision.experts.detach().cpu(), None if decision.energies is None else decision.energies.detach().cpu(), decision.forced))
-        if decision.forced and bool((decision.experts == decision.experts[0]).all()):
-            # One expert for the whole batch (training, oracle): a plain matmul keeps autograd simple.
-            return output + features @ self.experts[int(decision.experts[0])].T.to(features.dtype)
-        weights = torch.stack(list(self.experts))[decision.experts].to(features.dtype)  # (B, d_out, d_in)
-        x = features if features.ndim == 3 else features.unsqueeze(1)
-        delta = torch.einsum("bti,boi->bto", x, weights)
-        return output + (delta if features.ndim == 3 else delta.squeeze(1))
+        experts = decision.experts
+        if bool((experts == experts[0]).all()):
+            # One expert for the whole batch (always at batch 1, and in training): one plain matmul.
+            return output + features @ self.experts[int(experts[0])].T.to(features.dtype)
+        # A mixed batch: one matmul per expert present, on its rows (no stacked copy of the whole bank).
+        delta = torch.zeros_like(output)
+        for index in experts.unique().tolist():
+            rows = experts == index
+            delta[rows] = features[rows] @ self.experts[index].T.to(features.dtype)
+        return output + delta

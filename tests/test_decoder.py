@@ -133,3 +133,59 @@ def test_n_basis_is_bounded_by_action_dim():
 def test_decoder_dims_must_be_readable():
     with pytest.raises(TypeError, match="in_features"):
         FeatureAwareMoEDecoder(nn.Identity())
+
+
+def _reference(decoder, features):
+    """The straightforward MoE decoder: energies per expert from routing_energies, stacked-bank einsum."""
+    bound = torch.nonzero(decoder.has_routing_basis).flatten()
+    choice = bound[routing_energies(features, decoder.routing_bases[bound]).argmax(dim=-1)]
+    weights = torch.stack(list(decoder.experts))[choice]
+    x = features if features.ndim == 3 else features.unsqueeze(1)
+    delta = torch.einsum("bti,boi->bto", x, weights)
+    return choice, decoder.base(features) + (delta if features.ndim == 3 else delta.squeeze(1))
+
+
+@pytest.mark.parametrize("shape", [(6, 5, 16), (6, 16), (1, 5, 16)])
+def test_fast_routing_and_expert_paths_match_the_straightforward_ones(shape):
+    torch.manual_seed(0)
+    decoder = FeatureAwareMoEDecoder(nn.Linear(16, 4), n_basis=2)
+    for k in range(5):
+        decoder.add_expert()
+        with torch.no_grad():
+            decoder.experts[k].normal_()
+        decoder.bind_routing_basis(k, torch.randn(4, 16))
+    decoder.has_routing_basis[3] = False  # a retired skill: out of routing
+    features = torch.randn(*shape)
+    choice, expected = _reference(decoder, features)
+    out = decoder(features)
+    assert torch.equal(decoder.last_decision.experts, choice)
+    torch.testing.assert_close(out, expected)
+    # the cached routing matrix follows changes of the bases
+    decoder.bind_routing_basis(0, torch.randn(4, 16))
+    decoder.has_routing_basis[3] = True
+    choice, expected = _reference(decoder, features)
+    torch.testing.assert_close(decoder(features), expected)
+    assert torch.equal(decoder.last_decision.experts, choice)
+    decoder.add_expert()
+    decoder.bind_routing_basis(5, torch.randn(4, 16))
+    choice, expected = _reference(decoder, features)
+    torch.testing.assert_close(decoder(features), expected)
+    assert torch.equal(decoder.last_decision.experts, choice)
+
+
+def test_routing_cache_follows_load_state_dict_and_dtype_moves():
+    torch.manual_seed(1)
+    make = lambda: FeatureAwareMoEDecoder(nn.Linear(16, 4), n_basis=2)  # noqa: E731
+    source, target = make(), make()
+    for decoder in (source, target):
+        for k in range(3):
+            decoder.add_expert()
+            decoder.bind_routing_basis(k, torch.randn(4, 16))
+    features = torch.randn(8, 3, 16)
+    target(features)  # fills target's cache with its own bases
+    target.load_state_dict(source.state_dict())
+    torch.testing.assert_close(target(features), source(features))
+    assert torch.equal(target.last_decision.experts, source.last_decision.experts)
+    doubled = target.double()
+    assert doubled(features.double()).dtype == torch.float64
+    assert torch.equal(doubled.last_decision.experts, source.last_decision.experts)
