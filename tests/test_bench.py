@@ -141,3 +141,12 @@ def test_penalties_vanish_at_the_anchor_and_grow_away_from_it():
     assert float(reg.penalty("olora", {"l.lora_A.weight": torch.eye(4)[:2]}, past, 100.0)) == pytest.approx(200.0)
     with pytest.raises(ValueError, match="unknown regularizer"):
         reg.penalty("l2", theta, state, 1.0)
+
+
+def test_command_line_lists_parse_even_if_draccus_was_left_in_json_mode(capsys):
+    import draccus
+
+    # LeRobot's loaders switch draccus to JSON in a (not thread-safe) context manager; a race can leave it there
+    with draccus.config_type("json"):
+        assert main(["--methods=[lora++]"]) == 2
+    assert "unknown methods ['lora++']" in capsys.readouterr().err

@@ -65,7 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     warnings.filterwarnings("ignore", message=".*torchcodec.*")
     argv = sys.argv[1:] if argv is None else argv
     try:
-        cfg = draccus.parse(BenchConfig, args=argv)
+        # explicit: LeRobot's loaders switch draccus' global config type to JSON inside a context manager, which
+        # is not thread-safe, so never rely on the process-wide default being YAML
+        with draccus.config_type("yaml"):
+            cfg = draccus.parse(BenchConfig, args=argv)
     except (ValueError, draccus.utils.ParsingError, draccus.utils.DecodingError) as err:
         print(f"orthoskill-bench: error: {err}", file=sys.stderr)
         return 2

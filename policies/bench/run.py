@@ -143,7 +143,12 @@ class Pipeline:
             stages.append({"skill": skill, "checkpoint": str(checkpoint), "train_seconds": record["seconds"],
                            "eval": evaluation, "orthoskill": _orthoskill_info(checkpoint)})  # fmt: skip
             self._tick(f"{method.name} {skill}")
-            previous = merge_peft_checkpoint(checkpoint, stage / "merged") if method.fresh_adapter_per_skill else checkpoint
+            previous = checkpoint
+            if method.fresh_adapter_per_skill:
+                # in-process model loading, like the evaluations: one at a time (LeRobot's config loading flips a
+                # process-wide draccus setting, which is not thread-safe)
+                with self.eval_lock:
+                    previous = merge_peft_checkpoint(checkpoint, stage / "merged")
         return {"method": method.name, "ordering": ordering, "stages": stages}
 
     def update_regularizer(self, kind: str, past: Path | None, checkpoint: Path, skill: str, out: Path) -> None:
