@@ -70,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
         with draccus.config_type("yaml"):
             cfg = draccus.parse(BenchConfig, args=argv)
     except (ValueError, draccus.utils.ParsingError, draccus.utils.DecodingError) as err:
-        print(f"orthoskill-bench: error: {err}", file=sys.stderr)
+        cause = f" ({err.__cause__})" if err.__cause__ is not None else ""  # draccus wraps __post_init__'s message
+        print(f"orthoskill-bench: error: {err}{cause}", file=sys.stderr)
         return 2
     result = Pipeline(cfg).run()
     summary = summarize(result)
