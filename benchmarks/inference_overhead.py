@@ -5,9 +5,9 @@ same weights and inputs, at K = 0, 1, 4, 16 skills, on a tiny and a mid-size LeR
 
 The wrapped model is the base with its decoder replaced by the MoE decoder holding K experts and K routing
 bases (random orthonormal, as after K skills). Merged adapters change weight values only, so the rest of the
-model is the base's computation. Calls alternate between the two models (this machine is noisy), and the report
-is the ratio of medians. Memory: the parameter + buffer bytes each model holds, and, on CUDA, the peak allocated
-during a call.
+model is the base's computation. Calls alternate between the two models (this machine is noisy), and the ratio
+is the median of per-pair ratios. The decoder alone is also timed per call, which isolates the router and expert.
+Memory: the parameter + buffer bytes each model holds, and, on CUDA, the peak allocated during a call.
 """
 
 from __future__ import annotations
@@ -64,7 +64,9 @@ def inputs(policy, batch_size: int):
     cfg = policy.config
     pre, _ = make_xvla_pre_post_processors(cfg)
     generator = torch.Generator().manual_seed(0)
-    raw = {key: torch.rand(batch_size, *feature.shape, generator=generator) for key, feature in cfg.image_features.items()}
+    raw = {
+        key: torch.rand(batch_size, *feature.shape, generator=generator) for key, feature in cfg.image_features.items()
+    }
     raw["observation.state"] = torch.randn(batch_size, *cfg.robot_state_feature.shape, generator=generator)
     raw["task"] = ["pick up apple and place it on plate"] * batch_size
     return pre(raw)
@@ -88,6 +90,32 @@ def timed_call(model, batch) -> tuple[float, int | None]:
     return time.perf_counter() - start, torch.cuda.max_memory_allocated() if cuda else None
 
 
+def decoder_call_overhead_us(base, wrapped, batch, reps: int = 2000) -> dict:
+    """The velocity decoder alone, on the features it sees in one ``predict_action_chunk``: median µs per call of
+    the base decoder and of the wrapped one (router + expert), and how many calls a chunk makes."""
+    base_decoder = base.model.transformer.action_decoder
+    wrapped_decoder = wrapped.model.transformer.action_decoder
+    seen = []
+    handle = base_decoder.register_forward_hook(lambda module, args, out: seen.append(args))
+    try:
+        timed_call(base, batch)
+    finally:
+        handle.remove()
+    args = seen[0]
+    result = {"calls": len(seen)}
+    with torch.no_grad():
+        for name, module in (("base", base_decoder), ("wrapped", wrapped_decoder)):
+            for _ in range(100):
+                module(*args)
+            samples = []
+            for _ in range(reps):
+                start = time.perf_counter()
+                module(*args)
+                samples.append(time.perf_counter() - start)
+            result[name] = 1e6 * statistics.median(samples)
+    return result
+
+
 def measure(size: str, skills: list[int], reps: int, batch_size: int, workdir: Path) -> list[dict]:
     device = "cuda" if torch.cuda.is_available() else "cpu"
     base = build(size, workdir).to(device)
@@ -100,15 +128,24 @@ def measure(size: str, skills: list[int], reps: int, batch_size: int, workdir: P
             timed_call(base, batch), timed_call(wrapped, batch)
         times = {"base": [], "wrapped": []}
         peaks = {"base": 0, "wrapped": 0}
-        for _ in tqdm(range(reps), desc=f"{size} K={k}", leave=False):
-            for name, model in (("base", base), ("wrapped", wrapped)):
+        for rep in tqdm(range(reps), desc=f"{size} K={k}", leave=False):
+            # alternate which model goes first, so neither always runs on a warmer cache
+            order = (("base", base), ("wrapped", wrapped)) if rep % 2 == 0 else (("wrapped", wrapped), ("base", base))
+            for name, model in order:
                 seconds, peak = timed_call(model, batch)
                 times[name].append(seconds)
                 peaks[name] = max(peaks[name], peak or 0)
+        # The machine's speed drifts by more than the effect (±20 % between minutes here), so the ratio is
+        # the median of per-repetition ratios: both calls of a pair ran under the same conditions.
+        paired = [w / b for w, b in zip(times["wrapped"], times["base"], strict=True)]
         base_ms, wrapped_ms = (1e3 * statistics.median(times[n]) for n in ("base", "wrapped"))
+        decoder_us = decoder_call_overhead_us(base, wrapped, batch)
         rows.append({
             "size": size, "skills": k, "batch_size": batch_size, "reps": reps, "device": device,
-            "base_ms": base_ms, "wrapped_ms": wrapped_ms, "latency_ratio": wrapped_ms / base_ms,
+            "base_ms": base_ms, "wrapped_ms": wrapped_ms, "latency_ratio": statistics.median(paired),
+            "latency_ratio_of_minimums": min(times["wrapped"]) / min(times["base"]),
+            "decoder_calls_per_chunk": decoder_us["calls"], "decoder_base_us": decoder_us["base"],
+            "decoder_wrapped_us": decoder_us["wrapped"],
             "base_bytes": held_bytes(base), "wrapped_bytes": held_bytes(wrapped),
             "bytes_ratio": held_bytes(wrapped) / held_bytes(base),
             "base_parameters": sum(p.numel() for p in base.parameters()),
@@ -121,7 +158,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", nargs="*", default=list(SIZES), choices=list(SIZES))
     parser.add_argument("--skills", nargs="*", type=int, default=[0, 1, 4, 16])
-    parser.add_argument("--reps", type=int, default=30)
+    parser.add_argument("--reps", type=int, default=100)
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/inference_overhead.json"))
     args = parser.parse_args(argv)
@@ -131,8 +168,13 @@ def main(argv: list[str] | None = None) -> None:
         for size in args.sizes:
             rows += measure(size, args.skills, args.reps, args.batch_size, Path(workdir) / size)
     for row in rows:
-        print(f"{row['size']:>5} K={row['skills']:>2}: base {row['base_ms']:7.2f} ms, wrapped {row['wrapped_ms']:7.2f} ms, "
-              f"ratio {row['latency_ratio']:.3f}; bytes ratio {row['bytes_ratio']:.4f} ({row['base_parameters']:,} base params)")  # fmt: skip
+        print(
+            f"{row['size']:>5} K={row['skills']:>2}: base {row['base_ms']:7.2f} ms,"
+            f" wrapped {row['wrapped_ms']:7.2f} ms,"
+            f" ratio {row['latency_ratio']:.3f}; decoder {row['decoder_base_us']:.0f} → {row['decoder_wrapped_us']:.0f}"
+            f" µs × {row['decoder_calls_per_chunk']}; bytes ratio {row['bytes_ratio']:.4f}"
+            f" ({row['base_parameters']:,} base params)"
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".tmp")
     tmp.write_text(json.dumps({"machine": platform.processor() or platform.machine(), "rows": rows}, indent=2))

@@ -136,7 +136,9 @@ class FeatureAwareMoEDecoder(nn.Module):
         for expert in self.experts:
             expert.requires_grad_(False)
         self.experts.append(nn.Parameter(torch.zeros(self.out_features, self.in_features, dtype=dtype, device=device)))
-        self.routing_bases = torch.cat([self.routing_bases, self.routing_bases.new_zeros(1, *self.routing_bases.shape[1:])])
+        self.routing_bases = torch.cat(
+            [self.routing_bases, self.routing_bases.new_zeros(1, *self.routing_bases.shape[1:])]
+        )
         self.has_routing_basis = torch.cat([self.has_routing_basis, self.has_routing_basis.new_zeros(1)])
         self._routing_cache = None
         return self.num_experts - 1
@@ -191,48 +193,58 @@ class FeatureAwareMoEDecoder(nn.Module):
                 raise ValueError(f"oracle skill id out of range [0, {self.num_experts})")
             return RoutingDecision(ids, None, forced=True)
         if self.active_expert is not None:
-            return RoutingDecision(torch.full((batch,), self.active_expert, dtype=torch.long, device=device), None, True)
-        bound, flat = self._routing_matrix()
+            return RoutingDecision(
+                torch.full((batch,), self.active_expert, dtype=torch.long, device=device), None, True
+            )
+        bound, flat, every_expert_bound = self._routing_matrix()
         if bound.numel() == 0:
             raise RuntimeError(
                 "no decoder expert has a routing basis yet: set `active_expert` (training) or finish the skill "
                 "(bind_routing_basis) before routing"
             )
-        x = features.to(torch.float32)
-        x = x.unsqueeze(1) if x.ndim == 2 else x
-        # one matmul against all bound bases side by side: (B, T, d) @ (d, K·n)
-        energies = (x @ flat).view(*x.shape[:2], bound.numel(), self.n_basis).square().sum(dim=(-1, 1))
-        return RoutingDecision(bound[energies.argmax(dim=-1)], energies, forced=False)
+        # one matmul against all bound bases side by side: (B, T, d) @ (d, K·n); (B, d) is a chunk of T = 1
+        projections = features.reshape(batch, -1, self.in_features).to(torch.float32) @ flat
+        energies = projections.view(batch, -1, bound.numel(), self.n_basis).square().sum(dim=(1, 3))
+        winners = energies.argmax(dim=-1)
+        # with every expert bound (the usual case) the argmax already is the expert index: skip the gather
+        return RoutingDecision(winners if every_expert_bound else bound[winners], energies, forced=False)
 
-    def _routing_matrix(self) -> tuple[Tensor, Tensor]:
-        """(indices of experts with a routing basis, their bases side by side as one (d, K·n) float32 matrix),
-        cached until the bases change: in-place writes (set_routing_basis, load_state_dict, retiring a skill)
-        bump the tensors' versions; add_expert and device/dtype moves drop the cache."""
+    def _routing_matrix(self) -> tuple[Tensor, Tensor, bool]:
+        """(indices of experts with a routing basis, their bases side by side as one (d, K·n) float32 matrix,
+        whether every expert is bound), cached until the bases change: in-place writes (set_routing_basis,
+        load_state_dict, retiring a skill) bump the tensors' versions; add_expert and device/dtype moves drop
+        the cache."""
         key = (self.routing_bases._version, self.has_routing_basis._version)
         cached = getattr(self, "_routing_cache", None)
         if cached is None or cached[0] != key:
             bound = torch.nonzero(self.has_routing_basis).flatten()
             bases = self.routing_bases[bound].to(torch.float32)  # (K, d, n)
-            flat = bases.permute(1, 0, 2).reshape(self.in_features, bound.numel() * self.n_basis)
-            cached = (key, bound, flat)
+            flat = bases.permute(1, 0, 2).reshape(self.in_features, bound.numel() * self.n_basis).contiguous()
+            cached = (key, bound, flat, bound.numel() == self.num_experts)
             self._routing_cache = cached
-        return cached[1], cached[2]
+        return cached[1], cached[2], cached[3]
 
     def forward(self, features: Tensor, *args, **kwargs) -> Tensor:
         output = self.base(features, *args, **kwargs)
-        if self.num_experts == 0:
+        if not self.experts:
             return output
         decision = self.select_experts(features)
         self.last_decision = decision
         if self.routing_log is not None:
-            self.routing_log.append(RoutingDecision(decision.experts.detach().cpu(), None if decision.energies is None else decision.energies.detach().cpu(), decision.forced))
+            self.routing_log.append(
+                RoutingDecision(
+                    decision.experts.detach().cpu(),
+                    None if decision.energies is None else decision.energies.detach().cpu(),
+                    decision.forced,
+                )
+            )
         experts = decision.experts
-        if bool((experts == experts[0]).all()):
-            # One expert for the whole batch (always at batch 1, and in training): one plain matmul.
-            return output + features @ self.experts[int(experts[0])].T.to(features.dtype)
+        # One expert for the whole batch (always at batch 1, and in training): one plain matmul, no gather.
+        if experts.numel() == 1 or decision.forced and self._oracle is None or bool((experts == experts[0]).all()):
+            return output + nn.functional.linear(features, self.experts[int(experts[0])].to(features.dtype))
         # A mixed batch: one matmul per expert present, on its rows (no stacked copy of the whole bank).
         delta = torch.zeros_like(output)
         for index in experts.unique().tolist():
             rows = experts == index
-            delta[rows] = features[rows] @ self.experts[index].T.to(features.dtype)
+            delta[rows] = nn.functional.linear(features[rows], self.experts[index].to(features.dtype))
         return output + delta

@@ -160,6 +160,8 @@ def test_fast_routing_and_expert_paths_match_the_straightforward_ones(shape):
     out = decoder(features)
     assert torch.equal(decoder.last_decision.experts, choice)
     torch.testing.assert_close(out, expected)
+    bound = torch.nonzero(decoder.has_routing_basis).flatten()
+    torch.testing.assert_close(decoder.last_decision.energies, routing_energies(features, decoder.routing_bases[bound]))
     # the cached routing matrix follows changes of the bases
     decoder.bind_routing_basis(0, torch.randn(4, 16))
     decoder.has_routing_basis[3] = True
