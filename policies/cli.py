@@ -86,6 +86,15 @@ def _print_info(summary: dict) -> None:
         print(f"  [{record['index']}] {record['name']:<16} {record['status']}")
         print(f"      dataset {data.get('repo_id')} (revision {data.get('revision')}), steps {record.get('metadata', {}).get('steps')}")
         print(f"      m_k: {dims}   SOR after: {sor}   routing rank {record['routing_rank']}")
+        timing = record.get("metadata", {}).get("timing_s")
+        if timing:
+            spent = sum(v for k, v in timing.items() if k != "training_loop")
+            share = f" ({spent / timing['training_loop']:.1%} of it)" if timing.get("training_loop") else ""
+            print(
+                f"      bookkeeping {spent:.1f} s (gradient passes {timing.get('pre_gradient_pass', 0):.1f} + "
+                f"{timing.get('post_gradient_pass', 0):.1f} s, SVDs {timing.get('pre_svd', 0):.2f} + "
+                f"{timing.get('post_svd', 0):.2f} s) vs training loop {timing.get('training_loop', 0):.1f} s{share}"
+            )
         if record.get("saturated_layers"):
             print(f"      saturated layers: {len(record['saturated_layers'])}")
     print(f"expert bank: {bank['experts']} experts on {bank['decoder']} ({bank['d_in']} → {bank['d_out']}), n_basis {bank['n_basis']}")

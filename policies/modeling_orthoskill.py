@@ -31,9 +31,10 @@ import builtins
 import contextlib
 import logging
 import os
+import time
 import uuid
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +71,19 @@ class _Stage:
     skill: str
     data: StageData | None
     steps: int = 0
+    # Wall seconds of this run's bookkeeping (gradient passes, SVDs) and of its training loop, recorded in the
+    # skill's metadata so the cost of the method is visible per checkpoint (benchmarks/bookkeeping.py reads it).
+    timing: dict[str, float] = field(default_factory=dict)
+    first_step_at: float | None = None
+    last_step_at: float | None = None
+    post_passes: int = 0
+
+    def add_time(self, key: str, seconds: float) -> None:
+        self.timing[key] = self.timing.get(key, 0.0) + seconds
+
+    def timing_report(self) -> dict[str, float]:
+        training = 0.0 if self.first_step_at is None or self.last_step_at is None else self.last_step_at - self.first_step_at
+        return {**self.timing, "training_loop": training}
 
 
 class OrthoSkillPolicy(PreTrainedPolicy):
@@ -252,12 +266,16 @@ class OrthoSkillPolicy(PreTrainedPolicy):
 
     def _begin_skill(self, skill: str, data: StageData) -> None:
         logger.info("skill %r: pre-skill gradient pass over %s", skill, data.meta.repo_id)
+        started = time.perf_counter()
         gradients = self._gradient_pass("pre", data, shard=True)
+        passed = time.perf_counter()
         inits = distributed.run_on_main_and_broadcast(lambda: self.adapter.lora_inits(gradients))
         device = next(self.base.parameters()).device
         self.adapter.begin_skill(skill, lora_inits={k: v.to(device) for k, v in inits.items()})
         self.adapter.decoder.to(device)
         self._stage = _Stage(skill, data)
+        self._stage.add_time("pre_gradient_pass", passed - started)
+        self._stage.add_time("pre_svd", time.perf_counter() - passed)
         self._consolidation = None
 
     def _retire_skill(self, skill: str) -> None:
@@ -297,9 +315,17 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             return self._consolidation[1]
         if self._stage.data is None:
             raise RuntimeError(f"skill {self._stage.skill!r} is open but its dataset is unknown; cannot consolidate")
+        started = time.perf_counter()
         gradients = self._gradient_pass("post", self._stage.data, shard=False)
+        passed = time.perf_counter()
         metadata = {"dataset": dataset_identity(self._stage.data.meta), "steps": self._stage.steps}
         result = self.adapter.consolidate(gradients, metadata)
+        # every save consolidates (a stage saving N times pays N post-skill passes): the totals say so
+        self._stage.add_time("post_gradient_pass", passed - started)
+        self._stage.add_time("post_svd", time.perf_counter() - passed)
+        self._stage.post_passes += 1
+        result.record.metadata["timing_s"] = self._stage.timing_report()
+        result.record.metadata["post_skill_passes"] = self._stage.post_passes
         for role, sor in result.record.sor_by_role.items():
             if sor > self.config.sor_warn_limit:
                 warnings.warn(
@@ -354,6 +380,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         self._version += 1
         if self._stage is not None:
             self._stage.steps += 1
+            self._stage.last_step_at = time.perf_counter()
 
     def reset(self) -> None:
         self.base.reset()
@@ -378,6 +405,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         return contextlib.nullcontext()
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict | None]:
+        if self.training and self._stage is not None and self._stage.first_step_at is None:
+            self._stage.first_step_at = time.perf_counter()
         with self._routed(batch):
             return self.base.forward(batch)
 

@@ -153,6 +153,7 @@ def test_export_closes_the_stage_and_info_reports_the_footprint(checkpoint, tmp_
     assert main(["info", str(checkpoint)]) == 0
     printed = capsys.readouterr().out
     assert "flip" in printed and "m_k: vlm" in printed and "expert bank: 1 experts" in printed
+    assert "bookkeeping" in printed and "gradient passes" in printed
     summary = checkpoint_summary(checkpoint)
     bank = summary["expert_bank"]
     assert summary["floats_per_skill_at_inference"] == bank["d_in"] * (bank["d_out"] + bank["n_basis"])
