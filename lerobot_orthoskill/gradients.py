@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.profiler import record_function
 from tqdm.auto import tqdm
 
 from . import distributed
@@ -100,14 +101,18 @@ def accumulate_gradients(
             handles = [p.register_post_accumulate_grad_hook(fold) for p in params.values()]
             iterator = iter(batches)
             for _ in tqdm(range(limit) if limit is not None else iter(int, 1), desc=desc, disable=not progress, leave=False):
-                try:
-                    batch = next(iterator)
-                except StopIteration:
-                    break
-                loss = loss_fn(batch)
+                # named ranges, so a torch.profiler trace of a stage shows where the passes spend their time
+                with record_function("orthoskill.gradient_pass.load_batch"):
+                    try:
+                        batch = next(iterator)
+                    except StopIteration:
+                        break
+                with record_function("orthoskill.gradient_pass.forward"):
+                    loss = loss_fn(batch)
                 if not torch.isfinite(loss.detach()).all():
                     raise ValueError(f"loss is not finite ({loss.item()}) on batch {count}; check the data")
-                loss.backward()
+                with record_function("orthoskill.gradient_pass.backward"):
+                    loss.backward()
                 count += 1
     finally:
         for handle in handles:

@@ -25,6 +25,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.profiler import record_function
 
 from .decoder import FeatureAwareMoEDecoder
 from .gradients import accumulate_gradients
@@ -129,6 +130,7 @@ class OrthoSkillAdapter:
         self._require_plain_layers("the pre-skill gradient pass")
         return {layer.name: get_submodule(self.model, layer.name).weight for layer in self.layers}
 
+    @record_function("orthoskill.lora_init_svd")
     def lora_inits(self, gradients: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """Eq. 3 for every layer: ``A`` (d_in × r, float32) from ``G′`` and the layer's basis.
 
@@ -229,6 +231,7 @@ class OrthoSkillAdapter:
             targets[DECODER_EXPERT_KEY] = self.decoder.experts[self.decoder.active_expert]
         return targets
 
+    @record_function("orthoskill.subspace_growth_svd")
     def consolidate(self, gradients: Mapping[str, Tensor], metadata: Mapping[str, Any] | None = None) -> Consolidation:
         """Compute what :meth:`end_skill` would do from ``G_k``, without changing the adapter.
 

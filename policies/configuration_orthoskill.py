@@ -89,6 +89,12 @@ class OrthoSkillConfig(PreTrainedConfig):
     # Episodes the passes read (None: all). The policy does not see --dataset.episodes, so when training on a
     # subset of a dataset pass the same list here too, or G′/G_k would be taken over other skills' episodes.
     grad_episodes: list[int] | None = None
+    # Dataloader workers that read the passes' frames (LeRobot's frame reading dominates the passes on small
+    # models). None: lerobot-train's --num_workers (0, i.e. in-process, outside lerobot-train).
+    grad_num_workers: int | None = None
+    # The post-skill pass reads the same frames as the pre-skill one: keep up to this many MB of them (as read,
+    # before the preprocessor) for it, and for every later save. 0 reads them again each time.
+    grad_cache_mb: float = 1024.0
     # Warn when a role's subspace occupancy (SOR) passes this after a skill: later skills are running out of room.
     sor_warn_limit: float = 0.9
 
@@ -106,6 +112,10 @@ class OrthoSkillConfig(PreTrainedConfig):
             raise ValueError(f"--policy.lora_rank must be positive, got {self.lora_rank}")
         if self.grad_batch_size <= 0:
             raise ValueError(f"--policy.grad_batch_size must be positive, got {self.grad_batch_size}")
+        if self.grad_num_workers is not None and self.grad_num_workers < 0:
+            raise ValueError(f"--policy.grad_num_workers must be ≥ 0 (0: read in-process), got {self.grad_num_workers}")
+        if self.grad_cache_mb < 0:
+            raise ValueError(f"--policy.grad_cache_mb must be ≥ 0 (0: no cache), got {self.grad_cache_mb}")
         if self.skill is not None and not _valid_skill_name(self.skill):
             raise ValueError(
                 f"--policy.skill={self.skill!r} is not a usable skill name: use letters, digits, '_', '-' or '.' "

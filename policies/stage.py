@@ -11,6 +11,10 @@ Which samples: ``grad_max_batches`` batches (or ``grad_data_fraction`` of the da
 every save, whatever the training RNG did, with the same noise (seeded per batch). Under ``torch.distributed`` the pre-skill pass splits the
 batches across ranks and the sums are all-reduced; the save-time pass runs on the saving rank alone
 over all of them, so both passes see the same frames.
+
+Reading the frames (LeRobot's dataset ``__getitem__``) costs more than the forward/backward on small models, so
+the passes read with dataloader workers (``grad_num_workers``, default lerobot-train's ``--num_workers``) and keep
+what they read (``grad_cache_mb``): the post-skill pass at each save reuses the pre-skill pass's frames.
 """
 
 from __future__ import annotations
@@ -59,6 +63,9 @@ class StageData:
     meta: Any
     _dataset: LeRobotDataset | None = field(default=None, init=False, repr=False)
     _preprocessor: Any = field(default=None, init=False, repr=False)
+    # batch number → the batch as read (collated, before the preprocessor), up to grad_cache_mb
+    _read: dict[int, dict[str, Any]] = field(default_factory=dict, init=False, repr=False)
+    _read_bytes: int = field(default=0, init=False, repr=False)
 
     def __post_init__(self) -> None:
         require_non_empty(self.meta)
@@ -97,6 +104,45 @@ class StageData:
         order = torch.randperm(size, generator=torch.Generator().manual_seed(self.config.grad_seed)).tolist()
         return [order[i * batch_size : (i + 1) * batch_size] for i in range(count)]
 
+    def num_workers(self) -> int:
+        if self.config.grad_num_workers is not None:
+            return self.config.grad_num_workers
+        from lerobot.configs import parser
+
+        value = parser.parse_arg("num_workers")  # lerobot-train's --num_workers, when it runs us
+        return int(value) if value is not None and str(value).isdigit() else 0
+
+    def read(self, numbered: list[tuple[int, list[int]]]) -> Iterator[tuple[int, dict[str, Any]]]:
+        """``(number, collated batch)`` for each ``(number, frames)``, in order: from the cache, else read —
+        by dataloader workers when there are several batches to read and workers are configured."""
+        missing = [(n, frames) for n, frames in numbered if n not in self._read]
+        workers = self.num_workers() if len(missing) > 1 else 0
+        if workers > 0:
+            loader = torch.utils.data.DataLoader(
+                self.dataset,
+                batch_sampler=[frames for _, frames in missing],
+                num_workers=min(workers, len(missing)),
+                collate_fn=torch.utils.data.default_collate,
+            )
+            fresh = zip((n for n, _ in missing), loader, strict=True)
+        else:
+            fresh = ((n, torch.utils.data.default_collate([self.dataset[i] for i in frames])) for n, frames in missing)
+        for number, _ in numbered:
+            if number in self._read:
+                yield number, self._read[number]
+                continue
+            got, batch = next(fresh)
+            if got != number:  # DataLoader keeps batch order; this guards the invariant the RNG seeding relies on
+                raise RuntimeError(f"gradient batches arrived out of order ({got} for {number})")
+            self._remember(number, batch)
+            yield number, batch
+
+    def _remember(self, number: int, batch: dict[str, Any]) -> None:
+        size = sum(v.numel() * v.element_size() for v in batch.values() if torch.is_tensor(v))
+        if self._read_bytes + size <= self.config.grad_cache_mb * 2**20:
+            self._read[number] = batch
+            self._read_bytes += size
+
     def batches(self, *, shard: bool) -> _Batches:
         numbered = list(enumerate(self.batch_indices()))
         if shard:
@@ -125,11 +171,9 @@ class _Batches:
         return len(self.indices)
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        dataset = self.data.dataset
         camera_keys = set(self.data.meta.camera_keys)
-        for number, frames in self.indices:
-            items = [dataset[i] for i in frames]
-            batch = torch.utils.data.default_collate(items)
+        for number, read in self.data.read(self.indices):
+            batch = dict(read)  # the cached batch stays as read
             for key in camera_keys:  # as lerobot-train does before its preprocessor
                 if key in batch and batch[key].dtype == torch.uint8:
                     batch[key] = batch[key].to(torch.float32) / 255.0

@@ -125,3 +125,45 @@ def test_gradient_passes_read_only_the_given_episodes(tmp_path, base_dir):
     one = StageData(OrthoSkillConfig(base_path=str(base_dir), device="cpu", grad_episodes=[1]), meta)
     assert len(every.dataset) == 30 and len(one.dataset) == 10
     assert {int(one.dataset[i]["episode_index"]) for i in range(len(one.dataset))} == {1}
+
+
+def test_worker_read_and_cached_passes_equal_the_plain_in_process_pass(tmp_path, base_dir):
+    """The fast ways of reading the passes' frames (dataloader workers, the cache the post-skill pass reuses)
+    give bit-identical gradients to reading them in-process each time."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_policy_orthoskill.tiny_bases import write_skill_dataset
+
+    write_skill_dataset(tmp_path / "flip", "flip", episodes=2, frames=12)
+    meta = LeRobotDatasetMetadata("orthoskill/flip", root=tmp_path / "flip")
+    common = {"base_path": str(base_dir), "device": "cpu", "lora_rank": 4, "grad_max_batches": 3, "grad_batch_size": 4}
+    plain = OrthoSkillPolicy(OrthoSkillConfig(**common, grad_num_workers=0, grad_cache_mb=0))
+    fast = OrthoSkillPolicy(OrthoSkillConfig(**common, grad_num_workers=2))
+    fast.load_state_dict(plain.state_dict())
+    from lerobot_policy_orthoskill.stage import StageData
+
+    plain_data, fast_data = StageData(plain.config, meta), StageData(fast.config, meta)
+    reference = plain._gradient_pass("pre", plain_data, shard=False)
+    assert plain_data._read == {}  # grad_cache_mb=0 keeps nothing
+    read_by_workers = fast._gradient_pass("pre", fast_data, shard=False)
+    assert sorted(fast_data._read) == [0, 1, 2]
+    reads = []
+    original = type(fast_data.dataset).__getitem__
+    type(fast_data.dataset).__getitem__ = lambda self, i: reads.append(i) or original(self, i)
+    try:
+        from_cache = fast._gradient_pass("pre", fast_data, shard=False)
+        again = fast._gradient_pass("pre", fast_data, shard=False)
+    finally:
+        type(fast_data.dataset).__getitem__ = original
+    assert reads == []  # the second and third passes read no frame
+    for name, value in reference.items():
+        assert torch.equal(read_by_workers[name], value), name
+        assert torch.equal(from_cache[name], value), name
+        assert torch.equal(again[name], value), name
+
+
+def test_bad_gradient_reading_settings_name_the_fix(base_dir):
+    with pytest.raises(ValueError, match="grad_num_workers must be ≥ 0"):
+        OrthoSkillConfig(base_path=str(base_dir), grad_num_workers=-1)
+    with pytest.raises(ValueError, match="grad_cache_mb must be ≥ 0"):
+        OrthoSkillConfig(base_path=str(base_dir), grad_cache_mb=-5)
