@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> None:
             extra = row["added_floats_this_skill"] - row["formula_floats_per_skill"]
             print(f"{result['size']:>5} skill {row['skills']}: +{row['added_floats_this_skill']:,} floats "
                   f"(formula d_h·(d_a + n_basis) = {row['d_h']}·({row['d_a']} + {row['n_basis']}) = "
-                  f"{row['formula_floats_per_skill']:,}; +{extra} other), +{row['added_bytes_this_skill']:,} bytes; "
+                  f"{row["formula_floats_per_skill"]:,}; +{extra}: the routing-basis flag, one bool), +{row['added_bytes_this_skill']:,} bytes; "
                   f"total {row['added_floats'] / result['base_floats']:.3%} of the base; subspace bases "
                   f"+{row['basis_floats_this_skill']:,} floats (training-time state)")  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -89,9 +89,9 @@ class OrthoSkillConfig(PreTrainedConfig):
     # Episodes the passes read (None: all). The policy does not see --dataset.episodes, so when training on a
     # subset of a dataset pass the same list here too, or G′/G_k would be taken over other skills' episodes.
     grad_episodes: list[int] | None = None
-    # Dataloader workers that read the passes' frames (LeRobot's frame reading dominates the passes on small
-    # models). None: lerobot-train's --num_workers (0, i.e. in-process, outside lerobot-train).
-    grad_num_workers: int | None = None
+    # Dataloader workers that read the passes' frames (0: in-process). Reading can dominate the passes on small
+    # models; workers pay off with many cores and many batches (on 2 cores their start-up cost more than they saved).
+    grad_num_workers: int = 0
     # The post-skill pass reads the same frames as the pre-skill one: keep up to this many MB of them (as read,
     # before the preprocessor) for it, and for every later save. 0 reads them again each time.
     grad_cache_mb: float = 1024.0
@@ -112,7 +112,7 @@ class OrthoSkillConfig(PreTrainedConfig):
             raise ValueError(f"--policy.lora_rank must be positive, got {self.lora_rank}")
         if self.grad_batch_size <= 0:
             raise ValueError(f"--policy.grad_batch_size must be positive, got {self.grad_batch_size}")
-        if self.grad_num_workers is not None and self.grad_num_workers < 0:
+        if self.grad_num_workers < 0:
             raise ValueError(f"--policy.grad_num_workers must be ≥ 0 (0: read in-process), got {self.grad_num_workers}")
         if self.grad_cache_mb < 0:
             raise ValueError(f"--policy.grad_cache_mb must be ≥ 0 (0: no cache), got {self.grad_cache_mb}")

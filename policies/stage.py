@@ -13,8 +13,9 @@ batches across ranks and the sums are all-reduced; the save-time pass runs on th
 over all of them, so both passes see the same frames.
 
 Reading the frames (LeRobot's dataset ``__getitem__``) costs more than the forward/backward on small models, so
-the passes read with dataloader workers (``grad_num_workers``, default lerobot-train's ``--num_workers``) and keep
-what they read (``grad_cache_mb``): the post-skill pass at each save reuses the pre-skill pass's frames.
+the passes keep what they read (``grad_cache_mb``): the post-skill pass at each save reuses the pre-skill pass's
+frames. ``grad_num_workers`` reads them with dataloader workers instead of in-process; on the 2-core machines this
+was measured on, starting the workers cost more than they saved (benchmarks/bookkeeping.py), so it is 0 by default.
 """
 
 from __future__ import annotations
@@ -104,19 +105,11 @@ class StageData:
         order = torch.randperm(size, generator=torch.Generator().manual_seed(self.config.grad_seed)).tolist()
         return [order[i * batch_size : (i + 1) * batch_size] for i in range(count)]
 
-    def num_workers(self) -> int:
-        if self.config.grad_num_workers is not None:
-            return self.config.grad_num_workers
-        from lerobot.configs import parser
-
-        value = parser.parse_arg("num_workers")  # lerobot-train's --num_workers, when it runs us
-        return int(value) if value is not None and str(value).isdigit() else 0
-
     def read(self, numbered: list[tuple[int, list[int]]]) -> Iterator[tuple[int, dict[str, Any]]]:
         """``(number, collated batch)`` for each ``(number, frames)``, in order: from the cache, else read —
         by dataloader workers when there are several batches to read and workers are configured."""
         missing = [(n, frames) for n, frames in numbered if n not in self._read]
-        workers = self.num_workers() if len(missing) > 1 else 0
+        workers = self.config.grad_num_workers if len(missing) > 1 else 0
         if workers > 0:
             loader = torch.utils.data.DataLoader(
                 self.dataset,
