@@ -5,7 +5,7 @@ stage (quick preset, first skill of its ordering, from its warm base), run throu
     MUJOCO_GL=egl python benchmarks/bookkeeping.py --out benchmarks/results/bookkeeping.json
 
 The demos and the warm base come from orthoskill-bench's cache (``--workdir``, the benchmark's default; built if
-missing). Each repetition runs the stage twice, back to back: ``--policy.type=orthoskill`` (the policy times its own
+missing). Each repetition runs the stage twice, back to back,: ``--policy.type=orthoskill`` (the policy times its own
 passes and SVDs and its training loop, and writes them into the checkpoint's skill record) and LeRobot's plain LoRA
 on the same layers, steps and data (SeqLoRA's stage), whose wall time is the no-bookkeeping reference. Then a
 torch.profiler trace of the two passes, in this process, says where their time goes.
@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 
-def stage_commands(workdir: Path, out: Path) -> tuple[dict[str, list[str]], dict]:
+def stage_commands(workdir: Path, out: Path, steps: int | None) -> tuple[dict[str, list[str]], dict]:
     from lerobot_policy_orthoskill.bench.config import BenchConfig
     from lerobot_policy_orthoskill.bench.data import prepare_data
     from lerobot_policy_orthoskill.bench.methods import METHODS
@@ -33,6 +33,7 @@ def stage_commands(workdir: Path, out: Path) -> tuple[dict[str, list[str]], dict
     from lerobot_policy_orthoskill.bench.train import adapted_layer_regex, common_args, stage_args
 
     cfg = BenchConfig(preset="quick", workdir=workdir)
+    steps = steps or cfg.stage_steps
     data = prepare_data(cfg)
     base = prepare_base(cfg, data)
     skill = cfg.skills[0]
@@ -40,10 +41,10 @@ def stage_commands(workdir: Path, out: Path) -> tuple[dict[str, list[str]], dict
     commands = {}
     for name in ("orthoskill", "seqlora"):
         commands[name] = [
-            *common_args(cfg, data.train(skill), out / name, cfg.stage_steps),
+            *common_args(cfg, data.train(skill), out / name, steps),
             *stage_args(cfg, METHODS[name], skill, None, base, targets),
         ]
-    stage = {"skill": skill, "steps": cfg.stage_steps, "batch_size": cfg.batch_size, "grad_max_batches": cfg.grad_max_batches,
+    stage = {"skill": skill, "steps": steps, "default_steps": cfg.stage_steps, "batch_size": cfg.batch_size, "grad_max_batches": cfg.grad_max_batches,
              "grad_batch_size": 8, "base": str(base), "dataset": str(data.train(skill)[1])}  # fmt: skip
     return commands, stage
 
@@ -94,47 +95,54 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--workdir", type=Path, default=Path("outputs/orthoskill-bench"))
     parser.add_argument("--repeats", type=int, default=2)
+    # the default stage's steps (None: the quick preset's) and a longer one: the bookkeeping is a fixed cost per
+    # stage (it scales with grad_max_batches, not with steps), so its share shrinks as stages grow
+    parser.add_argument("--stage-steps", type=int, nargs="*", default=[150, 600])
     parser.add_argument("--top", type=int, default=10)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/bookkeeping.json"))
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lerobot_policy_orthoskill.bench.train import last_checkpoint
 
-    runs = []
+    runs, summaries = [], {}
     with tempfile.TemporaryDirectory() as tmp:
-        commands, stage = stage_commands(args.workdir.resolve(), Path(tmp) / "runs")
-        for repeat in range(args.repeats):
-            row = {}
-            for name, command in commands.items():
-                out = Path(tmp) / f"{name}{repeat}"
-                command = [a if not a.startswith("--output_dir=") else f"--output_dir={out / 'run'}" for a in command]
-                row[f"{name}_stage_s"] = run_stage(command, out / "run")
-            metadata = skill_timing(last_checkpoint(out.parent / f"orthoskill{repeat}" / "run"))
-            timing = metadata["timing_s"]
-            bookkeeping = sum(v for k, v in timing.items() if k != "training_loop")
-            row.update({"timing_s": timing, "post_skill_passes": metadata["post_skill_passes"], "bookkeeping_s": bookkeeping,
-                        "fraction_of_training_loop": bookkeeping / timing["training_loop"],
-                        "fraction_of_stage_wall": bookkeeping / row["orthoskill_stage_s"],
-                        "stage_wall_ratio_vs_plain_lora": row["orthoskill_stage_s"] / row["seqlora_stage_s"]})  # fmt: skip
-            runs.append(row)
-            print(f"repeat {repeat}: bookkeeping {bookkeeping:.2f} s = {row['fraction_of_training_loop']:.1%} of the "
-                  f"{timing['training_loop']:.1f} s training loop; stage {row['orthoskill_stage_s']:.1f} s vs plain LoRA "
-                  f"{row['seqlora_stage_s']:.1f} s; {timing}")  # fmt: skip
+        for steps in args.stage_steps:
+            commands, stage = stage_commands(args.workdir.resolve(), Path(tmp) / "runs", steps)
+            rows = []
+            for repeat in range(args.repeats):
+                row = {"steps": stage["steps"]}
+                for name, command in commands.items():
+                    out = Path(tmp) / f"{name}{stage['steps']}_{repeat}"
+                    command = [a if not a.startswith("--output_dir=") else f"--output_dir={out / 'run'}" for a in command]
+                    row[f"{name}_stage_s"] = run_stage(command, out / "run")
+                metadata = skill_timing(last_checkpoint(Path(tmp) / f"orthoskill{stage['steps']}_{repeat}" / "run"))
+                timing = metadata["timing_s"]
+                bookkeeping = sum(v for k, v in timing.items() if k != "training_loop")
+                row.update({"timing_s": timing, "post_skill_passes": metadata["post_skill_passes"],
+                            "bookkeeping_s": bookkeeping, "fraction_of_training_loop": bookkeeping / timing["training_loop"],
+                            "fraction_of_stage_wall": bookkeeping / row["orthoskill_stage_s"],
+                            "stage_wall_ratio_vs_plain_lora": row["orthoskill_stage_s"] / row["seqlora_stage_s"]})  # fmt: skip
+                rows.append(row)
+                print(f"{stage['steps']} steps, repeat {repeat}: bookkeeping {bookkeeping:.2f} s = "
+                      f"{row['fraction_of_training_loop']:.1%} of the {timing['training_loop']:.1f} s training loop; stage "
+                      f"{row['orthoskill_stage_s']:.1f} s vs plain LoRA {row['seqlora_stage_s']:.1f} s; "
+                      + ", ".join(f"{k} {v:.2f} s" for k, v in timing.items()))  # fmt: skip
+            runs += rows
+            summaries[str(stage["steps"])] = {
+                key: statistics.median(r[key] for r in rows)
+                for key in ("bookkeeping_s", "fraction_of_training_loop", "fraction_of_stage_wall", "stage_wall_ratio_vs_plain_lora")
+            }
         profile = profile_passes(stage, args.top)
-    summary = {
-        "fraction_of_training_loop": statistics.median(r["fraction_of_training_loop"] for r in runs),
-        "fraction_of_stage_wall": statistics.median(r["fraction_of_stage_wall"] for r in runs),
-        "stage_wall_ratio_vs_plain_lora": statistics.median(r["stage_wall_ratio_vs_plain_lora"] for r in runs),
-    }
-    print(f"median: bookkeeping = {summary['fraction_of_training_loop']:.1%} of the training loop, "
-          f"{summary['fraction_of_stage_wall']:.1%} of the stage's wall time; stage wall / plain LoRA stage "
-          f"{summary['stage_wall_ratio_vs_plain_lora']:.3f}")  # fmt: skip
+    for steps, summary in summaries.items():
+        print(f"{steps} steps, median: bookkeeping {summary['bookkeeping_s']:.2f} s = "
+              f"{summary['fraction_of_training_loop']:.1%} of the training loop, {summary['fraction_of_stage_wall']:.1%} of "
+              f"the stage's wall time; stage wall / plain LoRA stage {summary['stage_wall_ratio_vs_plain_lora']:.3f}")  # fmt: skip
     print("profile of the passes (named ranges, s):", {k: round(v, 3) for k, v in profile["named_ranges_s"].items()})
     for op in profile["top_ops_by_self_cpu"]:
         print(f"  {op['op']:<55} {op['self_cpu_s']:.3f} s ({op['share']:.1%}, {op['calls']} calls)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     payload = {"machine": platform.machine(), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-               "stage": {k: v for k, v in stage.items() if k not in ("base", "dataset")}, "summary": summary,
+               "stage": {k: v for k, v in stage.items() if k not in ("base", "dataset", "steps")}, "by_steps": summaries,
                "runs": runs, "profile": profile}  # fmt: skip
     tmp = args.out.with_suffix(".tmp")
     tmp.write_text(json.dumps(payload, indent=2))

@@ -26,19 +26,47 @@ from .subspace import orthonormalize_against, project_off
 ADAPTER_NAME = "orthoskill"
 
 
-def orthogonal_lora_init(gradient: Tensor, basis: Tensor, rank: int) -> Tensor:
+#: Randomized SVD for ``A`` only where it pays: its sketch (q = 2·rank + 8 columns) is at most this share of the
+#: matrix's smaller side. Smaller layers take the exact SVD (as fast there, and exact).
+RANDOMIZED_MAX_SKETCH_SHARE = 1 / 8
+#: Power iterations of the randomized SVD: enough for accumulated gradients, whose spectra decay fast.
+RANDOMIZED_POWER_ITERATIONS = 4
+
+
+def top_left_singular_vectors(matrix: Tensor, k: int, method: str = "auto", seed: int = 0) -> Tensor:
+    """The top-``k`` left singular vectors of ``matrix`` (float32), by exact or randomized SVD.
+
+    ``"auto"`` takes :func:`torch.svd_lowrank` (Halko et al.: a random sketch of ``2k + 8`` columns and
+    power iterations) when the sketch is small against the matrix, else the exact SVD. Only ``A`` uses this:
+    it needs the top directions, not the spectrum, and the sketch is seeded so every run gets the same ``A``.
+    """
+    if method not in ("auto", "exact", "randomized"):
+        raise ValueError(f"SVD method must be 'auto', 'exact' or 'randomized', got {method!r}")
+    sketch = 2 * k + 8
+    smaller = min(matrix.shape)
+    if method == "randomized" or (method == "auto" and sketch <= RANDOMIZED_MAX_SKETCH_SHARE * smaller):
+        devices = [matrix.device] if matrix.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):
+            torch.manual_seed(seed)
+            u, _, _ = torch.svd_lowrank(matrix, q=min(sketch, smaller), niter=RANDOMIZED_POWER_ITERATIONS)
+        return u[:, :k]
+    return torch.linalg.svd(matrix, full_matrices=False)[0][:, :k]
+
+
+def orthogonal_lora_init(gradient: Tensor, basis: Tensor, rank: int, svd: str = "auto") -> Tensor:
     """``A`` (d_in × rank, float32): top-``rank`` left singular vectors of ``(I − MMᵀ) G′`` (Eq. 3).
 
     Columns are orthonormal and orthogonal to ``basis``. If the projected gradient spans fewer than
     ``rank`` directions, the rest come from the free complement of ``basis``; if the complement itself
     has fewer than ``rank`` dimensions left, the missing columns are zero (those LoRA directions stay
-    inert), so a saturated layer can never write into old skills' directions.
+    inert), so a saturated layer can never write into old skills' directions. ``svd`` picks the
+    decomposition (see :func:`top_left_singular_vectors`).
     """
     if rank <= 0:
         raise ValueError(f"LoRA rank must be positive, got {rank}")
     d_in = gradient.shape[0]
     projected = project_off(gradient, basis)
-    u, _, _ = torch.linalg.svd(projected, full_matrices=False)
+    u = top_left_singular_vectors(projected, min(rank, *projected.shape), svd)
     columns = orthonormalize_against(u[:, : min(rank, u.shape[1])], basis)
     missing = min(rank, d_in - basis.shape[1]) - columns.shape[1]
     if missing > 0:

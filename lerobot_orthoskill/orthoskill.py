@@ -79,6 +79,7 @@ class OrthoSkillAdapter:
         lora_alpha: float | None = None,
         n_basis: int | None = None,
         decoder_experts: bool = True,
+        lora_init_svd: str = "auto",
     ) -> None:
         """``decoder_experts=False`` keeps the velocity decoder frozen and adds no expert per skill (the
         paper's "Frozen" decoder ablation, e.g. KeepLoRA); the decoder is still wrapped, with an empty bank,
@@ -94,6 +95,9 @@ class OrthoSkillAdapter:
         self.rank = rank
         self.lora_alpha = lora_alpha
         self.decoder_experts = decoder_experts
+        if lora_init_svd not in ("auto", "exact", "randomized"):
+            raise ValueError(f"lora_init_svd must be 'auto', 'exact' or 'randomized', got {lora_init_svd!r}")
+        self.lora_init_svd = lora_init_svd
         decoder = get_submodule(model, decoder_name)
         if not isinstance(decoder, FeatureAwareMoEDecoder):
             decoder = FeatureAwareMoEDecoder(decoder, n_basis=n_basis)
@@ -149,7 +153,7 @@ class OrthoSkillAdapter:
                     "data; check the dataset (non-finite actions/states) and the base's normalization stats"
                 )
             basis = self.subspaces[layer.name].basis.to(gradient.device)
-            inits[layer.name] = orthogonal_lora_init(input_space_gradient(gradient), basis, self.rank)
+            inits[layer.name] = orthogonal_lora_init(input_space_gradient(gradient), basis, self.rank, self.lora_init_svd)
         return inits
 
     def begin_skill(

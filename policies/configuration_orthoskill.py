@@ -92,6 +92,10 @@ class OrthoSkillConfig(PreTrainedConfig):
     # Dataloader workers that read the passes' frames (0: in-process). Reading can dominate the passes on small
     # models; workers pay off with many cores and many batches (on 2 cores their start-up cost more than they saved).
     grad_num_workers: int = 0
+    # SVD for LoRA A (top-r of the projected G′): "auto" = randomized (torch.svd_lowrank, seeded) on layers where its
+    # sketch is ≤ 1/8 of the smaller side, exact elsewhere; "exact" everywhere; "randomized" everywhere. The subspace
+    # growth after a skill always takes the exact SVD: the energy criterion needs the whole spectrum.
+    lora_init_svd: str = "auto"
     # The post-skill pass reads the same frames as the pre-skill one: keep up to this many MB of them (as read,
     # before the preprocessor) for it, and for every later save. 0 reads them again each time.
     grad_cache_mb: float = 1024.0
@@ -123,6 +127,8 @@ class OrthoSkillConfig(PreTrainedConfig):
             )
         if self.decoder not in ("moe", "frozen"):
             raise ValueError(f"--policy.decoder must be 'moe' or 'frozen', got {self.decoder!r}")
+        if self.lora_init_svd not in ("auto", "exact", "randomized"):
+            raise ValueError(f"--policy.lora_init_svd must be 'auto', 'exact' or 'randomized', got {self.lora_init_svd!r}")
         if self.routing not in ("router", "oracle"):
             raise ValueError(f"--policy.routing must be 'router' or 'oracle', got {self.routing!r}")
         self.budget()  # validates the thresholds now, not after a long model load

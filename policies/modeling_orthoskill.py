@@ -119,6 +119,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             lora_alpha=config.lora_alpha,
             n_basis=config.n_basis,
             decoder_experts=config.decoder == "moe",
+            lora_init_svd=config.lora_init_svd,
         )
         self.base.requires_grad_(False)
         self._stage: _Stage | None = None

@@ -1,5 +1,6 @@
 """Orthogonal LoRA: A ⟂ M, x·ΔW = 0 on old features, exact merge (peft's lora.Linear underneath)."""
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -41,6 +42,27 @@ def test_down_projection_follows_the_projected_gradient():
     grad = 10 * torch.outer(direction, torch.randn(5)) + basis @ torch.randn(3, 5) * 100  # old directions dominate
     a = orthogonal_lora_init(grad, basis, 2)
     assert abs(float(a[:, 0] @ direction)) > 0.999
+
+
+@pytest.mark.parametrize("d_in, d_out, m", [(256, 384, 40), (320, 200, 0), (200, 256, 190)])
+def test_randomized_a_spans_the_exact_top_subspace(d_in, d_out, m):
+    """The randomized SVD path for A (big layers) against the exact one, on a gradient shaped like accumulated ones
+    (a few strong directions plus a noise floor): same subspace, still orthonormal and ⟂ M, and reproducible."""
+    rank = 8
+    generator = torch.Generator().manual_seed(d_in + m)
+    basis = orthonormal(d_in, m, 3) if m else torch.zeros(d_in, 0)
+    strong = torch.randn(d_in, 12, generator=generator) @ torch.diag(torch.logspace(2, 0, 12)) @ torch.randn(12, d_out, generator=generator)
+    grad = strong + 0.01 * torch.randn(d_in, d_out, generator=generator)
+    exact = orthogonal_lora_init(grad, basis, rank, svd="exact")
+    randomized = orthogonal_lora_init(grad, basis, rank, svd="randomized")
+    live = min(rank, d_in - m)
+    assert torch.linalg.svdvals(exact[:, :live].T @ randomized[:, :live]).min() > 0.999  # cosines of principal angles
+    assert orthonormality_error(randomized[:, :live]) < 1e-4
+    if m:
+        assert (basis.T @ randomized).abs().max() < 1e-4
+    assert torch.equal(randomized, orthogonal_lora_init(grad, basis, rank, svd="randomized"))
+    with pytest.raises(ValueError, match="'auto', 'exact' or 'randomized'"):
+        orthogonal_lora_init(grad, basis, rank, svd="fast")
 
 
 def make_adapted_layer(d_in=16, d_out=12, m=5, rank=4, seed=0):
