@@ -196,6 +196,8 @@ class FeatureAwareMoEDecoder(nn.Module):
             return RoutingDecision(
                 torch.full((batch,), self.active_expert, dtype=torch.long, device=device), None, True
             )
+        if torch.compiler.is_compiling():
+            return self._select_traceable(features)
         bound, flat, every_expert_bound = self._routing_matrix()
         if bound.numel() == 0:
             raise RuntimeError(
@@ -208,6 +210,16 @@ class FeatureAwareMoEDecoder(nn.Module):
         winners = energies.argmax(dim=-1)
         # with every expert bound (the usual case) the argmax already is the expert index: skip the gather
         return RoutingDecision(winners if every_expert_bound else bound[winners], energies, forced=False)
+
+    def _select_traceable(self, features: Tensor) -> RoutingDecision:
+        """The router without data-dependent shapes or host syncs, for ``torch.compile(fullgraph=True)``: every
+        expert's basis in the matmul, unbound ones masked out of the argmax (same choice as the eager path)."""
+        num_experts, batch = self.num_experts, features.shape[0]
+        flat = self.routing_bases.to(torch.float32).permute(1, 0, 2).reshape(self.in_features, num_experts * self.n_basis)
+        projections = features.reshape(batch, -1, self.in_features).to(torch.float32) @ flat
+        energies = projections.view(batch, -1, num_experts, self.n_basis).square().sum(dim=(1, 3))
+        energies = energies.masked_fill(~self.has_routing_basis, float("-inf"))
+        return RoutingDecision(energies.argmax(dim=-1), energies, forced=False)
 
     def _routing_matrix(self) -> tuple[Tensor, Tensor, bool]:
         """(indices of experts with a routing basis, their bases side by side as one (d, K·n) float32 matrix,
@@ -230,7 +242,7 @@ class FeatureAwareMoEDecoder(nn.Module):
             return output
         decision = self.select_experts(features)
         self.last_decision = decision
-        if self.routing_log is not None:
+        if self.routing_log is not None and not torch.compiler.is_compiling():
             self.routing_log.append(
                 RoutingDecision(
                     decision.experts.detach().cpu(),
@@ -239,6 +251,11 @@ class FeatureAwareMoEDecoder(nn.Module):
                 )
             )
         experts = decision.experts
+        if torch.compiler.is_compiling():
+            # no host sync, no branch on data: each sample's expert gathered from the stacked bank
+            weights = torch.stack(list(self.experts))[experts].to(features.dtype)  # (B, d_a, d)
+            x = features.reshape(features.shape[0], -1, self.in_features)
+            return output + (x @ weights.transpose(1, 2)).reshape(output.shape)
         # One expert for the whole batch (always at batch 1, and in training): one plain matmul, no gather.
         if experts.numel() == 1 or decision.forced and self._oracle is None or bool((experts == experts[0]).all()):
             return output + nn.functional.linear(features, self.experts[int(experts[0])].to(features.dtype))

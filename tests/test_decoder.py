@@ -191,3 +191,26 @@ def test_routing_cache_follows_load_state_dict_and_dtype_moves():
     doubled = target.double()
     assert doubled(features.double()).dtype == torch.float64
     assert torch.equal(doubled.last_decision.experts, source.last_decision.experts)
+
+
+@pytest.mark.parametrize("shape", [(6, 5, 16), (1, 5, 16), (4, 16)])
+def test_router_and_experts_compile_as_one_graph_and_match_eager(shape):
+    """torch.compile(fullgraph=True) captures the wrapped decoder whole (no graph break, no host sync) and gives
+    the eager outputs and choices, a retired (unbound) expert included. backend="eager" checks the capture
+    without building kernels."""
+    torch.manual_seed(2)
+    decoder = FeatureAwareMoEDecoder(nn.Linear(16, 4), n_basis=2)
+    for k in range(4):
+        decoder.add_expert()
+        with torch.no_grad():
+            decoder.experts[k].normal_()
+        decoder.bind_routing_basis(k, torch.randn(4, 16))
+    decoder.has_routing_basis[1] = False
+    features = torch.randn(*shape)
+    with torch.no_grad():
+        expected = decoder(features)
+        choice = decoder.last_decision.experts.clone()
+        torch._dynamo.reset()
+        compiled = torch.compile(decoder, backend="eager", fullgraph=True)
+        torch.testing.assert_close(compiled(features), expected)
+    assert torch.equal(decoder.last_decision.experts, choice) and 1 not in choice.tolist()
