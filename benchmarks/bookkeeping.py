@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import torch
+from _common import write_json
 
 
 def stage_commands(workdir: Path, out: Path, steps: int | None) -> tuple[dict[str, list[str]], dict]:
@@ -140,14 +141,10 @@ def main(argv: list[str] | None = None) -> None:
     print("profile of the passes (named ranges, s):", {k: round(v, 3) for k, v in profile["named_ranges_s"].items()})
     for op in profile["top_ops_by_self_cpu"]:
         print(f"  {op['op']:<55} {op['self_cpu_s']:.3f} s ({op['share']:.1%}, {op['calls']} calls)")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     payload = {"machine": platform.machine(), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
                "stage": {k: v for k, v in stage.items() if k not in ("base", "dataset", "steps")}, "by_steps": summaries,
                "runs": runs, "profile": profile}  # fmt: skip
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(payload, indent=2))
-    tmp.replace(args.out)
-    print(f"wrote {args.out}")
+    write_json(args.out, payload)
 
 
 if __name__ == "__main__":

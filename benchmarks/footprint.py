@@ -13,14 +13,13 @@ what a skill adds does not depend on how long it trained. After each skill the c
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import tempfile
 from pathlib import Path
 
+from _common import SIZES, build_xvla, write_json
 from safetensors import safe_open
 
-SIZES = {"tiny": {}, "mid": {"hidden_size": 512, "depth": 4, "num_heads": 8}}
 SKILLS = ("flip", "pick", "push")
 
 
@@ -42,12 +41,9 @@ def measure(size: str, workdir: Path, n_basis: int) -> dict:
     from lerobot_policy_orthoskill.cli import export_checkpoint
     from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
     from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-    from lerobot_policy_orthoskill.tiny_bases import build_tiny_xvla, tiny_florence_config, write_skill_dataset, write_xvla_base
+    from lerobot_policy_orthoskill.tiny_bases import write_skill_dataset, write_xvla_base
 
-    overrides = dict(SIZES[size])
-    if size == "mid":
-        overrides["florence_config"] = tiny_florence_config(text_dim=256, vision_dim=64)
-    base = write_xvla_base(build_tiny_xvla(workdir, **overrides), workdir / "base")
+    base = write_xvla_base(build_xvla(size, workdir), workdir / "base")
     base_floats = tensor_floats(base / "model.safetensors")
     base_bytes = (base / "model.safetensors").stat().st_size
     previous, rows = None, []
@@ -103,11 +99,7 @@ def main(argv: list[str] | None = None) -> None:
                   f"{row["formula_floats_per_skill"]:,}; +{extra}: the routing-basis flag, one bool), +{row['added_bytes_this_skill']:,} bytes; "
                   f"total {row['added_floats'] / result['base_floats']:.3%} of the base; subspace bases "
                   f"+{row['basis_floats_this_skill']:,} floats (training-time state)")  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"machine": platform.machine(), "results": results}, indent=2))
-    tmp.replace(args.out)
-    print(f"wrote {args.out}")
+    write_json(args.out, {"machine": platform.machine(), "results": results})
 
 
 if __name__ == "__main__":

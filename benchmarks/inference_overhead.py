@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import platform
 import statistics
 import tempfile
@@ -22,23 +21,11 @@ import time
 from pathlib import Path
 
 import torch
+from _common import SIZES, build_xvla, write_json
 from tqdm.auto import tqdm
 
-SIZES = {
-    # the base the tests and the quick benchmark use (~0.39 M parameters)
-    "tiny": {},
-    # a mid-size config: 8× wider action head, 4 blocks
-    "mid": {"hidden_size": 512, "depth": 4, "num_heads": 8},
-}
-
-
 def build(size: str, workdir: Path):
-    from lerobot_policy_orthoskill.tiny_bases import build_tiny_xvla, tiny_florence_config
-
-    overrides = dict(SIZES[size])
-    if size == "mid":
-        overrides["florence_config"] = tiny_florence_config(text_dim=256, vision_dim=64)
-    return build_tiny_xvla(workdir, seed=0, **overrides).eval()
+    return build_xvla(size, workdir)
 
 
 def wrap(base, skills: int, n_basis: int = 3):
@@ -175,11 +162,7 @@ def main(argv: list[str] | None = None) -> None:
             f" µs × {row['decoder_calls_per_chunk']}; bytes ratio {row['bytes_ratio']:.4f}"
             f" ({row['base_parameters']:,} base params)"
         )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"machine": platform.processor() or platform.machine(), "rows": rows}, indent=2))
-    tmp.replace(args.out)
-    print(f"wrote {args.out}")
+    write_json(args.out, {"machine": platform.processor() or platform.machine(), "rows": rows})
 
 
 if __name__ == "__main__":

@@ -22,7 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
-SIZES = {"tiny": {}, "mid": {"hidden_size": 512, "depth": 4, "num_heads": 8}}
+from _common import SIZES, build_xvla, write_json
+
 
 
 def worker(base: Path, data: Path, out: Path, batches: int, repeats: int) -> None:
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/scaling.json"))
     args = parser.parse_args(argv)
     import torch
-    from lerobot_policy_orthoskill.tiny_bases import build_tiny_xvla, tiny_florence_config, write_skill_dataset, write_xvla_base
+    from lerobot_policy_orthoskill.tiny_bases import write_skill_dataset, write_xvla_base
     from safetensors.torch import load_file
 
     layouts = [(1, 2), (1, 1), (2, 1)]  # (processes, threads per process)
@@ -88,10 +89,7 @@ def main(argv: list[str] | None = None) -> None:
         data = root / "flip"
         write_skill_dataset(data, "flip", episodes=4, frames=40)
         for size in args.sizes:
-            overrides = dict(SIZES[size])
-            if size == "mid":
-                overrides["florence_config"] = tiny_florence_config(text_dim=256, vision_dim=64)
-            base = write_xvla_base(build_tiny_xvla(root / size, **overrides), root / size / "base")
+            base = write_xvla_base(build_xvla(size, root / size), root / size / "base")
             rows = []
             for processes, threads in layouts:
                 out = root / f"{size}_{processes}x{threads}.json"
@@ -109,12 +107,7 @@ def main(argv: list[str] | None = None) -> None:
                             "speedup_2x1_vs_1x1": by[(2, 1)] / by[(1, 1)]})  # fmt: skip
             print(f"{size:>5}: 2×1 vs 1×2 speed-up {results[-1]['speedup_2x1_vs_1x2']:.2f}, vs 1×1 "
                   f"{results[-1]['speedup_2x1_vs_1x1']:.2f}; gradients agree to {error:.1e} (relative)")  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"machine": platform.machine(), "cpu_count": os.cpu_count(), "torch": torch.__version__, "results": results}
-    tmp_out = args.out.with_suffix(".tmp")
-    tmp_out.write_text(json.dumps(payload, indent=2))
-    tmp_out.replace(args.out)
-    print(f"wrote {args.out}")
+    write_json(args.out, {"machine": platform.machine(), "cpu_count": os.cpu_count(), "torch": torch.__version__, "results": results})
 
 
 if __name__ == "__main__":

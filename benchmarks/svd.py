@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import os
 import platform
 import time
 from pathlib import Path
 
 import torch
+from _common import write_json
 
 FLORENCE_LARGE = {
     "vision_config": {"embed_dim": [256, 512, 1024, 2048], "depths": [1, 1, 9, 1], "num_heads": [8, 16, 32, 64],
@@ -102,13 +102,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"total over the adapted layers: A exact {totals['a_exact_s']:.1f} s, auto {totals['a_auto_s']:.1f} s "
           f"({totals['a_exact_s'] / totals['a_auto_s']:.1f}× faster); subspace growth {totals['growth_exact_s']:.1f} s "
           f"(CPU, {torch.get_num_threads()} threads)")  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     payload = {"machine": platform.machine(), "cpu_count": os.cpu_count(), "threads": torch.get_num_threads(),
                "base_parameters": parameters, "rank": args.rank, "rows": rows, "totals_s": dict(totals)}  # fmt: skip
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(payload, indent=2))
-    tmp.replace(args.out)
-    print(f"wrote {args.out}")
+    write_json(args.out, payload)
 
 
 if __name__ == "__main__":
