@@ -145,16 +145,22 @@ def _reference(decoder, features):
     return choice, decoder.base(features) + (delta if features.ndim == 3 else delta.squeeze(1))
 
 
-@pytest.mark.parametrize("shape", [(6, 5, 16), (6, 16), (1, 5, 16)])
-def test_fast_routing_and_expert_paths_match_the_straightforward_ones(shape):
-    torch.manual_seed(0)
+def trained_bank(experts: int, retired: int, seed: int) -> FeatureAwareMoEDecoder:
+    """A 16 → 4 decoder with random experts and routing bases, one of them retired (out of routing)."""
+    torch.manual_seed(seed)
     decoder = FeatureAwareMoEDecoder(nn.Linear(16, 4), n_basis=2)
-    for k in range(5):
+    for k in range(experts):
         decoder.add_expert()
         with torch.no_grad():
             decoder.experts[k].normal_()
         decoder.bind_routing_basis(k, torch.randn(4, 16))
-    decoder.has_routing_basis[3] = False  # a retired skill: out of routing
+    decoder.has_routing_basis[retired] = False
+    return decoder
+
+
+@pytest.mark.parametrize("shape", [(6, 5, 16), (6, 16), (1, 5, 16)])
+def test_fast_routing_and_expert_paths_match_the_straightforward_ones(shape):
+    decoder = trained_bank(experts=5, retired=3, seed=0)
     features = torch.randn(*shape)
     choice, expected = _reference(decoder, features)
     out = decoder(features)
@@ -198,14 +204,7 @@ def test_router_and_experts_compile_as_one_graph_and_match_eager(shape):
     """torch.compile(fullgraph=True) captures the wrapped decoder whole (no graph break, no host sync) and gives
     the eager outputs and choices, a retired (unbound) expert included. backend="eager" checks the capture
     without building kernels."""
-    torch.manual_seed(2)
-    decoder = FeatureAwareMoEDecoder(nn.Linear(16, 4), n_basis=2)
-    for k in range(4):
-        decoder.add_expert()
-        with torch.no_grad():
-            decoder.experts[k].normal_()
-        decoder.bind_routing_basis(k, torch.randn(4, 16))
-    decoder.has_routing_basis[1] = False
+    decoder = trained_bank(experts=4, retired=1, seed=2)
     features = torch.randn(*shape)
     with torch.no_grad():
         expected = decoder(features)
