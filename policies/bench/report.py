@@ -136,15 +136,19 @@ def inference_latency(wrapped: Path, base: Path, env_cfg, reps: int = 20) -> dic
     vec.close()
     inputs = {name: pre(dict(raw)) for name, (_, pre, _) in policies.items()}
     times: dict[str, list[float]] = {"wrapped": [], "base": []}
+    names = list(policies)
     with torch.no_grad():
         for rep in range(reps + 2):
-            for name, (policy, _, _) in policies.items():
+            # alternate which goes first (neither always runs on the other's warm caches)
+            for name in names if rep % 2 == 0 else names[::-1]:
                 start = time.perf_counter()
-                policy.predict_action_chunk(inputs[name])
+                policies[name][0].predict_action_chunk(inputs[name])
                 if rep >= 2:  # first calls warm up
                     times[name].append(time.perf_counter() - start)
     wrapped_ms, base_ms = 1e3 * float(np.median(times["wrapped"])), 1e3 * float(np.median(times["base"]))
-    return {"wrapped_ms": wrapped_ms, "base_ms": base_ms, "ratio": wrapped_ms / base_ms, "reps": reps}
+    # the machine's speed drifts: the ratio is the median of per-pair ratios, as in benchmarks/inference_overhead.py
+    ratio = float(np.median(np.array(times["wrapped"]) / np.array(times["base"])))
+    return {"wrapped_ms": wrapped_ms, "base_ms": base_ms, "ratio": ratio, "reps": reps}
 
 
 # ---------------------------------------------------------------------- plots
@@ -373,7 +377,7 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
             lat = extras["latency"]
             lines.append(f"- `predict_action_chunk`, orthoskill checkpoint ({extras.get('latency_skills')} experts) vs its base, "
                          f"median of {lat['reps']} interleaved calls, batch 1: {lat['wrapped_ms']:.1f} ms vs {lat['base_ms']:.1f} ms "
-                         f"(ratio {lat['ratio']:.3f}).")  # fmt: skip
+                         f"(median per-pair ratio {lat['ratio']:.3f}; `benchmarks/inference_overhead.py` measures it at K = 0–16).")  # fmt: skip
         lines.append("")
     if plots:
         lines += ["## Plots", "", *[f"![{p}]({p})" for p in plots], ""]
