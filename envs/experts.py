@@ -130,11 +130,13 @@ class TouchExpert(WaypointExpert):
 
 
 class PressExpert(WaypointExpert):
+    buttons = ("button_a", "button_b")  # in the order they are pressed
+
     def plan(self):
         reach, row = self.finger_offsets()
         rotation = DOWN
         plan = []
-        for button in ("button_a", "button_b"):
+        for button in self.buttons:
             center = self.env.data.body(button).xpos.copy()
             top = center[2] + self.env.model.geom(button).size[1]
             over = center - rotation[:, 1] * row
@@ -288,7 +290,22 @@ class FlipExpert(PickExpert):
         return self._stand[min(step - len(self._carry), len(self._stand) - 1)]
 
 
+class LiftExpert(PickExpert):
+    """Pick's grasp and lift, then hold."""
+
+    def feedback(self, step):
+        return None
+
+
+class TapExpert(PressExpert):
+    """Press's approach and press on the blue button only."""
+
+    buttons = ("button_b",)
+
+
 EXPERTS = {
+    "lift": LiftExpert,
+    "tap": TapExpert,
     "reach": ReachExpert,
     "touch": TouchExpert,
     "press": PressExpert,

@@ -227,9 +227,51 @@ class Flip(Task):
         return bool(self.upright(data) > 0.95 and data.body("cup").xpos[2] < 0.07 and _at_rest(data, dof))
 
 
-TASKS: dict[str, type[Task]] = {t.name: t for t in (Flip, Pick, Push, Press, Reach, Touch)}  # type: ignore[misc]
+# ---------------------------------------------------------------------- warm-up primitives in the skills' scenes
+@dataclass
+class Lift(Pick):
+    """Warm-up: grasp the apple and hold it up (pick's scene; no carrying, no placing)."""
+
+    name: str = "lift"
+    instruction: str = "lift the apple"
+    max_steps: int = 60
+    lift_height: float = 0.12
+
+    @property
+    def scene(self) -> Path:
+        return SCENES / "pick.xml"
+
+    def success(self, model, data):
+        return bool(data.body("apple").xpos[2] > self.lift_height)
+
+
+@dataclass
+class Tap(Press):
+    """Warm-up: press the blue button alone, fingers open (press's scene; no sequence)."""
+
+    name: str = "tap"
+    instruction: str = "tap the blue button"
+    max_steps: int = 40
+
+    @property
+    def scene(self) -> Path:
+        return SCENES / "press.xml"
+
+    def update(self, model, data, closure):
+        if closure.max() > self.max_closure and self.depth(data, "button_b") > 0.002:
+            self._progress["closed"] = True
+        if self.depth(data, "button_b") > self.pressed_depth:
+            self._progress["b"] = True
+
+    def success(self, model, data):
+        return bool(self._progress.get("b") and not self._progress.get("closed"))
+
+
+TASKS: dict[str, type[Task]] = {t.name: t for t in (Flip, Pick, Push, Press, Reach, Touch, Lift, Tap)}  # type: ignore[misc]
 SKILLS = ("flip", "pick", "push", "press")
-WARMUP_TASKS = ("reach", "touch")
+#: What a base is warmed up on before continual learning: none of the four skills, but the motions they are made
+#: of (reaching, touching, grasping and lifting, pressing a button), as a pretrained VLA would know them.
+WARMUP_TASKS = ("reach", "touch", "lift", "tap")
 
 
 def make_task(name: str) -> Task:

@@ -1,17 +1,32 @@
 """Pre/post processors of the ``orthoskill`` policy: exactly the base policy's.
 
-OrthoSkill changes no input or output of the base (same features, normalization, tokenizer), so the
-pipelines are built by the base's own factory, which keeps every LeRobot path (train, eval, rollout,
-async inference) working unchanged.
+OrthoSkill changes no input or output of the base (same features, normalization, tokenizer). When the base is
+a pretrained folder with saved pipelines (``policy_preprocessor.json`` / ``policy_postprocessor.json``), those
+are loaded as they are, custom steps included, and the dataset's statistics replace LeRobot's normalizer
+statistics exactly as ``lerobot-train`` does for any ``--policy.path`` run; so a stage started with
+``--policy.base_path`` sees the same processing as the base fine-tuned directly. A base without saved
+pipelines (a bare config, a hub id) gets the ones its own factory builds. Every LeRobot path (train, eval,
+rollout, async inference) keeps working unchanged.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from lerobot.policies.factory import make_pre_post_processors
+from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 
 from .configuration_orthoskill import OrthoSkillConfig
+
+
+def saved_base_pipelines(config: OrthoSkillConfig) -> Path | None:
+    """The base folder holding saved pre/post pipelines, or None (hub id, or no saved pipelines)."""
+    if config.base_path is None:
+        return None
+    folder = Path(config.base_path)
+    names = (f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json", f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json")
+    return folder if folder.is_dir() and all((folder / n).is_file() for n in names) else None
 
 
 def make_orthoskill_pre_post_processors(
@@ -20,6 +35,19 @@ def make_orthoskill_pre_post_processors(
     dataset_meta: Any | None = None,
 ):
     base = config.require_base()
+    folder = saved_base_pipelines(config)
+    if folder is not None:
+        normalizer: dict[str, Any] = {"features": {**base.input_features, **base.output_features},
+                                      "norm_map": base.normalization_mapping}  # fmt: skip
+        unnormalizer: dict[str, Any] = {"features": dict(base.output_features), "norm_map": base.normalization_mapping}
+        if dataset_stats is not None:
+            normalizer["stats"] = unnormalizer["stats"] = dataset_stats
+        return make_pre_post_processors(
+            base,
+            pretrained_path=str(folder),
+            preprocessor_overrides={"device_processor": {"device": base.device or "cpu"}, "normalizer_processor": normalizer},
+            postprocessor_overrides={"unnormalizer_processor": unnormalizer},
+        )
     kwargs: dict[str, Any] = {"dataset_stats": dataset_stats}
     if dataset_meta is not None:
         kwargs["dataset_meta"] = dataset_meta

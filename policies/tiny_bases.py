@@ -14,7 +14,7 @@ from typing import Any
 
 TOKENIZER_WORDS = (
     "flip the cup upright pick up apple and place it on plate push tripod onto sponge press two buttons "
-    "in sequence reach touch target red green blue left right a to of with"
+    "in sequence reach touch target red green blue left right a to of with orange block fingers lift tap button"
 )
 
 
@@ -123,13 +123,23 @@ def build_tiny_xvla(workdir: str | Path, seed: int = 0, **config_overrides: Any)
     return XVLAPolicy(tiny_xvla_config(tokenizer_dir, **config_overrides))
 
 
-def write_xvla_base(policy, directory: str | Path, dataset_stats: dict | None = None) -> Path:
-    """Save ``policy`` with its LeRobot pre/post processors as a pretrained folder."""
+def write_xvla_base(policy, directory: str | Path, dataset_stats: dict | None = None,
+                    embodiment_normalization: bool = False) -> Path:
+    """Save ``policy`` with its LeRobot pre/post processors as a pretrained folder.
+
+    ``embodiment_normalization`` adds the bundled robot's fixed state/action normalization
+    (:mod:`lerobot_orthoskill_envs.normalization`) to the pipelines, for bases of the bundled envs."""
     from lerobot.policies.xvla.processor_xvla import make_xvla_pre_post_processors
 
     directory = Path(directory)
     policy.save_pretrained(directory)
     pre, post = make_xvla_pre_post_processors(policy.config, dataset_stats=dataset_stats)
+    if embodiment_normalization:
+        from lerobot_orthoskill_envs.normalization import add_embodiment_normalization
+
+        state = policy.config.input_features["observation.state"].shape[0]
+        action = policy.config.output_features["action"].shape[0]
+        add_embodiment_normalization(pre, post, state, action)
     pre.save_pretrained(directory)
     post.save_pretrained(directory)
     return directory

@@ -19,7 +19,7 @@ from lerobot_orthoskill_envs.tasks import TASKS
 
 ALL_TASKS = sorted(TASKS)
 #: Tasks whose scripted expert meets the ≥ 90 % bar (README table); the others are still being tuned.
-EXPERT_TASKS = ("flip", "pick", "press", "push", "reach", "touch")
+EXPERT_TASKS = ("flip", "pick", "press", "push", "reach", "touch", "lift", "tap")
 
 
 def make(task, **kwargs):
@@ -233,3 +233,22 @@ def test_objects_obs_type_puts_the_object_poses_in_the_state():
     assert env_to_policy_features(OrthoSkillEnv(task="pick", obs_type="pixels_agent_pos_objects"))["observation.state"].shape == (38,)
     plain.close()
     joined.close()
+
+
+def test_the_warm_up_primitives_are_not_the_skills():
+    """tap counts the blue button alone (the red one does nothing); lift needs no plate (press and pick need more)."""
+    from lerobot_orthoskill_envs.experts import PressExpert
+
+    env = make("tap")
+
+    class RedOnly(PressExpert):
+        buttons = ("button_a",)
+
+    success, _ = run_expert(env, 0, RedOnly(env))
+    assert not success
+    env.close()
+    env = make("lift")
+    success, steps = run_expert(env, 0)
+    apple, plate = env.unwrapped.data.body("apple").xpos, env.unwrapped.data.body("plate").xpos
+    assert success and apple[2] > 0.12 and np.linalg.norm(apple[:2] - plate[:2]) > 0.07  # lifted, not placed
+    env.close()

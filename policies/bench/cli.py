@@ -26,16 +26,18 @@ def honesty_notes(summary: dict) -> list[str]:
     methods, notes = summary["methods"], []
     joint = methods.get("joint")
     if joint is not None:
-        if joint["final_sr"] < 0.8:
+        weakest = min(joint["per_skill_sr"], key=joint["per_skill_sr"].get)
+        if joint["per_skill_sr"][weakest] < 0.8:
             notes.append(
-                f"- The joint multi-task upper bound reaches {joint['final_sr']:.0%} sim success, below the 80 % this "
-                "benchmark should be sized for: with this preset's demos and steps on a CPU-sized base the policies do not "
-                "learn the skills to completion, so the sim success matrices cannot rank the methods. The held-out "
-                "action-error matrices still measure what each method keeps and forgets; use the `full` preset (GPU) "
-                "for success rates that mean something."
+                f"- The joint multi-task upper bound reaches {joint['final_sr']:.0%} sim success on average and "
+                f"{joint['per_skill_sr'][weakest]:.0%} on {weakest}, below the 80 % on every skill this benchmark is "
+                "sized for: with these demos and steps the base does not learn every skill to completion, so success "
+                "rates near the bound cannot rank the methods on that skill. The held-out action-error matrices still "
+                "measure what each method keeps and forgets."
             )
         else:
-            notes.append(f"- The joint multi-task upper bound reaches {joint['final_sr']:.0%} sim success.")
+            notes.append(f"- The joint multi-task upper bound reaches ≥ 80 % sim success on every skill "
+                         f"(lowest: {weakest} {joint['per_skill_sr'][weakest]:.0%}).")  # fmt: skip
     ours = methods.get("orthoskill")
     if ours is not None and "metrics" in ours:
         for name, other in methods.items():
@@ -45,14 +47,19 @@ def honesty_notes(summary: dict) -> list[str]:
             mse = other["retention"]["final_fvu"]["mean"] - ours["retention"]["final_fvu"]["mean"]
             rise = other["retention"]["mean_increase"]["mean"] - ours["retention"]["mean_increase"]["mean"]
             verdict = lambda d, what: f"{'beats' if d > 0 else 'ties' if d == 0 else 'does worse than'} it on {what}"
-            notes.append(f"- OrthoSkill vs {other['label']}: {verdict(sr, 'Final SR')} ({sr * 100:+.1f} points), "
+            (lo_a, hi_a), (lo_b, hi_b) = ours["final_sr_ci"]["ci95"], other["final_sr_ci"]["ci95"]
+            separated = "outside" if lo_a > hi_b or lo_b > hi_a else "within"
+            notes.append(f"- OrthoSkill vs {other['label']}: {verdict(sr, 'Final SR')} ({sr * 100:+.1f} points, "
+                         f"{separated} the 95 % intervals), "
                          f"{verdict(mse, 'final held-out FVU')} ({-mse:+.4g}), {verdict(rise, 'forgetting of old skills (FVU rise)')} ({-rise:+.4g}).")  # fmt: skip
     return notes
 
 
 def summary_train_minutes(result: dict) -> float:
-    seconds = sum(s["train_seconds"] for chains in result["continual"].values() for c in chains for s in c["stages"])
-    return (seconds + sum(s["train_seconds"] for s in result["single"].values())) / 60
+    """lerobot-train time of every distinct run (a shared stage counts once)."""
+    runs = {str(s["checkpoint"]): s["train_seconds"] for chains in result["continual"].values() for c in chains for s in c["stages"]}
+    runs.update({str(s["checkpoint"]): s["train_seconds"] for s in result["single"].values()})
+    return sum(runs.values()) / 60
 
 
 def main(argv: list[str] | None = None) -> int:

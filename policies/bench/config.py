@@ -34,11 +34,35 @@ PRESETS: dict[str, dict[str, Any]] = {
         "stage_steps": 150,
         "batch_size": 8,
         "lr": 1e-3,
+        "chunk_size": 10,
+        "n_action_steps": 5,
         "lora_rank": 8,
         "n_basis": 3,
         "eval_rollouts": 5,
         "heldout_frames": 48,
         "grad_max_batches": 16,
+    },
+    # CI's run of the main job: every code path of the default (all its methods, two skills) in a few minutes on
+    # 2 CPU cores; its numbers mean nothing (a handful of demos, steps and rollouts).
+    "smoke": {
+        "orderings": [["press", "push"]],
+        "methods": None,  # the default's (filled in below)
+        "obs_type": "pixels_agent_pos_objects",
+        "image_size": 32,
+        "episodes": 3,
+        "heldout_episodes": 1,
+        "warmup_episodes": 2,
+        "warmup_steps": 20,
+        "stage_steps": 10,
+        "batch_size": 4,
+        "lr": 1e-3,
+        "chunk_size": 10,
+        "n_action_steps": 5,
+        "lora_rank": 4,
+        "n_basis": 3,
+        "eval_rollouts": 2,
+        "heldout_frames": 8,
+        "grad_max_batches": 2,
     },
     # Every method, the three orderings, more data, steps and rollouts: hours on CPU, a GPU recommended.
     "full": {
@@ -53,6 +77,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "stage_steps": 3000,
         "batch_size": 16,
         "lr": 1e-3,
+        "chunk_size": 10,
+        "n_action_steps": 5,
         "lora_rank": 16,
         "n_basis": 3,
         "eval_rollouts": 20,
@@ -60,6 +86,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "grad_max_batches": 64,
     },
 }
+
+PRESETS["smoke"]["methods"] = list(PRESETS["quick"]["methods"])
 
 
 @dataclass
@@ -83,6 +111,8 @@ class BenchConfig:
     stage_steps: int | None = None  # lerobot-train steps per skill (joint: K × this)
     batch_size: int | None = None
     lr: float | None = None
+    chunk_size: int | None = None  # the base's action chunk (steps predicted per call)
+    n_action_steps: int | None = None  # steps of each chunk executed before the next call
     lora_rank: int | None = None
     n_basis: int | None = None
     eval_rollouts: int | None = None  # sim episodes per (stage, skill)
@@ -94,6 +124,9 @@ class BenchConfig:
     rerun: bool = True  # also write a rerun recording of sample rollouts
     num_workers: int = 1  # lerobot-train dataloader workers per stage
     jobs: int = 2  # method chains trained at the same time (each stage is its own lerobot-train process)
+    # torch threads of each lerobot-train stage and of the evaluations: part of the settings (not taken from the
+    # machine) so that a result depends on the settings alone; jobs × threads ≈ the machine's cores
+    threads: int = 1
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -110,10 +143,12 @@ class BenchConfig:
                 raise ValueError(f"ordering {ordering} must list distinct skills from {list(SKILLS)}")
         if len({frozenset(o) for o in self.orderings}) != 1:
             raise ValueError("every ordering must contain the same skills (they are averaged over)")
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(f"--n_action_steps ({self.n_action_steps}) cannot exceed --chunk_size ({self.chunk_size})")
         if self.obs_type not in ("pixels_agent_pos_objects", "pixels_agent_pos"):
             raise ValueError(f"--obs_type must be pixels_agent_pos_objects or pixels_agent_pos, got {self.obs_type!r}")
-        positive = ("image_size", "episodes", "heldout_episodes", "warmup_episodes", "warmup_steps", "stage_steps",
-                    "batch_size", "lora_rank", "n_basis", "eval_rollouts", "heldout_frames", "grad_max_batches")  # fmt: skip
+        positive = ("threads", "jobs", "image_size", "episodes", "heldout_episodes", "warmup_episodes", "warmup_steps", "stage_steps",
+                    "batch_size", "chunk_size", "n_action_steps", "lora_rank", "n_basis", "eval_rollouts", "heldout_frames", "grad_max_batches")  # fmt: skip
         bad = [k for k in positive if getattr(self, k) <= 0]
         if bad:
             raise ValueError(f"these settings must be positive: {bad}")
@@ -137,17 +172,27 @@ def config_hash(payload: Any) -> str:
 
 
 def data_key(cfg: BenchConfig) -> dict[str, Any]:
+    """What the skills' demos depend on."""
     return {"v": 1, "obs_type": cfg.obs_type, "image_size": cfg.image_size, "episodes": cfg.episodes,
-            "heldout": cfg.heldout_episodes, "warmup": cfg.warmup_episodes, "seed": cfg.seed,
-            "skills": sorted(cfg.skills)}  # fmt: skip
+            "heldout": cfg.heldout_episodes, "seed": cfg.seed, "skills": sorted(cfg.skills)}  # fmt: skip
+
+
+def warmup_data_key(cfg: BenchConfig) -> dict[str, Any]:
+    """What the warm-up demos depend on."""
+    from lerobot_orthoskill_envs.tasks import WARMUP_TASKS
+
+    return {"v": 2, "tasks": list(WARMUP_TASKS), "obs_type": cfg.obs_type, "image_size": cfg.image_size,
+            "episodes": cfg.warmup_episodes, "seed": cfg.seed}  # fmt: skip
 
 
 def base_key(cfg: BenchConfig) -> dict[str, Any]:
-    return {"v": 1, "data": data_key(cfg), "steps": cfg.warmup_steps, "batch": cfg.batch_size, "lr": cfg.lr, "seed": cfg.seed}
+    return {"v": 3, "data": data_key(cfg), "warmup_data": warmup_data_key(cfg), "chunk": cfg.chunk_size, "n_action_steps": cfg.n_action_steps, "steps": cfg.warmup_steps, "batch": cfg.batch_size, "lr": cfg.lr, "seed": cfg.seed,
+            "threads": cfg.threads}
 
 
 def training_key(cfg: BenchConfig) -> dict[str, Any]:
     """What every stage of every method shares."""
     return {"base": base_key(cfg), "steps": cfg.stage_steps, "batch": cfg.batch_size, "lr": cfg.lr,
-            "rank": cfg.lora_rank, "n_basis": cfg.n_basis, "grad_max_batches": cfg.grad_max_batches, "seed": cfg.seed}  # fmt: skip
+            "rank": cfg.lora_rank, "n_basis": cfg.n_basis, "grad_max_batches": cfg.grad_max_batches, "seed": cfg.seed,
+            "threads": cfg.threads}  # fmt: skip
 

@@ -1,8 +1,9 @@
 """The benchmark's demonstrations: recorded once per data config by the scripted experts, then reused.
 
 Layout under ``<workdir>/data/<hash>/``: ``<skill>/train`` and ``<skill>/heldout`` (LeRobotDataset v3, split
-with LeRobot's ``split_dataset`` from one recording, so held-out demos are other seeds of the same expert),
-``warmup`` (the warm-up tasks) and ``joint`` (all skills' training demos, LeRobot's ``merge_datasets``).
+with LeRobot's ``split_dataset`` from one recording, so held-out demos are other seeds of the same expert) and
+``joint`` (all skills' training demos, LeRobot's ``merge_datasets``); the warm-up tasks' demos are under
+``<workdir>/data/warmup_<hash>/``, keyed by their own settings.
 Each dataset is built in a temporary folder and renamed into place, so an interrupted run never leaves a
 half-written dataset that a later run would trust.
 """
@@ -15,12 +16,13 @@ from pathlib import Path
 
 from lerobot_orthoskill_envs.tasks import WARMUP_TASKS
 
-from .config import BenchConfig, config_hash, data_key
+from .config import BenchConfig, config_hash, data_key, warmup_data_key
 
 
 @dataclass
 class BenchData:
-    root: Path
+    root: Path  # the skills' demos (and their joint set)
+    warmup_root: Path  # the warm-up demos
 
     def train(self, skill: str) -> tuple[str, Path]:
         return f"orthoskill/{skill}_train", self.root / skill / "train"
@@ -30,7 +32,7 @@ class BenchData:
 
     @property
     def warmup(self) -> tuple[str, Path]:
-        return "orthoskill/warmup", self.root / "warmup"
+        return "orthoskill/warmup", self.warmup_root
 
     @property
     def joint(self) -> tuple[str, Path]:
@@ -43,33 +45,60 @@ def _fresh(path: Path) -> Path:
     return partial
 
 
-def prepare_data(cfg: BenchConfig, progress: bool = True) -> BenchData:
-    from lerobot.datasets.dataset_tools import merge_datasets, split_dataset
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+def _record_skill(folder: Path, skill: str, episodes: int, heldout: int, image_size: int, seed: int, obs_type: str) -> None:
+    """Record one skill's demos and split them into ``train`` / ``heldout`` (run in a worker process)."""
+    from lerobot.datasets.dataset_tools import split_dataset
     from lerobot_orthoskill_envs.record import record_dataset
 
-    data = BenchData(cfg.workdir / "data" / config_hash(data_key(cfg)))
+    partial = _fresh(folder)
+    recorded = record_dataset(partial / "all", f"orthoskill/{skill}", [skill], episodes + heldout, image_size, seed,
+                              obs_type=obs_type, progress=False)  # fmt: skip
+    split_dataset(recorded, {"train": list(range(episodes)), "heldout": list(range(episodes, episodes + heldout))},
+                  output_dir=partial)  # fmt: skip
+    shutil.rmtree(partial / "all")
+    shutil.rmtree(folder, ignore_errors=True)
+    partial.rename(folder)
+
+
+def _record_warmup(root: Path, repo_id: str, episodes: int, image_size: int, seed: int, obs_type: str) -> None:
+    from lerobot_orthoskill_envs.record import record_dataset
+
+    partial = _fresh(root)
+    record_dataset(partial, repo_id, list(WARMUP_TASKS), episodes, image_size, seed, obs_type=obs_type, progress=False)
+    partial.rename(root)
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def prepare_data(cfg: BenchConfig, progress: bool = True) -> BenchData:
+    """Record what is missing, ``cfg.jobs`` datasets at a time (one process and one thread each: the experts'
+    physics, rendering and image writing are single-threaded), then merge the joint set."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from lerobot.datasets.dataset_tools import merge_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm.auto import tqdm
+
+    data = BenchData(cfg.workdir / "data" / config_hash(data_key(cfg)),
+                     cfg.workdir / "data" / f"warmup_{config_hash(warmup_data_key(cfg))}")  # fmt: skip
     data.root.mkdir(parents=True, exist_ok=True)
     obs_type = "pixels_agent_pos_objects" if cfg.obs_type == "pixels_agent_pos_objects" else "pixels_agent_pos_env_state"
-    for skill in cfg.skills:
-        folder = data.root / skill
-        if (folder / "train").exists() and (folder / "heldout").exists():
-            continue
-        partial = _fresh(folder)
-        recorded = record_dataset(partial / "all", f"orthoskill/{skill}", [skill], cfg.episodes + cfg.heldout_episodes,
-                                  cfg.image_size, cfg.seed, obs_type=obs_type, progress=progress)  # fmt: skip
-        split_dataset(recorded, {"train": list(range(cfg.episodes)),
-                                 "heldout": list(range(cfg.episodes, cfg.episodes + cfg.heldout_episodes))},
-                      output_dir=partial)  # fmt: skip
-        shutil.rmtree(partial / "all")
-        shutil.rmtree(folder, ignore_errors=True)
-        partial.rename(folder)
+    work = [(_record_skill, (data.root / s, s, cfg.episodes, cfg.heldout_episodes, cfg.image_size, cfg.seed, obs_type))
+            for s in cfg.skills if not ((data.root / s / "train").exists() and (data.root / s / "heldout").exists())]  # fmt: skip
     repo_id, root = data.warmup
     if not root.exists():
-        partial = _fresh(root)
-        record_dataset(partial, repo_id, list(WARMUP_TASKS), cfg.warmup_episodes, cfg.image_size, cfg.seed + 50_000,
-                       obs_type=obs_type, progress=progress)  # fmt: skip
-        partial.rename(root)
+        work.append((_record_warmup, (root, repo_id, cfg.warmup_episodes, cfg.image_size, cfg.seed + 50_000, obs_type)))
+    if work:
+        workers = max(1, min(cfg.jobs, len(work)))
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_one_thread) as pool:
+            futures = [pool.submit(fn, *args) for fn, args in work]
+            for future in tqdm(futures, desc="recording demos", disable=not progress):
+                future.result()
     repo_id, root = data.joint
     if not root.exists():
         partial = _fresh(root)
@@ -77,4 +106,3 @@ def prepare_data(cfg: BenchConfig, progress: bool = True) -> BenchData:
         merge_datasets(parts, repo_id, output_dir=partial)
         partial.rename(root)
     return data
-

@@ -23,14 +23,19 @@ def env_config(task: str, image_size: int, obs_type: str):
     return OrthoSkillEnv(task=task, image_size=image_size, obs_type=obs_type)
 
 
-def load_policy(checkpoint: str | Path, env_cfg, device: str = "cpu"):
-    """The checkpoint as ``lerobot-eval`` loads it: (policy, preprocessor, postprocessor)."""
+def load_policy(checkpoint: str | Path, env_cfg, device: str = "cpu", overrides: dict[str, Any] | None = None):
+    """The checkpoint as ``lerobot-eval`` loads it: (policy, preprocessor, postprocessor). ``overrides`` sets
+    inference-time fields of its config first, as ``--policy.<field>=…`` would (e.g. ``n_action_steps``)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     cfg = PreTrainedConfig.from_pretrained(checkpoint)
     cfg.pretrained_path = Path(checkpoint)
     cfg.device = device
+    for field, value in (overrides or {}).items():
+        if not hasattr(cfg, field):
+            raise ValueError(f"the {cfg.type} config has no field {field!r} to override")
+        setattr(cfg, field, value)
     policy = make_policy(cfg, env_cfg=env_cfg)  # no dataset: an orthoskill checkpoint loads closed, for inference
     policy.eval()
     pre, post = make_pre_post_processors(
@@ -56,6 +61,7 @@ def sim_success(
     batch: int = 5,
     oracle_expert: int | None = None,
     device: str = "cpu",
+    overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Success over ``rollouts`` episodes (seeds ``start_seed…``), and for orthoskill checkpoints the
     expert chosen at every decoder call (all denoising steps), or the forced ``oracle_expert``."""
@@ -64,7 +70,7 @@ def sim_success(
     from lerobot.scripts.lerobot_eval import eval_policy
 
     env_cfg = env_config(task, image_size, obs_type)
-    policy, pre, post = load_policy(checkpoint, env_cfg, device)
+    policy, pre, post = load_policy(checkpoint, env_cfg, device, overrides)
     envs = make_env(env_cfg, n_envs=max(1, min(batch, rollouts)))
     vec = next(iter(next(iter(envs.values())).values()))
     env_pre, env_post = env_cfg.get_env_processors()

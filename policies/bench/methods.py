@@ -15,6 +15,7 @@ steps, batch, learning-rate schedule, LoRA rank and adapted layers. Only the rec
 ``ewc``                       SeqLoRA + EWC penalty (λ 30 000, Fisher over the stage's data; :mod:`.regularizers`)
 ``olora``                     IncLoRA + O-LoRA orthogonality loss on the ``A`` matrices (λ 100)
 ``joint``                     not continual: LoRA on all skills' data at once, K × the stage steps (the ceiling)
+``single``                    not continual: LoRA on each skill alone from the warm base (the per-skill ceiling)
 ``base``                      the warm base alone, no skill training (the floor)
 ============================  =================================================================================
 
@@ -30,7 +31,7 @@ from dataclasses import dataclass
 class Method:
     name: str
     label: str
-    family: str  # "orthoskill" | "peft" | "joint" | "base"
+    family: str  # "orthoskill" | "peft" | "joint" | "single" | "base"
     eps_vlm: float | None = None
     eps_head: float | None = None
     decoder: str | None = None  # orthoskill: "moe" | "frozen"
@@ -58,6 +59,7 @@ METHODS: dict[str, Method] = {
         Method("olora", "O-LoRA (on IncLoRA)", "peft", peft_type="LORA", fresh_adapter_per_skill=True,
                regularizer="olora", reg_lambda=100.0),
         Method("joint", "Joint multi-task (upper bound)", "joint", peft_type="LORA"),
+        Method("single", "Single skill (each alone from the warm base)", "single", peft_type="LORA"),
         Method("base", "Warm base (floor)", "base"),
     )
 }

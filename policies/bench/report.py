@@ -19,6 +19,39 @@ from .methods import ABLATION_CELLS, METHODS
 NAN = float("nan")
 
 
+# ---------------------------------------------------------------------- intervals
+def wilson_interval(successes: int, n: int) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate (scipy's ``binomtest(...).proportion_ci``)."""
+    from scipy.stats import binomtest
+
+    if n <= 0:
+        return NAN, NAN
+    ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=0.95, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def _pooled(cells: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate and interval of the rollouts of several cells taken together (Final SR: the last stage's
+    cells; every cell has the same number of rollouts, so the pooled rate is the mean of the cells' rates)."""
+    wins = sum(int(sum(c["successes"])) for c in cells)
+    n = sum(len(c["successes"]) for c in cells)
+    low, high = wilson_interval(wins, n)
+    return {"rate": wins / n if n else NAN, "successes": wins, "rollouts": n, "ci95": [low, high]}
+
+
+def separated_pairs(methods: dict[str, Any]) -> list[tuple[str, str]]:
+    """Pairs of methods whose Final SR 95 % intervals do not overlap (higher first)."""
+    rated = [(n, e["final_sr_ci"]) for n, e in methods.items() if "final_sr_ci" in e]
+    pairs = []
+    for i, (a, ca) in enumerate(rated):
+        for b, cb in rated[i + 1 :]:
+            if ca["ci95"][0] > cb["ci95"][1]:
+                pairs.append((a, b))
+            elif cb["ci95"][0] > ca["ci95"][1]:
+                pairs.append((b, a))
+    return pairs
+
+
 # ---------------------------------------------------------------------- matrices
 def success_matrix(chain: dict[str, Any]) -> np.ndarray:
     """R[i][j]: sim success on the j-th skill of the ordering after its i-th stage (NaN above the diagonal)."""
@@ -79,6 +112,9 @@ def summarize(result: dict[str, Any]) -> dict[str, Any]:
             "orderings": [c["ordering"] for c in chains],
             "sor_curves": [sor_curves(c) for c in chains],
             "train_seconds": sum(s["train_seconds"] for c in chains for s in c["stages"]),
+            "final_sr_ci": _pooled([c["stages"][-1]["eval"]["sim"][s] for c in chains for s in c["ordering"]]),
+            "cell_ci95": [[[list(wilson_interval(sum(st["eval"]["sim"][s]["successes"]), len(st["eval"]["sim"][s]["successes"])))
+                            for s in c["ordering"][: i + 1]] for i, st in enumerate(c["stages"])] for c in chains],
         }
         conf = [confusion(c) for c in chains]
         if all(c is not None for c in conf):
@@ -98,6 +134,8 @@ def summarize(result: dict[str, Any]) -> dict[str, Any]:
             "label": METHODS[name].label,
             "final_sr": float(np.mean([ev["sim"][s]["success_rate"] for s in ev["sim"]])),
             "per_skill_sr": {s: ev["sim"][s]["success_rate"] for s in ev["sim"]},
+            "per_skill_ci95": {s: list(wilson_interval(sum(c["successes"]), len(c["successes"]))) for s, c in ev["sim"].items()},
+            "final_sr_ci": _pooled(list(ev["sim"].values())),
             "final_fvu": float(np.mean(list(ev["heldout_fvu"].values()))),
             "per_skill_fvu": dict(ev["heldout_fvu"]),
             "train_seconds": single["train_seconds"],
@@ -281,10 +319,17 @@ def _pm(entry: dict[str, float], percent: bool = False) -> str:
     return f"{entry['mean'] * scale:.2f} ± {entry['std'] * scale:.2f}"
 
 
-def _matrix_table(matrix: list[list[float]], order: list[str], fmt: str) -> list[str]:
+def _ci(pooled: dict[str, Any]) -> str:
+    low, high = pooled["ci95"]
+    return f"[{100 * low:.1f}, {100 * high:.1f}] ({pooled['successes']}/{pooled['rollouts']})"
+
+
+def _matrix_table(matrix: list[list[float]], order: list[str], fmt: str, ci: list[list[list[float]]] | None = None) -> list[str]:
     lines = ["| after stage | " + " | ".join(order) + " |", "|---" * (len(order) + 1) + "|"]
     for i, row in enumerate(matrix):
         cells = [fmt.format(v) if not math.isnan(v) else "—" for v in row]
+        if ci is not None:  # the cell's 95 % Wilson interval
+            cells = [c if j >= len(ci[i]) else f"{c} [{ci[i][j][0]:.0%}, {ci[i][j][1]:.0%}]" for j, c in enumerate(cells)]
         lines.append(f"| {i + 1}: {order[i]} | " + " | ".join(cells) + " |")
     return lines
 
@@ -311,21 +356,28 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
         "",
         "## Main table (sim success; mean ± std over orderings)",
         "",
-        "| method | FWT ↑ | NBT ↓ | AUC ↑ | Final SR (%) ↑ | final held-out FVU ↓ | FVU rise of old skills ↓ |",
-        "|---|---|---|---|---|---|---|",
+        "| method | FWT ↑ | NBT ↓ | AUC ↑ | Final SR (%) ↑ | Final SR 95 % interval | final held-out FVU ↓ | FVU rise of old skills ↓ |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, entry in methods.items():
         if "metrics" in entry:
             m, r = entry["metrics"], entry["retention"]
             lines.append(f"| {entry['label']} | {_pm(m['fwt'])} | {_pm(m['nbt'])} | {_pm(m['auc'])} | {_pm(m['final_sr'], True)} | "
-                         f"{r['final_fvu']['mean']:.3f} | {r['mean_increase']['mean']:+.3f} |")  # fmt: skip
+                         f"{_ci(entry['final_sr_ci'])} | {r['final_fvu']['mean']:.3f} | {r['mean_increase']['mean']:+.3f} |")  # fmt: skip
     for name, entry in methods.items():
         if "final_sr" in entry:
-            lines.append(f"| {entry['label']} | — | — | — | {100 * entry['final_sr']:.2f} | {entry['final_fvu']:.3f} | — |")
+            lines.append(f"| {entry['label']} | — | — | — | {100 * entry['final_sr']:.2f} | {_ci(entry['final_sr_ci'])} | "
+                         f"{entry['final_fvu']:.3f} | — |")  # fmt: skip
     lines += ["", "FWT, NBT, AUC and Final SR are the paper's definitions (`lerobot_orthoskill.metrics`) on the sim success "
-              "matrix. The last two columns come from the offline retention matrix: the held-out action error as the fraction "
-              "of the expert actions' variance left unexplained (FVU; 0 exact, 1 = predicting their mean) — its last row's "
-              "mean, and the mean rise of each earlier skill's error from right after learning it to the end.", ""]
+              "matrix. The interval is the 95 % Wilson interval of the last stage's rollouts taken together (scipy's "
+              "`binomtest(...).proportion_ci`). The last two columns come from the offline retention matrix: the held-out "
+              "action error as the fraction of the expert actions' variance left unexplained (FVU; 0 exact, 1 = predicting "
+              "their mean) — its last row's mean, and the mean rise of each earlier skill's error from right after learning "
+              "it to the end.", ""]
+    pairs = separated_pairs(methods)
+    lines += ["**Differences outside the intervals** (Final SR, 95 % Wilson intervals that do not overlap): "
+              + ("; ".join(f"{methods[a]['label']} > {methods[b]['label']}" for a, b in pairs) if pairs else "none")
+              + ". Every other pair of methods is not separated at this number of rollouts.", ""]
     cells = [(t, d, n) for (t, d), n in ABLATION_CELLS.items() if n in methods and "metrics" in methods[n]]
     if cells:
         lines += ["## Ablation: threshold × decoder", "", "| threshold | decoder | FWT ↑ | NBT ↓ | AUC ↑ | Final SR (%) ↑ | final held-out FVU ↓ |", "|---|---|---|---|---|---|---|"]
@@ -346,11 +398,13 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
     for name, entry in methods.items():
         if "success_matrices" in entry:
             order = entry["orderings"][0]
-            lines += [f"**{entry['label']}** — sim success", "", *_matrix_table(entry["success_matrices"][0], order, "{:.0%}"), ""]
+            lines += [f"**{entry['label']}** — sim success", "", *_matrix_table(entry["success_matrices"][0], order, "{:.0%}", entry["cell_ci95"][0]), ""]
             lines += ["held-out action FVU (lower is better)", "", *_matrix_table(entry["retention_matrices"][0], order, "{:.3f}"), ""]
     for name, entry in methods.items():
         if "per_skill_sr" in entry:
-            lines.append(f"**{entry['label']}**: sim success " + ", ".join(f"{s} {v:.0%}" for s, v in entry["per_skill_sr"].items())
+            ci = entry["per_skill_ci95"]
+            lines.append(f"**{entry['label']}**: sim success "
+                         + ", ".join(f"{s} {v:.0%} [{ci[s][0]:.0%}, {ci[s][1]:.0%}]" for s, v in entry["per_skill_sr"].items())
                          + "; held-out FVU " + ", ".join(f"{s} {v:.3f}" for s, v in entry["per_skill_fvu"].items()) + ".")  # fmt: skip
     lines.append("")
     routed = [(n, e) for n, e in methods.items() if "routing_confusion" in e]

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -55,12 +54,14 @@ def prepare_base(cfg: BenchConfig, data: BenchData) -> Path:
     init = folder / "init"
     if not (init / "config.json").exists():
         policy = build_tiny_xvla(folder, seed=cfg.seed, input_features=base_features(cfg), action_dim=15,
-                                 chunk_size=10, n_action_steps=5, max_state_dim=64)  # fmt: skip
+                                 chunk_size=cfg.chunk_size, n_action_steps=cfg.n_action_steps, max_state_dim=64)  # fmt: skip
         partial = init.with_name(".init.partial")
-        write_xvla_base(policy, partial)
+        # X-VLA's LeRobot defaults normalize nothing (IDENTITY): the bundled robot's fixed normalization is
+        # added to the pipelines instead of per-dataset statistics, which lerobot-train would swap at every stage
+        write_xvla_base(policy, partial, embodiment_normalization=True)
         partial.rename(init)
     args = [f"--policy.path={init}", *common_args(cfg, data.warmup, folder / "warmup" / "run", cfg.warmup_steps)]
-    record = train_stage(folder / "warmup", args)
+    record = train_stage(folder / "warmup", args, cfg.threads)
     return Path(record["checkpoint"])
 
 
@@ -102,6 +103,8 @@ class Pipeline:
         self.cfg = cfg
         self.progress = progress
         self.eval_lock = threading.Lock()
+        self.shared_lock = threading.Lock()
+        self.shared_locks: dict[Path, threading.Lock] = {}
         self.runs = cfg.workdir / "runs" / config_hash(training_key(cfg))
         self.data: BenchData | None = None
         self.base: Path | None = None
@@ -113,9 +116,11 @@ class Pipeline:
             self.bar.set_postfix_str(what, refresh=False)
             self.bar.update(1)
 
-    def threads_per_job(self) -> int | None:
-        jobs = max(1, self.cfg.jobs)
-        return None if jobs == 1 else max(1, (os.cpu_count() or 2) // jobs)
+    def threads_per_job(self) -> int:
+        """Torch threads of each stage: fixed by the settings, not by the machine, because a different thread
+        count sums floats in another order and a marginal rollout can then flip (results must depend only on
+        the checkpoint, the seeds and the settings)."""
+        return self.cfg.threads
 
     def chain(self, method: Method, order_index: int, ordering: list[str]) -> dict[str, Any]:
         cfg, data = self.cfg, self.data
@@ -130,7 +135,12 @@ class Pipeline:
                 past = folder / f"{i}_{ordering[i - 1]}" / regularizers.STATE_FILE if i else None
                 extra_env = {regularizers.ENV_KIND: method.regularizer, regularizers.ENV_STATE: str(past or ""),
                              regularizers.ENV_LAMBDA: str(method.reg_lambda)}  # fmt: skip
-            record = train_stage(stage, args, self.threads_per_job(), extra_env)
+            shared = i == 0 and method.family == "peft" and method.peft_type == "LORA"
+            if shared:
+                record, evaluation = self.lora_from_base(skill)
+                stage.mkdir(parents=True, exist_ok=True)  # this method's own files after the stage (regularizer, merge)
+            else:
+                record = train_stage(stage, args, self.threads_per_job(), extra_env)
             checkpoint = Path(record["checkpoint"])
             if method.regularizer and not (stage / regularizers.STATE_FILE).exists():
                 with self.eval_lock:  # torch work in this process, like the evaluations
@@ -138,8 +148,9 @@ class Pipeline:
             oracle = None
             if method.decoder == "moe" and i == len(ordering) - 1:  # router vs oracle, after the last skill
                 oracle = {s: k for k, s in enumerate(ordering)}
-            with self.eval_lock:
-                evaluation = evaluate_checkpoint(cfg, checkpoint, ordering[: i + 1], data, stage / "eval.json", oracle)
+            if not shared:
+                with self.eval_lock:
+                    evaluation = evaluate_checkpoint(cfg, checkpoint, ordering[: i + 1], data, stage / "eval.json", oracle)
             stages.append({"skill": skill, "checkpoint": str(checkpoint), "train_seconds": record["seconds"],
                            "eval": evaluation, "orthoskill": _orthoskill_info(checkpoint)})  # fmt: skip
             self._tick(f"{method.name} {skill}")
@@ -162,6 +173,35 @@ class Pipeline:
         policy, pre, _ = load_policy(checkpoint, env_config(skill, self.cfg.image_size, self.cfg.obs_type), self.cfg.device)
         batches = stage_batches(self.cfg, checkpoint, self.data.train(skill), pre)
         regularizers.write_state(out, regularizers.ewc_state(previous, policy, batches, seed=self.cfg.seed))
+
+    def lora_from_base(self, skill: str) -> tuple[dict[str, Any], dict[str, Any]]:
+        """LoRA on one skill from the warm base, trained and evaluated once: stage 1 of SeqLoRA, IncLoRA, EWC and
+        O-LoRA and the single-skill row are exactly this recipe (with no past skill EWC and O-LoRA add no
+        penalty), so they share the run instead of repeating it. Returns (stage record, evaluation)."""
+        cfg = self.cfg
+        folder = self.runs / "shared" / f"lora_{skill}"
+        with self.shared_lock:
+            lock = self.shared_locks.setdefault(folder, threading.Lock())
+        with lock:  # a second chain waits for the first one's run instead of racing it
+            args = common_args(cfg, self.data.train(skill), folder / "run", cfg.stage_steps)
+            args += stage_args(cfg, METHODS["seqlora"], skill, None, self.base, self.targets)
+            record = train_stage(folder, args, self.threads_per_job())
+            with self.eval_lock:
+                evaluation = evaluate_checkpoint(cfg, Path(record["checkpoint"]), [skill], self.data, folder / "eval.json")
+        return record, evaluation
+
+    def single_skill(self, skill: str) -> dict[str, Any]:
+        """One skill learned alone from the warm base (LoRA, the stages' recipe), evaluated on that skill."""
+        record, evaluation = self.lora_from_base(skill)
+        self._tick(f"single {skill}")
+        return {"checkpoint": record["checkpoint"], "train_seconds": record["seconds"], "eval": evaluation}
+
+    @staticmethod
+    def merge_single_skills(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+        """The single-skill runs as one evaluation row (each skill's cell from its own checkpoint)."""
+        return {"method": "single", "checkpoint": {s: r["checkpoint"] for s, r in runs.items()},
+                "train_seconds": sum(r["train_seconds"] for r in runs.values()),
+                "eval": {kind: {s: r["eval"][kind][s] for s, r in runs.items()} for kind in ("sim", "heldout_fvu")}}  # fmt: skip
 
     def single(self, method: Method) -> dict[str, Any]:
         """The joint upper bound (one run on all skills) or the warm base (no run): one evaluation row."""
@@ -197,18 +237,23 @@ class Pipeline:
         cfg = self.cfg
         started = time.perf_counter()
         self.preload()
+        import torch
+
+        torch.set_num_threads(cfg.threads)  # the in-process evaluations, for the same reason as threads_per_job
         self.data = prepare_data(cfg, progress=self.progress)
         self.base = prepare_base(cfg, self.data)
         self.targets = adapted_layer_regex(self.base)
         methods = resolve(cfg.methods)
         jobs = [(m, i, o) for m in methods if m.continual for i, o in enumerate(cfg.orderings)]
-        singles = [m for m in methods if not m.continual]
-        total = sum(len(o) for _, _, o in jobs) + len(singles)
+        singles = [m for m in methods if not m.continual and m.family != "single"]
+        per_skill = cfg.skills if any(m.family == "single" for m in methods) else []
+        total = sum(len(o) for _, _, o in jobs) + len(singles) + len(per_skill)
         results: dict[str, Any] = {"continual": {}, "single": {}}
         with tqdm(total=total, desc="orthoskill-bench stages", **({} if self.progress else {"disable": True})) as self.bar:
             with ThreadPoolExecutor(max_workers=max(1, cfg.jobs)) as pool:
                 futures = {pool.submit(self.chain, m, i, o): (m, i) for m, i, o in jobs}
                 futures.update({pool.submit(self.single, m): (m, None) for m in singles})
+                futures.update({pool.submit(self.single_skill, s): (METHODS["single"], s) for s in per_skill})
                 try:
                     for future in as_completed(futures):
                         future.result()  # fail fast: the first error stops the run (finished pieces stay cached)
@@ -216,11 +261,16 @@ class Pipeline:
                     for pending in futures:
                         pending.cancel()
                     raise
+            single_runs = {}
             for future, (method, index) in futures.items():  # in submission order, for a stable report
-                if index is None:
+                if method.family == "single":
+                    single_runs[index] = future.result()
+                elif index is None:
                     results["single"][method.name] = future.result()
                 else:
                     results["continual"].setdefault(method.name, []).append(future.result())
+        if single_runs:
+            results["single"]["single"] = self.merge_single_skills(single_runs)
         self.bar = None
         results["base_checkpoint"] = str(self.base)
         results["seconds"] = time.perf_counter() - started

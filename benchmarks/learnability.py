@@ -1,0 +1,215 @@
+"""Learnability study: sim success against training steps for each bundled skill, learned alone or jointly.
+
+    MUJOCO_GL=egl python benchmarks/learnability.py --experiments press_full_warm pick_full_warm
+    MUJOCO_GL=egl python benchmarks/learnability.py --report            # curves.png + summary.md from the JSONs
+
+Every experiment is one plain ``lerobot-train`` run from orthoskill-bench's own pieces (its demos and warm base,
+cached under ``--workdir``, the benchmark's default): full fine-tuning, LoRA at the benchmark's rank on the layers
+orthoskill adapts, or the orthoskill policy itself, from the warm base or from the same X-VLA's random init.
+The run saves a checkpoint every ``eval_every`` steps, and each is evaluated through the benchmark's own
+``sim_success`` (LeRobot's ``eval_policy`` on the bundled env) over ``--rollouts`` seeds from 100000 on, disjoint
+from the demos' seeds, with a 95 % Wilson interval. Results go to ``<out>/<experiment>.json`` (default
+``docs/results/learnability/``); a finished checkpoint's evaluation is cached there, so a rerun only adds what is
+missing. ``--threads`` (default 1) is the torch thread count of the training process and of the evaluation:
+run two experiments side by side with one thread each on two cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+from _common import write_json
+
+ALL_SKILLS = ("flip", "pick", "push", "press")
+
+#: name -> recipe. ``skill`` is one skill or "joint" (all four skills' demos at once, evaluated on each);
+#: ``mode`` "full" (every parameter), "lora" (LeRobot's PEFT LoRA at the bench's rank on orthoskill's layers) or
+#: "orthoskill" (the plugin's first stage); ``init`` "warm" (the bench's warm base) or "random" (its random init);
+#: ``bench`` overrides orthoskill-bench settings (demos, image size, batch, lr, …; they key the cached data/base);
+#: ``policy`` adds ``--policy.<field>=<value>`` arguments to the run.
+EXPERIMENTS: dict[str, dict[str, Any]] = {}
+
+
+def _add(name: str, skill: str, mode: str = "full", init: str = "warm", steps: int = 3000, eval_every: int = 1000,
+         bench: dict | None = None, policy: dict | None = None) -> None:  # fmt: skip
+    EXPERIMENTS[name] = {"skill": skill, "mode": mode, "init": init, "steps": steps, "eval_every": eval_every,
+                         "bench": bench or {}, "policy": policy or {}}  # fmt: skip
+
+
+# One axis at a time around a reference (50 demos, batch 16, lr 1e-3, 32×32 images, chunk 10 / 5 executed).
+REFERENCE = {"episodes": 50, "batch_size": 16, "lr": 1e-3}
+for _skill in ALL_SKILLS:
+    _add(f"{_skill}_full_warm", _skill, bench=REFERENCE)
+    _add(f"{_skill}_lora_warm", _skill, mode="lora", bench=REFERENCE)
+    _add(f"{_skill}_full_random", _skill, init="random", bench=REFERENCE)
+_add("joint_full_warm", "joint", steps=8000, eval_every=2000, bench=REFERENCE)
+_add("joint_lora_warm", "joint", mode="lora", steps=8000, eval_every=2000, bench=REFERENCE)
+_add("pick_full_warm_lr3e-3", "pick", bench={**REFERENCE, "lr": 3e-3})
+_add("pick_full_warm_demos100", "pick", bench={**REFERENCE, "episodes": 100})
+_add("pick_full_warm_batch32", "pick", bench={**REFERENCE, "batch_size": 32})
+_add("pick_full_warm_chunk20", "pick", bench={**REFERENCE, "chunk_size": 20, "n_action_steps": 10})
+STRONG_BASE = {**REFERENCE, "warmup_episodes": 50, "warmup_steps": 3000}  # reach, touch, lift, tap
+_add("pick_full_strongbase", "pick", bench=STRONG_BASE)
+_add("pick_lora_strongbase", "pick", mode="lora", bench=STRONG_BASE)
+_add("press_full_warm_chunk20", "press", bench={**REFERENCE, "chunk_size": 20, "n_action_steps": 10})
+
+
+def wilson(successes: int, n: int) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate (scipy's binomtest, as the benchmark's report)."""
+    from scipy.stats import binomtest
+
+    ci = binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def bench_config(spec: dict[str, Any], workdir: Path):
+    from lerobot_policy_orthoskill.bench.config import BenchConfig
+
+    return BenchConfig(preset="quick", workdir=workdir, **spec["bench"])
+
+
+def train_args(spec: dict[str, Any], cfg, data, base: Path, init: Path, out: Path) -> list[str]:
+    from lerobot_policy_orthoskill.bench.methods import METHODS
+    from lerobot_policy_orthoskill.bench.train import adapted_layer_regex, common_args, stage_args
+
+    dataset = data.joint if spec["skill"] == "joint" else data.train(spec["skill"])
+    start = base if spec["init"] == "warm" else init
+    args = [a for a in common_args(cfg, dataset, out, spec["steps"]) if not a.startswith("--save_freq=")]
+    args.append(f"--save_freq={spec['eval_every']}")
+    if spec["mode"] == "full":
+        args.append(f"--policy.path={start}")
+    elif spec["mode"] == "lora":
+        args += stage_args(cfg, METHODS["seqlora"], spec["skill"], None, start, adapted_layer_regex(start))
+    elif spec["mode"] == "orthoskill":
+        args += stage_args(cfg, METHODS["orthoskill"], spec["skill"], None, start, "")
+    else:
+        raise ValueError(f"unknown mode {spec['mode']!r}")
+    args += [f"--policy.{k}={v}" for k, v in spec["policy"].items()]
+    return args
+
+
+def checkpoints(run: Path) -> list[tuple[int, Path]]:
+    found = []
+    for folder in (run / "checkpoints").iterdir():
+        if folder.name.isdigit() and (folder / "pretrained_model" / "config.json").exists():
+            found.append((int(folder.name), folder / "pretrained_model"))
+    return sorted(found)
+
+
+def run_experiment(name: str, workdir: Path, out: Path, rollouts: int, threads: int) -> dict[str, Any]:
+    import torch
+    from lerobot_policy_orthoskill.bench.data import prepare_data
+    from lerobot_policy_orthoskill.bench.evaluate import sim_success
+    from lerobot_policy_orthoskill.bench.run import prepare_base
+    from lerobot_policy_orthoskill.bench.train import train_stage
+
+    torch.set_num_threads(threads)
+    spec = EXPERIMENTS[name]
+    cfg = bench_config(spec, workdir)
+    data = prepare_data(cfg)
+    base = prepare_base(cfg, data)
+    init = base.parents[3] / "init"  # <base folder>/warmup/run/checkpoints/last/pretrained_model -> <base folder>/init
+    folder = workdir / "learnability" / name
+    args = train_args(spec, cfg, data, base, init, folder / "run")
+    record = train_stage(folder, args, threads)
+    path = out / f"{name}.json"
+    result = json.loads(path.read_text()) if path.exists() else {}
+    if result.get("args") != args:
+        result = {"experiment": name, "spec": spec, "args": args, "curve": {}}
+    result.update({"train_seconds": record["seconds"], "threads": threads, "rollouts": rollouts,
+                   "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores"})  # fmt: skip
+    skills = list(ALL_SKILLS) if spec["skill"] == "joint" else [spec["skill"]]
+    for step, checkpoint in checkpoints(folder / "run"):
+        point = result["curve"].setdefault(str(step), {})
+        for skill in skills:
+            if skill in point and point[skill]["rollouts"] == rollouts:
+                continue
+            started = time.perf_counter()
+            sim = sim_success(checkpoint, skill, image_size=cfg.image_size, obs_type=cfg.obs_type, rollouts=rollouts,
+                              start_seed=cfg.eval_seed, device=cfg.device)  # fmt: skip
+            wins = sum(sim["successes"])
+            point[skill] = {"success_rate": wins / rollouts, "successes": wins, "rollouts": rollouts,
+                            "ci95": wilson(wins, rollouts), "eval_seconds": time.perf_counter() - started}  # fmt: skip
+            print(f"{name} step {step} {skill}: {wins}/{rollouts}", flush=True)
+            write_json(path, result)
+    write_json(path, result)
+    return result
+
+
+def report(out: Path) -> None:
+    """curves.png and summary.md from every experiment JSON under ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
+    if not results:
+        raise SystemExit(f"no experiment results under {out}: run some experiments first")
+    panels = ["joint", *ALL_SKILLS]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.6), sharey=True)
+    lines = ["# Learnability study", "", "Sim success (95 % Wilson interval) against lerobot-train steps; "
+             "command: `MUJOCO_GL=egl python benchmarks/learnability.py --experiments <name>`, then `--report`.", "",
+             "| experiment | skill | mode | init | settings | train s | " + " | ".join(ALL_SKILLS) + " |",
+             "|---|---|---|---|---|---|" + "---|" * len(ALL_SKILLS)]  # fmt: skip
+    for r in results:
+        spec = r["spec"]
+        steps = sorted(int(s) for s in r["curve"])
+        for skill in ALL_SKILLS if spec["skill"] == "joint" else [spec["skill"]]:
+            xs = [s for s in steps if skill in r["curve"][str(s)]]
+            if not xs:
+                continue
+            ys = [r["curve"][str(s)][skill]["success_rate"] for s in xs]
+            ax = axes[panels.index("joint" if spec["skill"] == "joint" else skill)]
+            label = r["experiment"] + (f" ({skill})" if spec["skill"] == "joint" else "")
+            ax.plot(xs, ys, marker="o", label=label)
+        last = r["curve"][str(steps[-1])] if steps else {}
+        cells = []
+        for skill in ALL_SKILLS:
+            c = last.get(skill)
+            cells.append("—" if c is None else f"{c['successes']}/{c['rollouts']} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]")
+        settings = ", ".join(f"{k}={v}" for k, v in {**spec["bench"], **spec["policy"]}.items())
+        lines.append(f"| {r['experiment']} | {spec['skill']} | {spec['mode']} | {spec['init']} | {settings}, "
+                     f"{steps[-1] if steps else 0} steps | {r['train_seconds']:.0f} | " + " | ".join(cells) + " |")  # fmt: skip
+    for ax, panel in zip(axes, panels):
+        ax.set_title(panel)
+        ax.set_xlabel("lerobot-train steps")
+        ax.axhline(0.8, color="grey", linestyle=":", linewidth=1)
+        ax.set_ylim(-0.02, 1.02)
+        if ax.lines:
+            ax.legend(fontsize=6)
+    axes[0].set_ylabel("sim success")
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=120)
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {out / 'curves.png'} and {out / 'summary.md'}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--experiments", nargs="*", default=[], help=f"any of: {', '.join(EXPERIMENTS)}")
+    parser.add_argument("--workdir", type=Path, default=Path("outputs/orthoskill-bench"))
+    parser.add_argument("--out", type=Path, default=Path("docs/results/learnability"))
+    parser.add_argument("--rollouts", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--report", action="store_true", help="write curves.png and summary.md from the results")
+    args = parser.parse_args()
+    unknown = [e for e in args.experiments if e not in EXPERIMENTS]
+    if unknown:
+        parser.error(f"unknown experiments {unknown}; available: {', '.join(EXPERIMENTS)}")
+    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    workdir = args.workdir.resolve()
+    for name in args.experiments:
+        run_experiment(name, workdir, args.out, args.rollouts, args.threads)
+    if args.report:
+        report(args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,120 @@
+"""Fixed normalization of the xArm7 + hand's state and action, as LeRobot processor steps.
+
+A policy that regresses raw metres with plain MSE learns the mean trajectory (position variations of a few
+centimetres weigh nothing against hand closures in ``[0, 1]``), so the state and action must be scaled. LeRobot's
+own ``normalizer_processor`` takes its statistics from the dataset, and ``lerobot-train`` replaces them with each
+new dataset's at every stage: in continual learning every earlier skill would then see its inputs rescaled by the
+latest skill's statistics (a skill that never closes the hand has a closure std near 0). A pretrained VLA instead
+normalizes per embodiment with constants fixed at pretraining, and so do these steps: the centres and scales
+below come from the robot and its workspace (joint home posture, the table area the tasks use, the ``[0, 1]``
+closure and ``[-1, 1]`` rotation ranges), not from any dataset, and they are saved with the pipeline under their
+own registry names, which ``lerobot-train``'s dataset-statistics overrides do not touch.
+
+Put :class:`EmbodimentNormalizerStep` after the base's normalizer (left at IDENTITY for STATE and ACTION) and
+:class:`EmbodimentUnnormalizerStep` before its unnormalizer: :func:`add_embodiment_normalization` does both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .robot import ACTION_DIM
+from .tasks import ENV_STATE_DIM
+
+try:  # LeRobot is a dependency of the distribution, but the envs themselves run without it
+    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+    from lerobot.processor import ProcessorStepRegistry
+    from lerobot.processor.normalize_processor import NormalizerProcessorStep, UnnormalizerProcessorStep
+except ImportError:  # pragma: no cover - exercised only without lerobot
+    ProcessorStepRegistry = None
+
+# Centre / scale of each quantity (a value maps to (value - centre) / scale).
+_TABLE_CENTRE = np.array([0.45, 0.0, 0.12])  # metres: the middle of the area the tasks place objects in
+_TABLE_SCALE = np.array([0.1, 0.15, 0.1])  # about a task's spread of tcp positions
+_HOME_JOINTS = np.array([0.0, -0.5, 0.0, 0.9, 0.0, 1.4, 0.0])  # rad, the home posture's neighbourhood
+_JOINT_SCALE = 1.0  # rad: the wrist turns by up to ±π for yawed grasps
+
+
+def _closure() -> tuple[np.ndarray, np.ndarray]:
+    return np.full(6, 0.5), np.full(6, 0.5)
+
+
+def _tcp() -> tuple[np.ndarray, np.ndarray]:
+    return _TABLE_CENTRE, _TABLE_SCALE
+
+
+def _rot6d() -> tuple[np.ndarray, np.ndarray]:
+    return np.zeros(6), np.full(6, 0.5)  # every component lies in [-1, 1]
+
+
+def _object_slot() -> tuple[np.ndarray, np.ndarray]:
+    centre = np.concatenate([[0.45, 0.0, 0.05], np.zeros(4)])  # position on the table, quaternion
+    scale = np.concatenate([[0.1, 0.15, 0.05], np.full(4, 0.5)])
+    return centre, scale
+
+
+def embodiment_stats(state_dim: int, action_dim: int = ACTION_DIM) -> dict[str, dict[str, np.ndarray]]:
+    """``{"observation.state": {"mean", "std"}, "action": {"mean", "std"}}`` for the env's layouts.
+
+    ``state_dim`` 22 is the proprio (joints 7, closure 6, tcp position 3, tcp rot6d 6); 38 appends the object
+    poses (two slots of position 3 + quaternion 4, then 2 task flags). ``action_dim`` 15 is the end-effector
+    action (position 3, rot6d 6, closure 6); 13 the joint-space one (joints 7, closure 6).
+    """
+    proprio = [(_HOME_JOINTS, np.full(7, _JOINT_SCALE)), _closure(), _tcp(), _rot6d()]
+    if state_dim == 22 + ENV_STATE_DIM:
+        proprio += [_object_slot(), _object_slot(), (np.full(2, 0.5), np.full(2, 0.5))]
+    elif state_dim != 22:
+        raise ValueError(f"no embodiment normalization for a {state_dim}-dim state (the env's are 22 and 38)")
+    if action_dim == ACTION_DIM:
+        action = [_tcp(), _rot6d(), _closure()]
+    elif action_dim == 13:
+        action = [(_HOME_JOINTS, np.full(7, _JOINT_SCALE)), _closure()]
+    else:
+        raise ValueError(f"no embodiment normalization for a {action_dim}-dim action (the env's are 15 and 13)")
+
+    def stack(parts):
+        return {"mean": np.concatenate([c for c, _ in parts]).astype(np.float32),
+                "std": np.concatenate([s for _, s in parts]).astype(np.float32)}  # fmt: skip
+
+    return {"observation.state": stack(proprio), "action": stack(action)}
+
+
+if ProcessorStepRegistry is not None:
+    _MEAN_STD = {FeatureType.STATE: NormalizationMode.MEAN_STD, FeatureType.ACTION: NormalizationMode.MEAN_STD}
+
+    @ProcessorStepRegistry.register(name="orthoskill_embodiment_normalizer")
+    @dataclass
+    class EmbodimentNormalizerStep(NormalizerProcessorStep):
+        """LeRobot's normalizer with the embodiment's fixed statistics (its own registry name, so the
+        per-dataset statistics ``lerobot-train`` passes to ``normalizer_processor`` leave it alone)."""
+
+    @ProcessorStepRegistry.register(name="orthoskill_embodiment_unnormalizer")
+    @dataclass
+    class EmbodimentUnnormalizerStep(UnnormalizerProcessorStep):
+        """The inverse of :class:`EmbodimentNormalizerStep` for the policy's actions."""
+
+    def embodiment_steps(state_dim: int, action_dim: int = ACTION_DIM) -> tuple[Any, Any]:
+        """(normalizer, unnormalizer) for ``observation.state`` and ``action``."""
+        stats = embodiment_stats(state_dim, action_dim)
+        features = {"observation.state": PolicyFeature(FeatureType.STATE, (state_dim,)),
+                    "action": PolicyFeature(FeatureType.ACTION, (action_dim,))}  # fmt: skip
+        normalizer = EmbodimentNormalizerStep(features=features, norm_map=_MEAN_STD, stats=stats)
+        unnormalizer = EmbodimentUnnormalizerStep(features={"action": features["action"]}, norm_map=_MEAN_STD, stats=stats)
+        return normalizer, unnormalizer
+
+    def add_embodiment_normalization(preprocessor, postprocessor, state_dim: int, action_dim: int = ACTION_DIM):
+        """Insert the fixed steps right after the preprocessor's ``normalizer_processor`` and right before the
+        postprocessor's ``unnormalizer_processor`` (so they run on the device, like LeRobot's)."""
+        normalizer, unnormalizer = embodiment_steps(state_dim, action_dim)
+        pre_names = [type(s).__name__ for s in preprocessor.steps]
+        post_names = [type(s).__name__ for s in postprocessor.steps]
+        if "NormalizerProcessorStep" not in pre_names or "UnnormalizerProcessorStep" not in post_names:
+            raise ValueError("the pipelines need LeRobot's normalizer/unnormalizer steps to place the embodiment's next to")
+        if type(normalizer).__name__ in pre_names:
+            raise ValueError("the preprocessor already normalizes with the embodiment's statistics")
+        preprocessor.steps.insert(pre_names.index("NormalizerProcessorStep") + 1, normalizer)
+        postprocessor.steps.insert(post_names.index("UnnormalizerProcessorStep"), unnormalizer)
+        return preprocessor, postprocessor
