@@ -57,6 +57,18 @@ _add("pick_full_warm_chunk20", "pick", bench={**REFERENCE, "chunk_size": 20, "n_
 STRONG_BASE = {**REFERENCE, "warmup_episodes": 50, "warmup_steps": 3000}  # reach, touch, lift, tap
 _add("pick_full_strongbase", "pick", bench=STRONG_BASE)
 _add("pick_lora_strongbase", "pick", mode="lora", bench=STRONG_BASE)
+# the default's stage recipe: one short LoRA stage (its own cosine schedule) per skill from the strong warm base
+for _skill in ALL_SKILLS:
+    _add(f"{_skill}_lora600_strongbase", _skill, mode="lora", steps=600, eval_every=600, bench=STRONG_BASE)
+    _add(f"{_skill}_full600_strongbase", _skill, mode="full", steps=600, eval_every=600, bench=STRONG_BASE)
+    _add(f"{_skill}_lora600_strongbase_lr3e-3", _skill, mode="lora", steps=600, eval_every=600, bench={**STRONG_BASE, "lr": 3e-3})
+    _add(f"{_skill}_lora1200_strongbase_lr3e-3", _skill, mode="lora", steps=1200, eval_every=600, bench={**STRONG_BASE, "lr": 3e-3})
+# narrower initial-state ranges (half as wide on every axis)
+NARROW = {**STRONG_BASE, "lr": 3e-3, "spread": 0.5}
+for _skill in ALL_SKILLS:
+    _add(f"{_skill}_lora600_narrow", _skill, mode="lora", steps=600, eval_every=600, bench=NARROW)
+    _add(f"{_skill}_lora1200_narrow", _skill, mode="lora", steps=1200, eval_every=400, bench=NARROW)
+    _add(f"{_skill}_full1200_narrow", _skill, mode="full", steps=1200, eval_every=400, bench=NARROW)
 _add("press_full_warm_chunk20", "press", bench={**REFERENCE, "chunk_size": 20, "n_action_steps": 10})
 
 
@@ -132,7 +144,7 @@ def run_experiment(name: str, workdir: Path, out: Path, rollouts: int, threads: 
                 continue
             started = time.perf_counter()
             sim = sim_success(checkpoint, skill, image_size=cfg.image_size, obs_type=cfg.obs_type, rollouts=rollouts,
-                              start_seed=cfg.eval_seed, device=cfg.device)  # fmt: skip
+                              start_seed=cfg.eval_seed, device=cfg.device, spread=cfg.spread)  # fmt: skip
             wins = sum(sim["successes"])
             point[skill] = {"success_rate": wins / rollouts, "successes": wins, "rollouts": rollouts,
                             "ci95": wilson(wins, rollouts), "eval_seconds": time.perf_counter() - started}  # fmt: skip

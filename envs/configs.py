@@ -31,6 +31,7 @@ class OrthoSkillEnv(EnvConfig):
     obs_type: str = "pixels_agent_pos"  # or "pixels_agent_pos_env_state", "pixels_agent_pos_objects" (see env.py)
     image_size: int = 64
     control_mode: str = "ee"  # "ee" (15-dim end-effector pose + hand) or "joint" (13-dim joint targets + hand)
+    spread: float = 1.0  # share of each initial-state range used, about its centre (see tasks.Task.spread)
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
@@ -42,6 +43,8 @@ class OrthoSkillEnv(EnvConfig):
             raise ValueError(f"--env.control_mode must be ee or joint, got {self.control_mode!r}")
         if self.obs_type not in OBS_TYPES:
             raise ValueError(f"--env.obs_type must be one of {OBS_TYPES}, got {self.obs_type!r}")
+        if not 0.0 <= self.spread <= 1.0:
+            raise ValueError(f"--env.spread must be in [0, 1] (share of each initial-state range), got {self.spread}")
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM if self.control_mode == "ee" else 13,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim(self.obs_type),)),
@@ -63,7 +66,7 @@ class OrthoSkillEnv(EnvConfig):
     @property
     def gym_kwargs(self) -> dict:
         kwargs = {"obs_type": self.obs_type, "image_size": self.image_size, "render_mode": self.render_mode,
-                  "control_mode": self.control_mode}  # fmt: skip
+                  "control_mode": self.control_mode, "spread": self.spread}  # fmt: skip
         if self.episode_length is not None:
             kwargs["max_episode_steps"] = self.episode_length
         return kwargs

@@ -51,6 +51,7 @@ class XArmHandEnv(MujocoEnv):
         control_mode: str = "ee",
         render_mode: str | None = "rgb_array",
         render_size: int = 256,
+        spread: float = 1.0,
     ) -> None:
         if obs_type not in OBS_TYPES:
             raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
@@ -58,7 +59,7 @@ class XArmHandEnv(MujocoEnv):
             raise ValueError(f"control_mode must be one of {CONTROL_MODES}, got {control_mode!r}")
         if image_size < 16:
             raise ValueError(f"image_size must be at least 16 pixels, got {image_size}")
-        self.task = make_task(task)
+        self.task = make_task(task, spread)
         self.obs_type = obs_type
         self.image_size = image_size
         image = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)

@@ -51,6 +51,7 @@ def record_dataset(
     max_attempts: int | None = None,
     progress: bool = True,
     obs_type: str = "pixels_agent_pos_env_state",
+    spread: float = 1.0,
 ):
     """Write ``repo_id`` under ``root`` with ``episodes_per_task`` successful expert episodes per task.
 
@@ -78,7 +79,7 @@ def record_dataset(
     try:
         bar = tqdm(total=episodes_per_task * len(tasks), desc=f"recording {repo_id}", **({} if progress else {"disable": True}))
         for task in tasks:
-            env = gym.make(lerobot_orthoskill_envs.gym_id(task), image_size=image_size, obs_type=obs_type)
+            env = gym.make(lerobot_orthoskill_envs.gym_id(task), image_size=image_size, obs_type=obs_type, spread=spread)
             kept = 0
             for attempt in range(max_attempts):
                 if kept == episodes_per_task:
@@ -142,14 +143,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-attempts", type=int, default=None)
     parser.add_argument("--obs-type", default="pixels_agent_pos_env_state", choices=["pixels_agent_pos_env_state", "pixels_agent_pos_objects"],
                         help="pixels_agent_pos_objects: observation.state = proprio + object poses (38), as the env's obs type of that name")  # fmt: skip
+    parser.add_argument("--spread", type=float, default=1.0,
+                        help="share of each skill's initial-state ranges used, about their centres (warm-up tasks: full)")  # fmt: skip
     args = parser.parse_args(argv)
-    jobs = [(f"orthoskill/{t}", args.root / t, [t]) for t in args.tasks]
+    jobs = [(f"orthoskill/{t}", args.root / t, [t], args.spread) for t in args.tasks]
     if args.warmup:
-        jobs.append(("orthoskill/warmup", args.root / "warmup", list(WARMUP_TASKS)))
-    for repo_id, root, tasks in jobs:
+        jobs.append(("orthoskill/warmup", args.root / "warmup", list(WARMUP_TASKS), 1.0))
+    for repo_id, root, tasks, spread in jobs:
         try:
             dataset = record_dataset(root, repo_id, tasks, args.episodes, args.image_size, args.seed, args.max_attempts,
-                                     obs_type=args.obs_type)  # fmt: skip
+                                     obs_type=args.obs_type, spread=spread)  # fmt: skip
         except (ValueError, FileExistsError, RuntimeError) as err:
             print(f"orthoskill-record: error: {err}", file=sys.stderr)
             return 2

@@ -29,7 +29,16 @@ class Task:
     instruction: str = ""
     max_steps: int = 100
     objects: tuple[str, ...] = ()  # bodies whose poses go into environment_state
+    # Scale of the initial-state ranges about their centres (1: the full ranges; 0.5: half as wide on every axis).
+    # The draws are the same at any spread (u ↦ centre + spread·(u − centre)), so a seed lays a scene out alike.
+    spread: float = 1.0
     _progress: dict = field(default_factory=dict)
+
+    def uniform(self, rng: np.random.Generator, low, high, size=None) -> np.ndarray:
+        """``rng.uniform(low, high)`` with the range scaled by :attr:`spread` about its centre."""
+        u = rng.uniform(low, high, size=size)
+        centre = (np.asarray(low, dtype=float) + np.asarray(high, dtype=float)) / 2
+        return centre + self.spread * (u - centre)
 
     @property
     def scene(self) -> Path:
@@ -69,9 +78,9 @@ def _at_rest(data, joint_dof: int, limit: float = 0.05) -> bool:
     return bool(np.linalg.norm(data.qvel[joint_dof : joint_dof + 6]) < limit)
 
 
-def _separated_xy(rng, low, high, min_distance, count=2):
+def _separated_xy(task, rng, low, high, min_distance, count=2):
     while True:
-        points = rng.uniform(low, high, size=(count, 2))
+        points = task.uniform(rng, low, high, size=(count, 2))
         if count < 2 or np.linalg.norm(points[0] - points[1]) >= min_distance:
             return points
 
@@ -86,7 +95,7 @@ class Reach(Task):
 
     def reset(self, model, data, rng):
         super().reset(model, data, rng)
-        model.site("target").pos = rng.uniform([0.3, -0.25, 0.12], [0.6, 0.25, 0.35])
+        model.site("target").pos = self.uniform(rng, [0.3, -0.25, 0.12], [0.6, 0.25, 0.35])
 
     def target(self, model) -> np.ndarray:
         return model.site("target").pos.copy()
@@ -107,7 +116,7 @@ class Touch(Task):
 
     def reset(self, model, data, rng):
         super().reset(model, data, rng)
-        model.body("block").pos[:2] = rng.uniform([0.32, -0.25], [0.58, 0.25])
+        model.body("block").pos[:2] = self.uniform(rng, [0.32, -0.25], [0.58, 0.25])
 
     def success(self, model, data):
         block = model.geom("block").id
@@ -131,7 +140,7 @@ class Press(Task):
 
     def reset(self, model, data, rng):
         super().reset(model, data, rng)
-        a, b = _separated_xy(rng, [0.33, -0.25], [0.57, 0.25], 0.15)
+        a, b = _separated_xy(self, rng, [0.33, -0.25], [0.57, 0.25], 0.15)
         model.body("button_a_base").pos[:2] = a
         model.body("button_b_base").pos[:2] = b
         self._progress = {"a": False, "b": False, "closed": False}
@@ -165,11 +174,11 @@ class Push(Task):
 
     def reset(self, model, data, rng):
         super().reset(model, data, rng)
-        sponge_y = rng.uniform(0.05, 0.25) * rng.choice([-1, 1])
-        sponge = np.array([rng.uniform(0.38, 0.55), sponge_y])
-        tripod = np.array([rng.uniform(0.38, 0.55), -np.sign(sponge_y) * rng.uniform(0.0, 0.12)])
+        sponge_y = self.uniform(rng, 0.05, 0.25) * rng.choice([-1, 1])
+        sponge = np.array([self.uniform(rng, 0.38, 0.55), sponge_y])
+        tripod = np.array([self.uniform(rng, 0.38, 0.55), -np.sign(sponge_y) * self.uniform(rng, 0.0, 0.12)])
         model.body("sponge").pos[:2] = sponge
-        yaw = rng.uniform(-np.pi, np.pi)
+        yaw = self.uniform(rng, -np.pi, np.pi)
         _place_free(model, data, "tripod", tripod, 0.0385, (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)))
 
     def success(self, model, data):
@@ -188,7 +197,7 @@ class Pick(Task):
 
     def reset(self, model, data, rng):
         super().reset(model, data, rng)
-        apple, plate = _separated_xy(rng, [0.35, -0.25], [0.55, 0.25], 0.2)
+        apple, plate = _separated_xy(self, rng, [0.35, -0.25], [0.55, 0.25], 0.2)
         model.body("plate").pos[:2] = plate
         _place_free(model, data, "apple", apple, 0.035)
 
@@ -210,8 +219,8 @@ class Flip(Task):
 
     def reset(self, model, data, rng):
         super().reset(model, data, rng)
-        xy = rng.uniform([0.36, -0.2], [0.48, 0.2])
-        yaw = rng.uniform(-np.pi / 3, np.pi / 3)
+        xy = self.uniform(rng, [0.36, -0.2], [0.48, 0.2])
+        yaw = self.uniform(rng, -np.pi / 3, np.pi / 3)
         # lying on its side: cup axis horizontal, rotated about world z by yaw
         q_side = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])
         q_yaw = np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
@@ -274,7 +283,9 @@ SKILLS = ("flip", "pick", "push", "press")
 WARMUP_TASKS = ("reach", "touch", "lift", "tap")
 
 
-def make_task(name: str) -> Task:
+def make_task(name: str, spread: float = 1.0) -> Task:
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; the bundled tasks are {sorted(TASKS)}")
-    return TASKS[name]()
+    if not 0.0 <= spread <= 1.0:
+        raise ValueError(f"spread must be in [0, 1] (the share of each initial-state range used), got {spread}")
+    return TASKS[name](spread=spread)

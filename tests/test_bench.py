@@ -12,7 +12,7 @@ from lerobot_policy_orthoskill.bench.cli import main
 from lerobot_policy_orthoskill.bench.config import PRESETS, BenchConfig
 from lerobot_policy_orthoskill.bench.methods import METHODS
 
-TINY = ["--orderings=[[press,push]]", "--methods=[orthoskill,keeplora,seqlora,ewc,olora,joint,base]", "--episodes=2",
+TINY = ["--orderings=[[press,push]]", "--methods=[orthoskill,keeplora,seqlora,ewc,olora,joint,single,base]", "--episodes=2",
         "--heldout_episodes=1", "--warmup_episodes=2", "--warmup_steps=6", "--stage_steps=6", "--eval_rollouts=2",
         "--heldout_frames=6", "--grad_max_batches=2", "--jobs=2"]  # fmt: skip
 
@@ -36,11 +36,17 @@ def test_the_run_writes_the_report_the_plots_and_a_rerun_recording(bench):
                  "routing_confusion.png", "rollouts.rrd"):  # fmt: skip
         assert (bench / "report" / name).stat().st_size > 0, name
     assert "OrthoSkill vs SeqLoRA" in report  # the verdicts are computed and written
+    assert "Final SR 95 % interval" in report and "**Differences outside the intervals**" in report
+    assert "Single skill (each alone from the warm base)" in report
 
 
 def test_matrices_have_the_paper_layout(bench):
     summary = results(bench)["summary"]["methods"]
-    assert set(summary) == {"orthoskill", "keeplora", "seqlora", "ewc", "olora", "joint", "base"}
+    assert set(summary) == {"orthoskill", "keeplora", "seqlora", "ewc", "olora", "joint", "single", "base"}
+    for name, entry in summary.items():  # every success rate carries its 95 % Wilson interval
+        low, high = entry["final_sr_ci"]["ci95"]
+        assert 0 <= low <= entry["final_sr_ci"]["rate"] <= high <= 1, name
+    assert set(summary["single"]["per_skill_sr"]) == {"press", "push"}
     for name in ("orthoskill", "keeplora", "seqlora", "ewc", "olora"):
         for key in ("success_matrices", "retention_matrices"):
             (matrix,) = summary[name][key]
@@ -150,3 +156,27 @@ def test_command_line_lists_parse_even_if_draccus_was_left_in_json_mode(capsys):
     with draccus.config_type("json"):
         assert main(["--methods=[lora++]"]) == 2
     assert "unknown methods ['lora++']" in capsys.readouterr().err
+
+
+def test_the_lora_stage_from_the_base_is_trained_once_and_shared(bench):
+    """SeqLoRA's, EWC's and O-LoRA's first stages and the single-skill row are one recipe: one lerobot-train run."""
+    (shared,) = (bench / "runs").glob("*/shared/lora_press")
+    assert (shared / "stage.json").exists()
+    runs = bench / "runs" / shared.parent.parent.name
+    raw = results(bench)["raw"]
+    firsts = {raw["continual"][m][0]["stages"][0]["checkpoint"] for m in ("seqlora", "ewc", "olora")}
+    assert firsts == {str(shared / "run" / "checkpoints" / "last" / "pretrained_model")}
+    assert raw["single"]["single"]["checkpoint"]["press"] in firsts
+    assert not (runs / "seqlora" / "order0" / "1_press" / "train.log").exists()
+    assert (runs / "ewc" / "order0" / "1_press" / "regularizer.safetensors").exists()  # EWC's own state after it
+
+
+def test_wilson_intervals_and_separated_pairs():
+    from lerobot_policy_orthoskill.bench.report import separated_pairs, wilson_interval
+
+    low, high = wilson_interval(16, 20)
+    assert low == pytest.approx(0.584, abs=1e-3) and high == pytest.approx(0.919, abs=1e-3)
+    assert wilson_interval(0, 20)[0] == 0.0 and wilson_interval(20, 20)[1] == 1.0
+    methods = {"a": {"final_sr_ci": {"ci95": [0.6, 0.9]}}, "b": {"final_sr_ci": {"ci95": [0.1, 0.4]}},
+               "c": {"final_sr_ci": {"ci95": [0.3, 0.7]}}}  # fmt: skip
+    assert separated_pairs(methods) == [("a", "b")]

@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         from .evaluate import env_config
 
         final = Path(chains[0]["stages"][-1]["checkpoint"])
-        extras["latency"] = inference_latency(final, base, env_config(cfg.skills[0], cfg.image_size, cfg.obs_type))
+        extras["latency"] = inference_latency(final, base, env_config(cfg.skills[0], cfg.image_size, cfg.obs_type, cfg.spread))
         extras["latency_skills"] = len(chains[0]["ordering"])
         if cfg.rerun:
             record_rollouts(final, chains[0]["ordering"], cfg, cfg.report_dir / "rollouts.rrd")

@@ -21,24 +21,27 @@ from .methods import METHODS, resolve
 ORDERINGS = (("flip", "pick", "push", "press"), ("press", "push", "pick", "flip"), ("pick", "flip", "press", "push"))
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # Sized for 2 CPU cores in about 20 minutes, recording included (see the README for the measured time).
+    # The CPU default, sized from the learnability study (docs/results/learnability/) for one cold run on 2 CPU
+    # cores, recording included: every baseline of the paper's main table, one ordering, 20 rollouts per cell.
     "quick": {
         "orderings": [list(ORDERINGS[0])],
-        "methods": ["orthoskill", "keeplora", "seqlora", "peft_osf", "joint", "base"],
+        "methods": ["orthoskill", "keeplora", "seqlora", "inclora", "ewc", "olora", "peft_osf", "joint", "single", "base"],
         "obs_type": "pixels_agent_pos_objects",
+        "spread": 0.5,
         "image_size": 32,
-        "episodes": 16,
+        "episodes": 50,
         "heldout_episodes": 3,
-        "warmup_episodes": 16,
-        "warmup_steps": 500,
-        "stage_steps": 150,
-        "batch_size": 8,
-        "lr": 1e-3,
+        "warmup_episodes": 50,
+        "warmup_steps": 3000,
+        "warmup_lr": 1e-3,
+        "stage_steps": 400,
+        "batch_size": 16,
+        "lr": 3e-3,
         "chunk_size": 10,
         "n_action_steps": 5,
         "lora_rank": 8,
         "n_basis": 3,
-        "eval_rollouts": 5,
+        "eval_rollouts": 20,
         "heldout_frames": 48,
         "grad_max_batches": 16,
     },
@@ -48,11 +51,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         "orderings": [["press", "push"]],
         "methods": None,  # the default's (filled in below)
         "obs_type": "pixels_agent_pos_objects",
+        "spread": 0.5,
         "image_size": 32,
         "episodes": 3,
         "heldout_episodes": 1,
         "warmup_episodes": 2,
         "warmup_steps": 20,
+        "warmup_lr": 1e-3,
         "stage_steps": 10,
         "batch_size": 4,
         "lr": 1e-3,
@@ -69,14 +74,16 @@ PRESETS: dict[str, dict[str, Any]] = {
         "orderings": [list(o) for o in ORDERINGS],
         "methods": sorted(METHODS),
         "obs_type": "pixels_agent_pos_objects",
+        "spread": 1.0,
         "image_size": 64,
         "episodes": 50,
         "heldout_episodes": 10,
         "warmup_episodes": 50,
         "warmup_steps": 5000,
+        "warmup_lr": 1e-3,
         "stage_steps": 3000,
         "batch_size": 16,
-        "lr": 1e-3,
+        "lr": 3e-3,
         "chunk_size": 10,
         "n_action_steps": 5,
         "lora_rank": 16,
@@ -104,10 +111,14 @@ class BenchConfig:
     # observation.state); "pixels_agent_pos": both cameras + proprio only.
     obs_type: str | None = None
     image_size: int | None = None
+    # share of each skill's initial-state ranges used, about their centres (the envs' --env.spread); warm-up
+    # tasks always use their full ranges
+    spread: float | None = None
     episodes: int | None = None  # training demos per skill
     heldout_episodes: int | None = None  # held-out demos per skill (offline retention matrix)
     warmup_episodes: int | None = None  # demos per warm-up task
     warmup_steps: int | None = None
+    warmup_lr: float | None = None  # peak learning rate of the warm-up (the stages use --lr)
     stage_steps: int | None = None  # lerobot-train steps per skill (joint: K × this)
     batch_size: int | None = None
     lr: float | None = None
@@ -143,6 +154,8 @@ class BenchConfig:
                 raise ValueError(f"ordering {ordering} must list distinct skills from {list(SKILLS)}")
         if len({frozenset(o) for o in self.orderings}) != 1:
             raise ValueError("every ordering must contain the same skills (they are averaged over)")
+        if not 0.0 < self.spread <= 1.0:
+            raise ValueError(f"--spread must be in (0, 1] (share of each skill's initial-state ranges), got {self.spread}")
         if self.n_action_steps > self.chunk_size:
             raise ValueError(f"--n_action_steps ({self.n_action_steps}) cannot exceed --chunk_size ({self.chunk_size})")
         if self.obs_type not in ("pixels_agent_pos_objects", "pixels_agent_pos"):
@@ -171,9 +184,10 @@ def config_hash(payload: Any) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
-def data_key(cfg: BenchConfig) -> dict[str, Any]:
+def data_key(cfg: BenchConfig, with_spread: bool = True) -> dict[str, Any]:
     """What the skills' demos depend on."""
-    return {"v": 1, "obs_type": cfg.obs_type, "image_size": cfg.image_size, "episodes": cfg.episodes,
+    spread = {"spread": cfg.spread} if with_spread and cfg.spread != 1.0 else {}  # (full ranges: the older key)
+    return {"v": 1, **spread, "obs_type": cfg.obs_type, "image_size": cfg.image_size, "episodes": cfg.episodes,
             "heldout": cfg.heldout_episodes, "seed": cfg.seed, "skills": sorted(cfg.skills)}  # fmt: skip
 
 
@@ -186,7 +200,11 @@ def warmup_data_key(cfg: BenchConfig) -> dict[str, Any]:
 
 
 def base_key(cfg: BenchConfig) -> dict[str, Any]:
-    return {"v": 3, "data": data_key(cfg), "warmup_data": warmup_data_key(cfg), "chunk": cfg.chunk_size, "n_action_steps": cfg.n_action_steps, "steps": cfg.warmup_steps, "batch": cfg.batch_size, "lr": cfg.lr, "seed": cfg.seed,
+    # the warm base never sees the skills' demos (their spread does not change it); the rest of their key stays
+    # in it because the base's input features follow their layout
+    from lerobot_policy_orthoskill.tiny_bases import TOKENIZER_WORDS
+
+    return {"v": 3, "vocabulary": config_hash(TOKENIZER_WORDS), "data": data_key(cfg, with_spread=False), "warmup_data": warmup_data_key(cfg), "chunk": cfg.chunk_size, "n_action_steps": cfg.n_action_steps, "steps": cfg.warmup_steps, "batch": cfg.batch_size, "lr": cfg.warmup_lr, "seed": cfg.seed,
             "threads": cfg.threads}
 
 

@@ -45,14 +45,15 @@ def _fresh(path: Path) -> Path:
     return partial
 
 
-def _record_skill(folder: Path, skill: str, episodes: int, heldout: int, image_size: int, seed: int, obs_type: str) -> None:
+def _record_skill(folder: Path, skill: str, episodes: int, heldout: int, image_size: int, seed: int, obs_type: str,
+                  spread: float) -> None:  # fmt: skip
     """Record one skill's demos and split them into ``train`` / ``heldout`` (run in a worker process)."""
     from lerobot.datasets.dataset_tools import split_dataset
     from lerobot_orthoskill_envs.record import record_dataset
 
     partial = _fresh(folder)
     recorded = record_dataset(partial / "all", f"orthoskill/{skill}", [skill], episodes + heldout, image_size, seed,
-                              obs_type=obs_type, progress=False)  # fmt: skip
+                              obs_type=obs_type, progress=False, spread=spread)  # fmt: skip
     split_dataset(recorded, {"train": list(range(episodes)), "heldout": list(range(episodes, episodes + heldout))},
                   output_dir=partial)  # fmt: skip
     shutil.rmtree(partial / "all")
@@ -74,9 +75,16 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-def prepare_data(cfg: BenchConfig, progress: bool = True) -> BenchData:
-    """Record what is missing, ``cfg.jobs`` datasets at a time (one process and one thread each: the experts'
-    physics, rendering and image writing are single-threaded), then merge the joint set."""
+def bench_data(cfg: BenchConfig) -> BenchData:
+    """Where the demos of ``cfg`` live (recorded or not)."""
+    return BenchData(cfg.workdir / "data" / config_hash(data_key(cfg)),
+                     cfg.workdir / "data" / f"warmup_{config_hash(warmup_data_key(cfg))}")  # fmt: skip
+
+
+def prepare_data(cfg: BenchConfig, progress: bool = True, part: str = "all", workers: int | None = None) -> BenchData:
+    """Record what is missing of ``part`` ("warmup", "skills" or "all"), ``workers`` (default ``cfg.jobs``)
+    datasets at a time, one process and one thread each (the experts' physics, rendering and image writing are
+    single-threaded); then merge the skills' joint set."""
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
@@ -84,23 +92,27 @@ def prepare_data(cfg: BenchConfig, progress: bool = True) -> BenchData:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm.auto import tqdm
 
-    data = BenchData(cfg.workdir / "data" / config_hash(data_key(cfg)),
-                     cfg.workdir / "data" / f"warmup_{config_hash(warmup_data_key(cfg))}")  # fmt: skip
+    if part not in ("warmup", "skills", "all"):
+        raise ValueError(f"part must be warmup, skills or all, got {part!r}")
+    data = bench_data(cfg)
     data.root.mkdir(parents=True, exist_ok=True)
     obs_type = "pixels_agent_pos_objects" if cfg.obs_type == "pixels_agent_pos_objects" else "pixels_agent_pos_env_state"
-    work = [(_record_skill, (data.root / s, s, cfg.episodes, cfg.heldout_episodes, cfg.image_size, cfg.seed, obs_type))
-            for s in cfg.skills if not ((data.root / s / "train").exists() and (data.root / s / "heldout").exists())]  # fmt: skip
+    work = []
+    if part != "warmup":
+        work += [(_record_skill, (data.root / s, s, cfg.episodes, cfg.heldout_episodes, cfg.image_size, cfg.seed, obs_type,
+                                  cfg.spread)) for s in cfg.skills
+                 if not ((data.root / s / "train").exists() and (data.root / s / "heldout").exists())]  # fmt: skip
     repo_id, root = data.warmup
-    if not root.exists():
+    if part != "skills" and not root.exists():
         work.append((_record_warmup, (root, repo_id, cfg.warmup_episodes, cfg.image_size, cfg.seed + 50_000, obs_type)))
     if work:
-        workers = max(1, min(cfg.jobs, len(work)))
+        workers = max(1, min(workers or cfg.jobs, len(work)))
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_one_thread) as pool:
             futures = [pool.submit(fn, *args) for fn, args in work]
-            for future in tqdm(futures, desc="recording demos", disable=not progress):
+            for future in tqdm(futures, desc=f"recording demos ({part})", disable=not progress):
                 future.result()
     repo_id, root = data.joint
-    if not root.exists():
+    if part != "warmup" and not root.exists():
         partial = _fresh(root)
         parts = [LeRobotDataset(r, root=p) for r, p in (data.train(s) for s in sorted(cfg.skills))]
         merge_datasets(parts, repo_id, output_dir=partial)

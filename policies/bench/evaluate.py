@@ -17,10 +17,10 @@ import numpy as np
 import torch
 
 
-def env_config(task: str, image_size: int, obs_type: str):
+def env_config(task: str, image_size: int, obs_type: str, spread: float = 1.0):
     from lerobot_orthoskill_envs.configs import OrthoSkillEnv
 
-    return OrthoSkillEnv(task=task, image_size=image_size, obs_type=obs_type)
+    return OrthoSkillEnv(task=task, image_size=image_size, obs_type=obs_type, spread=spread)
 
 
 def load_policy(checkpoint: str | Path, env_cfg, device: str = "cpu", overrides: dict[str, Any] | None = None):
@@ -62,6 +62,7 @@ def sim_success(
     oracle_expert: int | None = None,
     device: str = "cpu",
     overrides: dict[str, Any] | None = None,
+    spread: float = 1.0,
 ) -> dict[str, Any]:
     """Success over ``rollouts`` episodes (seeds ``start_seed…``), and for orthoskill checkpoints the
     expert chosen at every decoder call (all denoising steps), or the forced ``oracle_expert``."""
@@ -69,7 +70,7 @@ def sim_success(
     from lerobot.envs.utils import close_envs
     from lerobot.scripts.lerobot_eval import eval_policy
 
-    env_cfg = env_config(task, image_size, obs_type)
+    env_cfg = env_config(task, image_size, obs_type, spread)
     policy, pre, post = load_policy(checkpoint, env_cfg, device, overrides)
     envs = make_env(env_cfg, n_envs=max(1, min(batch, rollouts)))
     vec = next(iter(next(iter(envs.values())).values()))
@@ -112,6 +113,7 @@ def heldout_action_error(
     frames: int,
     seed: int = 0,
     device: str = "cpu",
+    spread: float = 1.0,
 ) -> float:
     """The checkpoint's action error on ``frames`` evenly spaced held-out frames, as the fraction of the expert
     actions' variance it leaves unexplained (FVU: squared error summed over action dims, over the summed
@@ -122,7 +124,7 @@ def heldout_action_error(
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from torch.utils.data import default_collate
 
-    env_cfg = env_config(task, image_size, obs_type)
+    env_cfg = env_config(task, image_size, obs_type, spread)
     policy, pre, post = load_policy(checkpoint, env_cfg, device)
     meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
     dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))

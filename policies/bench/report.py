@@ -277,7 +277,7 @@ def record_rollouts(checkpoint: Path, skills: list[str], cfg: BenchConfig, path:
     recording.save(str(path))
     frames = 0
     for skill in skills:
-        env_cfg = env_config(skill, cfg.image_size, cfg.obs_type)
+        env_cfg = env_config(skill, cfg.image_size, cfg.obs_type, cfg.spread)
         policy, pre, post = load_policy(checkpoint, env_cfg, cfg.device)
         env_pre, env_post = env_cfg.get_env_processors()
         vec = next(iter(next(iter(env_cfg.create_envs(n_envs=1).values())).values()))

@@ -60,7 +60,7 @@ def prepare_base(cfg: BenchConfig, data: BenchData) -> Path:
         # added to the pipelines instead of per-dataset statistics, which lerobot-train would swap at every stage
         write_xvla_base(policy, partial, embodiment_normalization=True)
         partial.rename(init)
-    args = [f"--policy.path={init}", *common_args(cfg, data.warmup, folder / "warmup" / "run", cfg.warmup_steps)]
+    args = [f"--policy.path={init}", *common_args(cfg, data.warmup, folder / "warmup" / "run", cfg.warmup_steps, cfg.warmup_lr)]
     record = train_stage(folder / "warmup", args, cfg.threads)
     return Path(record["checkpoint"])
 
@@ -80,7 +80,7 @@ def evaluate_checkpoint(cfg: BenchConfig, checkpoint: Path, skills: list[str], d
     result = json.loads(cache.read_text()) if cache.exists() else {}
     if result.get("key") != key:
         result = {"key": key, "sim": {}, "heldout_fvu": {}, "oracle": {}}
-    common = {"image_size": cfg.image_size, "obs_type": cfg.obs_type, "device": cfg.device}
+    common = {"image_size": cfg.image_size, "obs_type": cfg.obs_type, "device": cfg.device, "spread": cfg.spread}
     for skill in skills:
         if skill not in result["sim"]:
             result["sim"][skill] = sim_success(checkpoint, skill, rollouts=cfg.eval_rollouts, start_seed=cfg.eval_seed, **common)
@@ -170,7 +170,7 @@ class Pipeline:
             return
         from .evaluate import env_config, load_policy
 
-        policy, pre, _ = load_policy(checkpoint, env_config(skill, self.cfg.image_size, self.cfg.obs_type), self.cfg.device)
+        policy, pre, _ = load_policy(checkpoint, env_config(skill, self.cfg.image_size, self.cfg.obs_type, self.cfg.spread), self.cfg.device)
         batches = stage_batches(self.cfg, checkpoint, self.data.train(skill), pre)
         regularizers.write_state(out, regularizers.ewc_state(previous, policy, batches, seed=self.cfg.seed))
 
@@ -240,8 +240,12 @@ class Pipeline:
         import torch
 
         torch.set_num_threads(cfg.threads)  # the in-process evaluations, for the same reason as threads_per_job
-        self.data = prepare_data(cfg, progress=self.progress)
-        self.base = prepare_base(cfg, self.data)
+        # the warm base trains (one lerobot-train process) while the skills' demos are recorded beside it
+        warmup = prepare_data(cfg, progress=self.progress, part="warmup")
+        with ThreadPoolExecutor(max_workers=1) as background:
+            base = background.submit(prepare_base, cfg, warmup)
+            self.data = prepare_data(cfg, progress=self.progress, part="skills", workers=max(1, cfg.jobs - 1))
+            self.base = base.result()
         self.targets = adapted_layer_regex(self.base)
         methods = resolve(cfg.methods)
         jobs = [(m, i, o) for m in methods if m.continual for i, o in enumerate(cfg.orderings)]

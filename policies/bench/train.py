@@ -48,14 +48,15 @@ def adapted_layer_regex(base: Path) -> str:
     return "^(" + "|".join(n.replace(".", r"\.") for n in names) + ")$"
 
 
-def common_args(cfg: BenchConfig, dataset: tuple[str, Path], output_dir: Path, steps: int) -> list[str]:
+def common_args(cfg: BenchConfig, dataset: tuple[str, Path], output_dir: Path, steps: int, lr: float | None = None) -> list[str]:
     repo_id, root = dataset
+    lr = cfg.lr if lr is None else lr
     return [
         f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--output_dir={output_dir}", f"--steps={steps}",
         f"--batch_size={cfg.batch_size}", f"--seed={cfg.seed}", f"--num_workers={cfg.num_workers}",
         f"--save_freq={steps}", f"--log_freq={max(1, steps // 5)}", "--wandb.enable=false",
         f"--policy.device={cfg.device}", "--policy.push_to_hub=false",
-        f"--policy.optimizer_lr={cfg.lr}", f"--policy.scheduler_warmup_steps={max(1, steps // 10)}",
+        f"--policy.optimizer_lr={lr}", f"--policy.scheduler_warmup_steps={max(1, steps // 10)}",
         f"--policy.scheduler_decay_steps={steps}",
     ]  # fmt: skip
 
