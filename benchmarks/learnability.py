@@ -42,34 +42,36 @@ def _add(name: str, skill: str, mode: str = "full", init: str = "warm", steps: i
                          "bench": bench or {}, "policy": policy or {}}  # fmt: skip
 
 
-# One axis at a time around a reference (50 demos, batch 16, lr 1e-3, 32×32 images, chunk 10 / 5 executed).
-REFERENCE = {"episodes": 50, "batch_size": 16, "lr": 1e-3}
+# Every setting the runs depend on is pinned here (not taken from a preset, which may change). One axis at a time
+# around a reference: 50 demos, batch 16, lr 1e-3, 32×32 images, chunk 10 / 5 executed, LoRA rank 8, full
+# initial-state ranges, and a weak warm base (reach + touch, 16 demos each, 500 steps).
+PINNED = {"episodes": 50, "heldout_episodes": 3, "batch_size": 16, "image_size": 32, "chunk_size": 10,
+          "n_action_steps": 5, "lora_rank": 8, "warmup_lr": 1e-3, "obs_type": "pixels_agent_pos_objects"}  # fmt: skip
+WEAK_BASE = {**PINNED, "lr": 1e-3, "spread": 1.0, "warmup_tasks": ["reach", "touch"], "warmup_episodes": 16,
+             "warmup_steps": 500}  # fmt: skip
+# the strong warm base: every warm-up task (reach, touch, lift, tap), 50 demos each, 3000 steps
+STRONG_BASE = {**WEAK_BASE, "warmup_tasks": ["reach", "touch", "lift", "tap"], "warmup_episodes": 50, "warmup_steps": 3000}
+NARROW = {**STRONG_BASE, "lr": 3e-3, "spread": 0.5}  # half-width initial-state ranges
+
 for _skill in ALL_SKILLS:
-    _add(f"{_skill}_full_warm", _skill, bench=REFERENCE)
-    _add(f"{_skill}_lora_warm", _skill, mode="lora", bench=REFERENCE)
-    _add(f"{_skill}_full_random", _skill, init="random", bench=REFERENCE)
-_add("joint_full_warm", "joint", steps=8000, eval_every=2000, bench=REFERENCE)
-_add("joint_lora_warm", "joint", mode="lora", steps=8000, eval_every=2000, bench=REFERENCE)
-_add("pick_full_warm_lr3e-3", "pick", bench={**REFERENCE, "lr": 3e-3})
-_add("pick_full_warm_demos100", "pick", bench={**REFERENCE, "episodes": 100})
-_add("pick_full_warm_batch32", "pick", bench={**REFERENCE, "batch_size": 32})
-_add("pick_full_warm_chunk20", "pick", bench={**REFERENCE, "chunk_size": 20, "n_action_steps": 10})
-STRONG_BASE = {**REFERENCE, "warmup_episodes": 50, "warmup_steps": 3000}  # reach, touch, lift, tap
+    _add(f"{_skill}_full_warm", _skill, bench=WEAK_BASE)
+    _add(f"{_skill}_lora_warm", _skill, mode="lora", bench=WEAK_BASE)
+    _add(f"{_skill}_full_random", _skill, init="random", bench=WEAK_BASE)
+_add("joint_full_warm", "joint", steps=8000, eval_every=2000, bench=WEAK_BASE)
+_add("joint_lora_warm", "joint", mode="lora", steps=8000, eval_every=2000, bench=WEAK_BASE)
+_add("pick_full_warm_lr3e-3", "pick", bench={**WEAK_BASE, "lr": 3e-3})
+_add("pick_full_warm_demos100", "pick", bench={**WEAK_BASE, "episodes": 100})
+_add("pick_full_warm_batch32", "pick", bench={**WEAK_BASE, "batch_size": 32})
+_add("pick_full_warm_chunk20", "pick", bench={**WEAK_BASE, "chunk_size": 20, "n_action_steps": 10})
 _add("pick_full_strongbase", "pick", bench=STRONG_BASE)
 _add("pick_lora_strongbase", "pick", mode="lora", bench=STRONG_BASE)
 # the default's stage recipe: one short LoRA stage (its own cosine schedule) per skill from the strong warm base
 for _skill in ALL_SKILLS:
-    _add(f"{_skill}_lora600_strongbase", _skill, mode="lora", steps=600, eval_every=600, bench=STRONG_BASE)
-    _add(f"{_skill}_full600_strongbase", _skill, mode="full", steps=600, eval_every=600, bench=STRONG_BASE)
     _add(f"{_skill}_lora600_strongbase_lr3e-3", _skill, mode="lora", steps=600, eval_every=600, bench={**STRONG_BASE, "lr": 3e-3})
-    _add(f"{_skill}_lora1200_strongbase_lr3e-3", _skill, mode="lora", steps=1200, eval_every=600, bench={**STRONG_BASE, "lr": 3e-3})
-# narrower initial-state ranges (half as wide on every axis)
-NARROW = {**STRONG_BASE, "lr": 3e-3, "spread": 0.5}
-for _skill in ALL_SKILLS:
     _add(f"{_skill}_lora600_narrow", _skill, mode="lora", steps=600, eval_every=600, bench=NARROW)
     _add(f"{_skill}_lora1200_narrow", _skill, mode="lora", steps=1200, eval_every=400, bench=NARROW)
     _add(f"{_skill}_full1200_narrow", _skill, mode="full", steps=1200, eval_every=400, bench=NARROW)
-_add("press_full_warm_chunk20", "press", bench={**REFERENCE, "chunk_size": 20, "n_action_steps": 10})
+    _add(f"{_skill}_lora16_1200_narrow", _skill, mode="lora", steps=1200, eval_every=400, bench={**NARROW, "lora_rank": 16})
 
 
 def wilson(successes: int, n: int) -> tuple[float, float]:

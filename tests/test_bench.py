@@ -87,6 +87,15 @@ def test_config_presets_and_errors():
     with pytest.raises(ValueError, match="same skills"):
         BenchConfig(orderings=[["flip", "pick"], ["flip", "push"]])
     assert main(["--preset=huge"]) == 2
+    # the default runs every baseline of the paper's main table with 20 rollouts per cell; CI's smoke preset the same methods
+    assert {"orthoskill", "keeplora", "seqlora", "inclora", "ewc", "olora", "peft_osf", "joint", "single", "base"} == set(quick.methods)
+    assert quick.eval_rollouts >= 20 and BenchConfig(preset="smoke").methods == quick.methods
+    with pytest.raises(ValueError, match="--spread"):
+        BenchConfig(spread=0.0)
+    with pytest.raises(ValueError, match="--warmup_tasks"):
+        BenchConfig(warmup_tasks=["flip"])  # a skill is not a warm-up task
+    with pytest.raises(ValueError, match="cannot exceed --chunk_size"):
+        BenchConfig(chunk_size=4, n_action_steps=5)
 
 
 def test_osf_runs_through_lerobot_train_without_lora_keys():

@@ -252,3 +252,20 @@ def test_the_warm_up_primitives_are_not_the_skills():
     apple, plate = env.unwrapped.data.body("apple").xpos, env.unwrapped.data.body("plate").xpos
     assert success and apple[2] > 0.12 and np.linalg.norm(apple[:2] - plate[:2]) > 0.07  # lifted, not placed
     env.close()
+
+
+def test_spread_narrows_the_initial_layouts_about_their_centres():
+    from lerobot_orthoskill_envs.tasks import make_task
+
+    task = make_task("press", spread=0.5)
+    draws = np.stack([task.uniform(np.random.default_rng(s), [0.3, -0.2], [0.5, 0.2]) for s in range(200)])
+    full = np.stack([np.random.default_rng(s).uniform([0.3, -0.2], [0.5, 0.2]) for s in range(200)])
+    np.testing.assert_allclose(draws, [0.4, 0.0] + 0.5 * (full - [0.4, 0.0]))  # same draws, half the range
+    wide, narrow = make("pick").unwrapped, make("pick", spread=0.5).unwrapped
+    for env in (wide, narrow):
+        env.reset(seed=3)
+    offset = np.abs(narrow.data.body("apple").xpos[:2] - [0.45, 0.0])  # pick: x 0.35-0.55, y ±0.25 at full spread
+    assert offset[0] <= 0.05 + 1e-3 and offset[1] <= 0.125 + 1e-3
+    wide.close(), narrow.close()
+    with pytest.raises(ValueError, match="spread must be in"):
+        make_task("press", spread=1.5)

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from lerobot_orthoskill_envs.tasks import SKILLS
+from lerobot_orthoskill_envs.tasks import SKILLS, WARMUP_TASKS
 
 from .methods import METHODS, resolve
 
@@ -116,6 +116,7 @@ class BenchConfig:
     spread: float | None = None
     episodes: int | None = None  # training demos per skill
     heldout_episodes: int | None = None  # held-out demos per skill (offline retention matrix)
+    warmup_tasks: list[str] | None = None  # what the base is warmed up on (default: every bundled warm-up task)
     warmup_episodes: int | None = None  # demos per warm-up task
     warmup_steps: int | None = None
     warmup_lr: float | None = None  # peak learning rate of the warm-up (the stages use --lr)
@@ -146,6 +147,11 @@ class BenchConfig:
             if getattr(self, key) is None:
                 setattr(self, key, value)
         resolve(self.methods)
+        if self.warmup_tasks is None:
+            self.warmup_tasks = list(WARMUP_TASKS)
+        unknown = [t for t in self.warmup_tasks if t not in WARMUP_TASKS]
+        if unknown or not self.warmup_tasks:
+            raise ValueError(f"--warmup_tasks must list warm-up tasks from {list(WARMUP_TASKS)}, got {self.warmup_tasks}")
         if not self.orderings:
             raise ValueError("--orderings needs at least one skill ordering")
         for ordering in self.orderings:
@@ -193,9 +199,7 @@ def data_key(cfg: BenchConfig, with_spread: bool = True) -> dict[str, Any]:
 
 def warmup_data_key(cfg: BenchConfig) -> dict[str, Any]:
     """What the warm-up demos depend on."""
-    from lerobot_orthoskill_envs.tasks import WARMUP_TASKS
-
-    return {"v": 2, "tasks": list(WARMUP_TASKS), "obs_type": cfg.obs_type, "image_size": cfg.image_size,
+    return {"v": 2, "tasks": list(cfg.warmup_tasks), "obs_type": cfg.obs_type, "image_size": cfg.image_size,
             "episodes": cfg.warmup_episodes, "seed": cfg.seed}  # fmt: skip
 
 

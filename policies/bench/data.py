@@ -14,8 +14,6 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from lerobot_orthoskill_envs.tasks import WARMUP_TASKS
-
 from .config import BenchConfig, config_hash, data_key, warmup_data_key
 
 
@@ -61,11 +59,11 @@ def _record_skill(folder: Path, skill: str, episodes: int, heldout: int, image_s
     partial.rename(folder)
 
 
-def _record_warmup(root: Path, repo_id: str, episodes: int, image_size: int, seed: int, obs_type: str) -> None:
+def _record_warmup(root: Path, repo_id: str, tasks: list[str], episodes: int, image_size: int, seed: int, obs_type: str) -> None:
     from lerobot_orthoskill_envs.record import record_dataset
 
     partial = _fresh(root)
-    record_dataset(partial, repo_id, list(WARMUP_TASKS), episodes, image_size, seed, obs_type=obs_type, progress=False)
+    record_dataset(partial, repo_id, tasks, episodes, image_size, seed, obs_type=obs_type, progress=False)
     partial.rename(root)
 
 
@@ -104,7 +102,7 @@ def prepare_data(cfg: BenchConfig, progress: bool = True, part: str = "all", wor
                  if not ((data.root / s / "train").exists() and (data.root / s / "heldout").exists())]  # fmt: skip
     repo_id, root = data.warmup
     if part != "skills" and not root.exists():
-        work.append((_record_warmup, (root, repo_id, cfg.warmup_episodes, cfg.image_size, cfg.seed + 50_000, obs_type)))
+        work.append((_record_warmup, (root, repo_id, list(cfg.warmup_tasks), cfg.warmup_episodes, cfg.image_size, cfg.seed + 50_000, obs_type)))
     if work:
         workers = max(1, min(workers or cfg.jobs, len(work)))
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_one_thread) as pool:
