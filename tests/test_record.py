@@ -29,7 +29,7 @@ def test_recorded_datasets_round_trip_with_the_declared_features(recorded):
     assert frame["observation.state"].shape == (22,) and frame["observation.environment_state"].shape == (16,)
     assert frame["action"].shape == (15,) and torch.isfinite(frame["action"]).all()
     warmup = LeRobotDataset("orthoskill/warmup", root=recorded / "warmup")
-    assert warmup.meta.total_episodes == 4 and len(warmup.meta.tasks) == 2  # reach + touch
+    assert warmup.meta.total_episodes == 8 and len(warmup.meta.tasks) == 4  # reach, touch, lift, tap
 
 
 def test_objects_datasets_carry_the_object_poses_in_the_state(tmp_path):
