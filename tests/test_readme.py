@@ -24,7 +24,7 @@ def test_ci_runs_the_readme_commands():
     ci = (ROOT / ".ci" / "run").read_text()
     install, tests = readme_commands()
     assert 'python -m pip install -e ".[test]"' in ci
-    # the default takes ~45 min, so CI runs the documented smoke preset of the same main job
+    # the default takes about an hour, so CI runs the documented smoke preset of the same main job
     assert "\northoskill-bench --preset=smoke" in ci and "MUJOCO_GL=egl" in ci
     assert "--preset=smoke" in (ROOT / "README.md").read_text()
     assert ci.rstrip().endswith(tests.strip())
