@@ -128,7 +128,7 @@ def run_experiment(name: str, workdir: Path, out: Path, rollouts: int, threads: 
     cfg = bench_config(spec, workdir)
     data = prepare_data(cfg)
     base = prepare_base(cfg, data)
-    init = base.parents[3] / "init"  # <base folder>/warmup/run/checkpoints/last/pretrained_model -> <base folder>/init
+    init = base.parents[4] / "init"  # <base folder>/warmup/run/checkpoints/last/pretrained_model -> <base folder>/init
     folder = workdir / "learnability" / name
     args = train_args(spec, cfg, data, base, init, folder / "run")
     record = train_stage(folder, args, threads)
