@@ -75,11 +75,10 @@ for _skill in ALL_SKILLS:
 
 
 def wilson(successes: int, n: int) -> tuple[float, float]:
-    """95 % Wilson score interval of a success rate (scipy's binomtest, as the benchmark's report)."""
-    from scipy.stats import binomtest
+    """95 % Wilson interval: the benchmark report's own."""
+    from lerobot_policy_orthoskill.bench.report import wilson_interval
 
-    ci = binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
-    return float(ci.low), float(ci.high)
+    return wilson_interval(successes, n)
 
 
 def bench_config(spec: dict[str, Any], workdir: Path):
