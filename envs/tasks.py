@@ -78,11 +78,17 @@ def _at_rest(data, joint_dof: int, limit: float = 0.05) -> bool:
     return bool(np.linalg.norm(data.qvel[joint_dof : joint_dof + 6]) < limit)
 
 
-def _separated_xy(task, rng, low, high, min_distance, count=2):
-    while True:
+def _separated_xy(task, rng, low, high, min_distance, count=2, tries=20_000):
+    """``count`` points in the (spread-scaled) box, the first two ``min_distance`` apart (rejection sampling)."""
+    diagonal = float(np.linalg.norm(np.asarray(high, float) - np.asarray(low, float)))
+    for _ in range(tries if count >= 2 else 1):
         points = task.uniform(rng, low, high, size=(count, 2))
         if count < 2 or np.linalg.norm(points[0] - points[1]) >= min_distance:
             return points
+    # near (or past) the spread whose box can no longer hold the separation the draws almost never fit
+    raise ValueError(f"spread {task.spread} is too narrow for {task.name!r}: its objects must be {min_distance} m "
+                     f"apart, which needs spread >= {min_distance / diagonal:.2f} (and more for quick draws); "
+                     f"pass a larger spread")  # fmt: skip
 
 
 # ---------------------------------------------------------------------- warm-up

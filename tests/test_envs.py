@@ -269,3 +269,8 @@ def test_spread_narrows_the_initial_layouts_about_their_centres():
     wide.close(), narrow.close()
     with pytest.raises(ValueError, match="spread must be in"):
         make_task("press", spread=1.5)
+    # pick's apple and plate must be 20 cm apart: a quarter of its ranges cannot hold that (it used to loop forever)
+    tight = make("pick", spread=0.25)
+    with pytest.raises(ValueError, match=r"too narrow for 'pick'.*spread >= 0\.\d\d"):
+        tight.reset(seed=0)
+    tight.close()
