@@ -2,8 +2,10 @@
 
 Each step is cached under ``--workdir`` by a hash of the settings it depends on (see :mod:`.config`), and each
 finished piece (dataset, stage, one skill's evaluation) is committed atomically, so a killed run picks up at
-the first unfinished piece. Method chains run ``--jobs`` at a time (each stage is its own ``lerobot-train``
-process); evaluations run one at a time in this process.
+the first unfinished piece. Method chains run ``--jobs`` at a time: each stage is its own ``lerobot-train``
+process, and the torch work between stages (evaluations, IncLoRA's merge, EWC's Fisher) runs in a pool of
+``--jobs`` worker processes, so a chain that evaluates never waits for another chain's evaluation and at most
+``--jobs`` heavy processes run at once.
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ import json
 import logging
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -97,12 +100,38 @@ def evaluate_checkpoint(cfg: BenchConfig, checkpoint: Path, skills: list[str], d
     return result
 
 
+def _worker_start(threads: int) -> None:
+    """A worker of the pool: one fixed torch thread count (results must not depend on the machine), and the
+    imports done once, before the first task."""
+    import os
+
+    import torch
+
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    torch.set_num_threads(threads)
+    Pipeline.preload()
+
+
+def update_regularizer(cfg: BenchConfig, data: BenchData, kind: str, past: Path | None, checkpoint: Path, skill: str,
+                       out: Path) -> None:  # fmt: skip
+    """Write the EWC / O-LoRA state after a stage (the next stage's penalty reads it)."""
+    previous = regularizers.read_state(past)
+    if kind == "olora":
+        regularizers.write_state(out, regularizers.olora_state(previous, checkpoint))
+        return
+    from .evaluate import env_config, load_policy
+
+    policy, pre, _ = load_policy(checkpoint, env_config(skill, cfg.image_size, cfg.obs_type, cfg.spread), cfg.device)
+    batches = stage_batches(cfg, checkpoint, data.train(skill), pre)
+    regularizers.write_state(out, regularizers.ewc_state(previous, policy, batches, seed=cfg.seed))
+
+
 # ---------------------------------------------------------------------- one method on one ordering
 class Pipeline:
     def __init__(self, cfg: BenchConfig, progress: bool = True) -> None:
         self.cfg = cfg
         self.progress = progress
-        self.eval_lock = threading.Lock()
+        self.workers: ProcessPoolExecutor | None = None  # evaluations and other in-between torch work (see run)
         self.shared_lock = threading.Lock()
         self.shared_locks: dict[Path, threading.Lock] = {}
         self.runs = cfg.workdir / "runs" / config_hash(training_key(cfg))
@@ -115,6 +144,12 @@ class Pipeline:
         if self.bar is not None:
             self.bar.set_postfix_str(what, refresh=False)
             self.bar.update(1)
+
+    def in_worker(self, fn, *args):
+        """Run ``fn(*args)`` in the worker pool (or here when there is none) and return its result."""
+        if self.workers is None:
+            return fn(*args)
+        return self.workers.submit(fn, *args).result()
 
     def threads_per_job(self) -> int:
         """Torch threads of each stage: fixed by the settings, not by the machine, because a different thread
@@ -143,36 +178,20 @@ class Pipeline:
                 record = train_stage(stage, args, self.threads_per_job(), extra_env)
             checkpoint = Path(record["checkpoint"])
             if method.regularizer and not (stage / regularizers.STATE_FILE).exists():
-                with self.eval_lock:  # torch work in this process, like the evaluations
-                    self.update_regularizer(method.regularizer, past, checkpoint, skill, stage / regularizers.STATE_FILE)
+                self.in_worker(update_regularizer, cfg, data, method.regularizer, past, checkpoint, skill,
+                               stage / regularizers.STATE_FILE)  # fmt: skip
             oracle = None
             if method.decoder == "moe" and i == len(ordering) - 1:  # router vs oracle, after the last skill
                 oracle = {s: k for k, s in enumerate(ordering)}
             if not shared:
-                with self.eval_lock:
-                    evaluation = evaluate_checkpoint(cfg, checkpoint, ordering[: i + 1], data, stage / "eval.json", oracle)
+                evaluation = self.in_worker(evaluate_checkpoint, cfg, checkpoint, ordering[: i + 1], data, stage / "eval.json", oracle)
             stages.append({"skill": skill, "checkpoint": str(checkpoint), "train_seconds": record["seconds"],
                            "eval": evaluation, "orthoskill": _orthoskill_info(checkpoint)})  # fmt: skip
             self._tick(f"{method.name} {skill}")
             previous = checkpoint
             if method.fresh_adapter_per_skill:
-                # in-process model loading, like the evaluations: one at a time (LeRobot's config loading flips a
-                # process-wide draccus setting, which is not thread-safe)
-                with self.eval_lock:
-                    previous = merge_peft_checkpoint(checkpoint, stage / "merged")
+                previous = self.in_worker(merge_peft_checkpoint, checkpoint, stage / "merged")
         return {"method": method.name, "ordering": ordering, "stages": stages}
-
-    def update_regularizer(self, kind: str, past: Path | None, checkpoint: Path, skill: str, out: Path) -> None:
-        """Write the EWC / O-LoRA state after a stage (the next stage's penalty reads it)."""
-        previous = regularizers.read_state(past)
-        if kind == "olora":
-            regularizers.write_state(out, regularizers.olora_state(previous, checkpoint))
-            return
-        from .evaluate import env_config, load_policy
-
-        policy, pre, _ = load_policy(checkpoint, env_config(skill, self.cfg.image_size, self.cfg.obs_type, self.cfg.spread), self.cfg.device)
-        batches = stage_batches(self.cfg, checkpoint, self.data.train(skill), pre)
-        regularizers.write_state(out, regularizers.ewc_state(previous, policy, batches, seed=self.cfg.seed))
 
     def lora_from_base(self, skill: str) -> tuple[dict[str, Any], dict[str, Any]]:
         """LoRA on one skill from the warm base, trained and evaluated once: stage 1 of SeqLoRA, IncLoRA, EWC and
@@ -186,8 +205,7 @@ class Pipeline:
             args = common_args(cfg, self.data.train(skill), folder / "run", cfg.stage_steps)
             args += stage_args(cfg, METHODS["seqlora"], skill, None, self.base, self.targets)
             record = train_stage(folder, args, self.threads_per_job())
-            with self.eval_lock:
-                evaluation = evaluate_checkpoint(cfg, Path(record["checkpoint"]), [skill], self.data, folder / "eval.json")
+            evaluation = self.in_worker(evaluate_checkpoint, cfg, Path(record["checkpoint"]), [skill], self.data, folder / "eval.json")
         return record, evaluation
 
     def single_skill(self, skill: str) -> dict[str, Any]:
@@ -215,8 +233,7 @@ class Pipeline:
         else:
             folder.mkdir(parents=True, exist_ok=True)
             checkpoint, seconds = self.base, 0.0
-        with self.eval_lock:
-            evaluation = evaluate_checkpoint(cfg, checkpoint, skills, self.data, folder / "eval.json")
+        evaluation = self.in_worker(evaluate_checkpoint, cfg, checkpoint, skills, self.data, folder / "eval.json")
         self._tick(method.name)
         return {"method": method.name, "checkpoint": str(checkpoint), "train_seconds": seconds, "eval": evaluation}
 
@@ -253,7 +270,11 @@ class Pipeline:
         per_skill = cfg.skills if any(m.family == "single" for m in methods) else []
         total = sum(len(o) for _, _, o in jobs) + len(singles) + len(per_skill)
         results: dict[str, Any] = {"continual": {}, "single": {}}
-        with tqdm(total=total, desc="orthoskill-bench stages", **({} if self.progress else {"disable": True})) as self.bar:
+        # LeRobot's config loading flips a process-wide draccus setting (not thread-safe), so model loading and
+        # evaluation never run in two threads of one process: they go to spawned workers, one task at a time each
+        workers = ProcessPoolExecutor(max(1, cfg.jobs), mp_context=get_context("spawn"), initializer=_worker_start,
+                                      initargs=(cfg.threads,))  # fmt: skip
+        with workers as self.workers, tqdm(total=total, desc="orthoskill-bench stages", **({} if self.progress else {"disable": True})) as self.bar:
             with ThreadPoolExecutor(max_workers=max(1, cfg.jobs)) as pool:
                 futures = {pool.submit(self.chain, m, i, o): (m, i) for m, i, o in jobs}
                 futures.update({pool.submit(self.single, m): (m, None) for m in singles})
@@ -276,6 +297,7 @@ class Pipeline:
         if single_runs:
             results["single"]["single"] = self.merge_single_skills(single_runs)
         self.bar = None
+        self.workers = None
         results["base_checkpoint"] = str(self.base)
         results["seconds"] = time.perf_counter() - started
         return results
