@@ -36,7 +36,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "warmup_lr": 1e-3,
         "stage_steps": 400,
         "batch_size": 16,
-        "lr": 3e-3,
+        "lr": 1e-2,  # LoRA learns faster at 1e-2 than at 3e-3 on all four skills (learnability study, second pass)
         "chunk_size": 10,
         "n_action_steps": 5,
         "lora_rank": 8,
