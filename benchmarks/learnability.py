@@ -1,6 +1,7 @@
 """Learnability study: sim success against training steps for each bundled skill, learned alone or jointly.
 
     MUJOCO_GL=egl python benchmarks/learnability.py --experiments press_full_warm pick_full_warm
+    MUJOCO_GL=egl python benchmarks/learnability.py --warm-base         # the warm base on its own warm-up tasks
     MUJOCO_GL=egl python benchmarks/learnability.py --report            # curves.png + summary.md from the JSONs
 
 Every experiment is one plain ``lerobot-train`` run from orthoskill-bench's own pieces (its demos and warm base,
@@ -72,6 +73,15 @@ for _skill in ALL_SKILLS:
     _add(f"{_skill}_lora1200_narrow", _skill, mode="lora", steps=1200, eval_every=400, bench=NARROW)
     _add(f"{_skill}_full1200_narrow", _skill, mode="full", steps=1200, eval_every=400, bench=NARROW)
     _add(f"{_skill}_lora16_1200_narrow", _skill, mode="lora", steps=1200, eval_every=400, bench={**NARROW, "lora_rank": 16})
+
+
+# second pass, on the default's half-width layouts (spread 0.5; narrower is infeasible for pick and press, whose two
+# objects must stay 20 / 15 cm apart): LoRA learning rate 1e-2 (X-VLA's optimizer gives the VLM 0.1× of it) and
+# rank 16, with checkpoints every 200 steps
+for _skill in ALL_SKILLS:
+    _add(f"{_skill}_lora600_narrow_lr1e-2", _skill, mode="lora", steps=600, eval_every=200, bench={**NARROW, "lr": 1e-2})
+    _add(f"{_skill}_lora16_600_narrow_lr1e-2", _skill, mode="lora", steps=600, eval_every=200,
+         bench={**NARROW, "lr": 1e-2, "lora_rank": 16})
 
 
 def wilson(successes: int, n: int) -> tuple[float, float]:
@@ -155,6 +165,28 @@ def run_experiment(name: str, workdir: Path, out: Path, rollouts: int, threads: 
     return result
 
 
+def warm_base_check(workdir: Path, out: Path, rollouts: int, threads: int) -> dict[str, Any]:
+    """The strong warm base (the default's) on its own warm-up tasks, full ranges: does the base know the
+    motions it was warmed up on? Writes ``<out>/warm_base_tasks.json``."""
+    import torch
+    from lerobot_policy_orthoskill.bench.data import prepare_data
+    from lerobot_policy_orthoskill.bench.evaluate import sim_success
+    from lerobot_policy_orthoskill.bench.run import prepare_base
+
+    torch.set_num_threads(threads)
+    cfg = bench_config({"bench": STRONG_BASE}, workdir)
+    base = prepare_base(cfg, prepare_data(cfg, part="warmup"))
+    result = {"base": str(base), "rollouts": rollouts, "threads": threads, "tasks": {}}
+    for task in cfg.warmup_tasks:
+        sim = sim_success(base, task, image_size=cfg.image_size, obs_type=cfg.obs_type, rollouts=rollouts,
+                          start_seed=cfg.eval_seed, device=cfg.device)  # fmt: skip
+        wins = sum(sim["successes"])
+        result["tasks"][task] = {"successes": wins, "rollouts": rollouts, "ci95": wilson(wins, rollouts)}
+        print(f"warm base on {task}: {wins}/{rollouts}", flush=True)
+    write_json(out / "warm_base_tasks.json", result)
+    return result
+
+
 def report(out: Path) -> None:
     """curves.png and summary.md from every experiment JSON under ``out``."""
     import matplotlib
@@ -162,7 +194,7 @@ def report(out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    results = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
+    results = [r for r in (json.loads(p.read_text()) for p in sorted(out.glob("*.json"))) if "spec" in r]
     if not results:
         raise SystemExit(f"no experiment results under {out}: run some experiments first")
     panels = ["joint", *ALL_SKILLS]
@@ -208,9 +240,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--experiments", nargs="*", default=[], help=f"any of: {', '.join(EXPERIMENTS)}")
     parser.add_argument("--workdir", type=Path, default=Path("outputs/orthoskill-bench"))
-    parser.add_argument("--out", type=Path, default=Path("docs/results/learnability"))
+    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "results" / "learnability")
     parser.add_argument("--rollouts", type=int, default=20)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--warm-base", action="store_true", help="evaluate the warm base on its warm-up tasks")
     parser.add_argument("--report", action="store_true", help="write curves.png and summary.md from the results")
     args = parser.parse_args()
     unknown = [e for e in args.experiments if e not in EXPERIMENTS]
@@ -220,6 +253,8 @@ def main() -> None:
     workdir = args.workdir.resolve()
     for name in args.experiments:
         run_experiment(name, workdir, args.out, args.rollouts, args.threads)
+    if args.warm_base:
+        warm_base_check(workdir, args.out, args.rollouts, args.threads)
     if args.report:
         report(args.out)
 
