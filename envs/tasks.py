@@ -81,7 +81,7 @@ def _at_rest(data, joint_dof: int, limit: float = 0.05) -> bool:
 def _separated_xy(task, rng, low, high, min_distance, count=2, tries=20_000):
     """``count`` points in the (spread-scaled) box, the first two ``min_distance`` apart (rejection sampling)."""
     diagonal = float(np.linalg.norm(np.asarray(high, float) - np.asarray(low, float)))
-    for _ in range(tries if count >= 2 else 1):
+    for _ in range(tries):
         points = task.uniform(rng, low, high, size=(count, 2))
         if count < 2 or np.linalg.norm(points[0] - points[1]) >= min_distance:
             return points

@@ -103,11 +103,8 @@ def evaluate_checkpoint(cfg: BenchConfig, checkpoint: Path, skills: list[str], d
 def _worker_start(threads: int) -> None:
     """A worker of the pool: one fixed torch thread count (results must not depend on the machine), and the
     imports done once, before the first task."""
-    import os
-
     import torch
 
-    os.environ["OMP_NUM_THREADS"] = str(threads)
     torch.set_num_threads(threads)
     Pipeline.preload()
 
@@ -256,7 +253,8 @@ class Pipeline:
         self.preload()
         import torch
 
-        torch.set_num_threads(cfg.threads)  # the in-process evaluations, for the same reason as threads_per_job
+        # what still runs here (the base's layer names; the report's latency and rollouts), like threads_per_job
+        torch.set_num_threads(cfg.threads)
         # the warm base trains (one lerobot-train process) while the skills' demos are recorded beside it
         warmup = prepare_data(cfg, progress=self.progress, part="warmup")
         with ThreadPoolExecutor(max_workers=1) as background:
