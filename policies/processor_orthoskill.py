@@ -29,6 +29,33 @@ def saved_base_pipelines(config: OrthoSkillConfig) -> Path | None:
     return folder if folder.is_dir() and all((folder / n).is_file() for n in names) else None
 
 
+def _has_saved_pipelines(folder: str | Path | None) -> bool:
+    if folder is None or not Path(folder).is_dir():
+        return False
+    names = (f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json", f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json")
+    return all((Path(folder) / n).is_file() for n in names)
+
+
+def make_training_preprocessor(config: OrthoSkillConfig, dataset_stats: dict[str, dict[str, Any]] | None = None):
+    """The preprocessor ``lerobot-train`` trains this stage with, for the gradient passes to see the same inputs:
+    a stage started from a checkpoint (``--policy.path``) loads the checkpoint's saved pipeline, a first stage
+    the base's (:func:`make_orthoskill_pre_post_processors`); both take this dataset's statistics, as
+    ``lerobot-train`` does outside ``--resume``."""
+    base = config.require_base()
+    if _has_saved_pipelines(config.pretrained_path):
+        normalizer: dict[str, Any] = {"features": {**base.input_features, **base.output_features},
+                                      "norm_map": base.normalization_mapping}  # fmt: skip
+        if dataset_stats is not None:
+            normalizer["stats"] = dataset_stats
+        preprocessor, _ = make_pre_post_processors(
+            config,
+            pretrained_path=str(config.pretrained_path),
+            preprocessor_overrides={"device_processor": {"device": base.device or "cpu"}, "normalizer_processor": normalizer},
+        )
+        return preprocessor
+    return make_orthoskill_pre_post_processors(config, dataset_stats=dataset_stats)[0]
+
+
 def make_orthoskill_pre_post_processors(
     config: OrthoSkillConfig,
     dataset_stats: dict[str, dict[str, Any]] | None = None,

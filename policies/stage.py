@@ -2,8 +2,8 @@
 
 Replay-free by construction: a stage only ever sees the dataset ``lerobot-train`` was given
 (``make_policy`` hands its metadata to the policy); nothing of earlier skills' data is stored or read.
-The dataset is opened with the same delta timestamps as training and batches go through the base's
-own preprocessor (built from this dataset's stats, as ``lerobot-train`` builds the training one), so
+The dataset is opened with the same delta timestamps as training and batches go through the pipeline
+``lerobot-train`` trains with (the checkpoint's or the base's saved one, with this dataset's stats), so
 the gradients ``G′`` / ``G_k`` are those of the training loss.
 
 Which samples: ``grad_max_batches`` batches (or ``grad_data_fraction`` of the dataset) of
@@ -28,11 +28,11 @@ from typing import Any
 import torch
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_orthoskill import distributed
 
 from .configuration_orthoskill import OrthoSkillConfig
+from .processor_orthoskill import make_training_preprocessor
 
 
 def dataset_identity(meta: Any) -> dict[str, Any]:
@@ -88,8 +88,9 @@ class StageData:
     @property
     def preprocessor(self):
         if self._preprocessor is None:
-            base = self.config.require_base()
-            self._preprocessor, _ = make_pre_post_processors(base, dataset_stats=self.meta.stats)
+            # the pipeline training uses (the base's saved one, custom steps included), not a default one rebuilt
+            # from the base's config, which would drop e.g. a fixed embodiment normalization
+            self._preprocessor = make_training_preprocessor(self.config, dataset_stats=self.meta.stats)
         return self._preprocessor
 
     def batch_indices(self) -> list[list[int]]:

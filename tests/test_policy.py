@@ -167,3 +167,29 @@ def test_bad_gradient_reading_settings_name_the_fix(base_dir):
         OrthoSkillConfig(base_path=str(base_dir), grad_num_workers=-1)
     with pytest.raises(ValueError, match="grad_cache_mb must be ≥ 0"):
         OrthoSkillConfig(base_path=str(base_dir), grad_cache_mb=-5)
+
+
+def test_gradient_passes_use_the_training_pipeline_with_the_bases_custom_steps(tmp_path, tokenizer_dir):
+    """A base saved with extra processor steps (the bundled robot's fixed normalization) trains with them, so
+    G′, G_k and the router's statistics must see them too, for a first stage and for a stage from a checkpoint."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_policy_orthoskill.stage import StageData
+    from lerobot_policy_orthoskill.tiny_bases import build_tiny_xvla, write_skill_dataset
+
+    base = write_xvla_base(build_tiny_xvla(tmp_path, state_dim=22), tmp_path / "base", embodiment_normalization=True)
+    write_skill_dataset(tmp_path / "flip", "flip", episodes=2, frames=10, state_dim=22)
+    meta = LeRobotDatasetMetadata("orthoskill/flip", root=tmp_path / "flip")
+    config = OrthoSkillConfig(base_path=str(base), skill="flip", lora_rank=4, grad_max_batches=1, device="cpu")
+    training, _ = make_orthoskill_pre_post_processors(config, dataset_stats=meta.stats)
+    steps = [type(s).__name__ for s in StageData(config, meta).preprocessor.steps]
+    assert "EmbodimentNormalizerStep" in steps and steps == [type(s).__name__ for s in training.steps]
+    # a later stage: the checkpoint's saved pipeline (what lerobot-train --policy.path loads)
+    folder = tmp_path / "ckpt"
+    OrthoSkillPolicy(config, dataset_meta=meta).save_pretrained(folder)
+    for part in make_orthoskill_pre_post_processors(config, dataset_stats=meta.stats):
+        part.save_pretrained(folder)
+    later = OrthoSkillConfig.from_pretrained(folder)
+    later.pretrained_path = folder
+    later.base_path = str(tmp_path / "moved")  # the base folder is gone: the checkpoint's pipeline still holds the steps
+    assert "EmbodimentNormalizerStep" in [type(s).__name__ for s in StageData(later, meta).preprocessor.steps]
