@@ -1,5 +1,6 @@
 """What each learned skill adds to a checkpoint: parameters and bytes, against the method's formula
-``d_h·(d_a + n_basis)`` (one decoder expert ``d_a × d_h`` + one routing basis ``d_h × n_basis``), with the subspace
+``d_h·(d_a + n_basis + 1 + r)`` (one decoder expert ``d_a × d_h``, the paper router's basis ``d_h × n_basis``, the affine
+router's mean ``d_h`` and ``r = routing_rank`` principal directions ``d_h × r``), with the subspace
 bases ``M`` reported apart (training-time state), on a tiny and a mid-size LeRobot X-VLA.
 
     python benchmarks/footprint.py --out benchmarks/results/footprint.json
@@ -58,7 +59,7 @@ def measure(size: str, workdir: Path, n_basis: int) -> dict:
             config.skill = skill
             policy = OrthoSkillPolicy.from_pretrained(previous, config=config, dataset_meta=meta, resume=False)
         decoder = policy.adapter.decoder
-        d_h, d_a = decoder.in_features, decoder.out_features
+        d_h, d_a, rank = decoder.in_features, decoder.out_features, decoder.affine_rank
         trained = workdir / f"stage{k}"
         policy.save_pretrained(trained)
         for file in base.iterdir():
@@ -67,7 +68,8 @@ def measure(size: str, workdir: Path, n_basis: int) -> dict:
         closed = export_checkpoint(trained, workdir / f"closed{k}")
         model = closed / "model.safetensors"
         rows.append({
-            "skills": k, "d_h": d_h, "d_a": d_a, "n_basis": n_basis, "formula_floats_per_skill": d_h * (d_a + n_basis),
+            "skills": k, "d_h": d_h, "d_a": d_a, "n_basis": n_basis, "routing_rank": rank,
+            "formula_floats_per_skill": d_h * (d_a + n_basis + 1 + rank),
             "added_floats": tensor_floats(model) - base_floats, "added_bytes": model.stat().st_size - base_bytes,
             "expert_floats": sum(tensor_floats(model, p) for p in ("base.model.transformer.action_decoder.experts.",)),
             "subspace_basis_floats": tensor_floats(closed / "orthoskill_state.safetensors", "subspace/"),
@@ -95,8 +97,8 @@ def main(argv: list[str] | None = None) -> None:
         for row in result["rows"]:
             extra = row["added_floats_this_skill"] - row["formula_floats_per_skill"]
             print(f"{result['size']:>5} skill {row['skills']}: +{row['added_floats_this_skill']:,} floats "
-                  f"(formula d_h·(d_a + n_basis) = {row['d_h']}·({row['d_a']} + {row['n_basis']}) = "
-                  f"{row["formula_floats_per_skill"]:,}; +{extra}: the routing-basis flag, one bool), +{row['added_bytes_this_skill']:,} bytes; "
+                  f"(formula d_h·(d_a + n_basis + 1 + r) = {row['d_h']}·({row['d_a']} + {row['n_basis']} + 1 + {row['routing_rank']}) = "
+                  f"{row["formula_floats_per_skill"]:,}; +{extra}: the two routing flags, bools), +{row['added_bytes_this_skill']:,} bytes; "
                   f"total {row['added_floats'] / result['base_floats']:.3%} of the base; subspace bases "
                   f"+{row['basis_floats_this_skill']:,} floats (training-time state)")  # fmt: skip
     write_json(args.out, {"machine": platform.machine(), "results": results})

@@ -15,6 +15,8 @@ from .metrics import (
 )
 from .orthoskill import DECODER_EXPERT_KEY, OrthoSkillAdapter, SkillRecord
 from .roles import DEFAULT_THRESHOLDS, BudgetConfig, LayerSpec, Role, RoleMap, discover_layers
+from .routing import RULES as ROUTING_RULES
+from .routing import FeatureMoments, affine_scores
 from .subspace import (
     GrowthReport,
     SkillSubspace,
@@ -28,6 +30,9 @@ from .subspace import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "FeatureMoments",
+    "ROUTING_RULES",
+    "affine_scores",
     "DECODER_EXPERT_KEY",
     "DEFAULT_THRESHOLDS",
     "BudgetConfig",

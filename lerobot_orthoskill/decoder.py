@@ -2,8 +2,10 @@
 
 ``v = x (W_base + W_k)``: the base decoder is frozen, each skill owns an expert ``W_k`` (zero at
 birth, trainable only during its skill), and a routing basis ``U_k`` (the top left singular vectors of
-the expert's accumulated gradient, ``n_basis ≤ d_action`` of them). At inference the router picks
-``k* = argmax_i ‖x U_i‖²`` per sample, with no skill id.
+the expert's accumulated gradient, ``n_basis ≤ d_action`` of them). At inference the router picks an
+expert per sample, with no skill id, by one of two rules (:mod:`.routing`): ``paper``,
+``k* = argmax_i ‖x U_i‖²``, or ``affine`` (the default), the skill whose affine feature subspace
+(mean ``μ_k`` and principal directions ``V_k`` of its own decoder inputs) leaves the smallest residual.
 
 Pooling over tokens. A flow-matching decoder sees ``x`` of shape ``(B, T, d)`` (T action tokens of one
 chunk). A chunk belongs to one skill, so the router sums the per-token energies ``‖x_t U_i‖²`` over
@@ -24,6 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from .routing import RULES, affine_scores
 from .subspace import input_space_gradient
 
 
@@ -89,6 +92,8 @@ class FeatureAwareMoEDecoder(nn.Module):
     Modes, in priority order: an oracle skill id set with :meth:`oracle` (ablations), the
     ``active_expert`` (the skill being trained: its expert is used for every sample), else the router
     over experts that have a routing basis. Experts without a basis are reachable only by the first two.
+    ``rule`` picks the router's rule (:data:`.routing.RULES`); ``affine`` also needs each bound expert's
+    feature statistics (:meth:`set_routing_stats`).
     """
 
     def __init__(
@@ -97,6 +102,8 @@ class FeatureAwareMoEDecoder(nn.Module):
         n_basis: int | None = None,
         in_features: int | None = None,
         out_features: int | None = None,
+        rule: str = "paper",
+        affine_rank: int | None = None,
     ) -> None:
         super().__init__()
         if in_features is None or out_features is None:
@@ -114,6 +121,16 @@ class FeatureAwareMoEDecoder(nn.Module):
         self.experts = nn.ParameterList()
         self.register_buffer("routing_bases", torch.zeros(0, in_features, self.n_basis), persistent=True)
         self.register_buffer("has_routing_basis", torch.zeros(0, dtype=torch.bool), persistent=True)
+        # the affine rule's statistics: per skill the mean and principal directions of its decoder inputs
+        self.register_buffer("routing_means", torch.zeros(0, in_features), persistent=True)
+        # principal directions kept per skill by the affine rule (its own size: it describes the features, not the
+        # expert's d_action-bounded gradient); default n_basis, at most d
+        self.affine_rank = min(in_features, self.n_basis if affine_rank is None else int(affine_rank))
+        if self.affine_rank <= 0:
+            raise ValueError(f"affine_rank must be positive, got {affine_rank}")
+        self.register_buffer("routing_affine_bases", torch.zeros(0, in_features, self.affine_rank), persistent=True)
+        self.register_buffer("has_routing_stats", torch.zeros(0, dtype=torch.bool), persistent=True)
+        self.rule = rule
         self.active_expert: int | None = None
         self._oracle: Tensor | None = None
         self.last_decision: RoutingDecision | None = None
@@ -123,6 +140,17 @@ class FeatureAwareMoEDecoder(nn.Module):
     def _apply(self, fn, *args, **kwargs):
         self._routing_cache = None  # .to() / .cuda() / .half() make new buffers
         return super()._apply(fn, *args, **kwargs)
+
+    @property
+    def rule(self) -> str:
+        return self._rule
+
+    @rule.setter
+    def rule(self, rule: str) -> None:
+        if rule not in RULES:
+            raise ValueError(f"routing rule must be one of {RULES}, got {rule!r}")
+        self._rule = rule
+        self._routing_cache = None
 
     @property
     def num_experts(self) -> int:
@@ -140,6 +168,11 @@ class FeatureAwareMoEDecoder(nn.Module):
             [self.routing_bases, self.routing_bases.new_zeros(1, *self.routing_bases.shape[1:])]
         )
         self.has_routing_basis = torch.cat([self.has_routing_basis, self.has_routing_basis.new_zeros(1)])
+        self.routing_means = torch.cat([self.routing_means, self.routing_means.new_zeros(1, self.in_features)])
+        self.routing_affine_bases = torch.cat(
+            [self.routing_affine_bases, self.routing_affine_bases.new_zeros(1, *self.routing_affine_bases.shape[1:])]
+        )
+        self.has_routing_stats = torch.cat([self.has_routing_stats, self.has_routing_stats.new_zeros(1)])
         self._routing_cache = None
         return self.num_experts - 1
 
@@ -155,6 +188,20 @@ class FeatureAwareMoEDecoder(nn.Module):
             raise ValueError(f"routing basis must be {tuple(self.routing_bases.shape[1:])}, got {tuple(basis.shape)}")
         self.routing_bases[index] = basis.to(self.routing_bases)
         self.has_routing_basis[index] = True
+
+    def set_routing_stats(self, index: int, mean: Tensor, basis: Tensor) -> None:
+        """The affine rule's statistics of expert ``index``: its features' mean ``(d,)`` and principal
+        directions ``(d, n_basis)`` (see :class:`.routing.FeatureMoments`)."""
+        if tuple(mean.shape) != (self.in_features,) or tuple(basis.shape) != tuple(self.routing_affine_bases.shape[1:]):
+            raise ValueError(
+                f"routing statistics must be a ({self.in_features},) mean and a {tuple(self.routing_affine_bases.shape[1:])} "
+                f"basis, got {tuple(mean.shape)} and {tuple(basis.shape)}"
+            )
+        if not (torch.isfinite(mean).all() and torch.isfinite(basis).all()):
+            raise ValueError("routing statistics have non-finite entries")
+        self.routing_means[index] = mean.to(self.routing_means)
+        self.routing_affine_bases[index] = basis.to(self.routing_affine_bases)
+        self.has_routing_stats[index] = True
 
     def bind_routing_basis(self, index: int, expert_gradient: Tensor) -> Tensor:
         """Set ``U_index`` from the expert's accumulated gradient (torch layout ``d_out × d_in``)."""
@@ -204,6 +251,11 @@ class FeatureAwareMoEDecoder(nn.Module):
                 "no decoder expert has a routing basis yet: set `active_expert` (training) or finish the skill "
                 "(bind_routing_basis) before routing"
             )
+        if self.rule == "affine":
+            self._require_stats(bound)
+            scores = affine_scores(features.reshape(batch, -1, self.in_features), self.routing_means[bound], self.routing_affine_bases[bound])
+            winners = scores.argmax(dim=-1)
+            return RoutingDecision(winners if every_expert_bound else bound[winners], scores, forced=False)
         # one matmul against all bound bases side by side: (B, T, d) @ (d, K·n); (B, d) is a chunk of T = 1
         projections = features.reshape(batch, -1, self.in_features).to(torch.float32) @ flat
         energies = projections.view(batch, -1, bound.numel(), self.n_basis).square().sum(dim=(1, 3))
@@ -215,11 +267,24 @@ class FeatureAwareMoEDecoder(nn.Module):
         """The router without data-dependent shapes or host syncs, for ``torch.compile(fullgraph=True)``: every
         expert's basis in the matmul, unbound ones masked out of the argmax (same choice as the eager path)."""
         num_experts, batch = self.num_experts, features.shape[0]
+        if self.rule == "affine":
+            scores = affine_scores(features.reshape(batch, -1, self.in_features), self.routing_means, self.routing_affine_bases)
+            scores = scores.masked_fill(~(self.has_routing_basis & self.has_routing_stats), float("-inf"))
+            return RoutingDecision(scores.argmax(dim=-1), scores, forced=False)
         flat = self.routing_bases.to(torch.float32).permute(1, 0, 2).reshape(self.in_features, num_experts * self.n_basis)
         projections = features.reshape(batch, -1, self.in_features).to(torch.float32) @ flat
         energies = projections.view(batch, -1, num_experts, self.n_basis).square().sum(dim=(1, 3))
         energies = energies.masked_fill(~self.has_routing_basis, float("-inf"))
         return RoutingDecision(energies.argmax(dim=-1), energies, forced=False)
+
+    def _require_stats(self, bound: Tensor) -> None:
+        missing = bound[~self.has_routing_stats[bound]]
+        if missing.numel():
+            raise RuntimeError(
+                f"experts {missing.tolist()} have no feature statistics for the affine routing rule (they were bound "
+                "by an older version, or by bind_routing_basis alone): set decoder.rule = 'paper' "
+                "(--policy.routing=paper), or give them statistics with set_routing_stats"
+            )
 
     def _routing_matrix(self) -> tuple[Tensor, Tensor, bool]:
         """(indices of experts with a routing basis, their bases side by side as one (d, K·n) float32 matrix,

@@ -30,6 +30,7 @@ from torch.profiler import record_function
 from .decoder import FeatureAwareMoEDecoder
 from .gradients import accumulate_gradients
 from .lora import OrthogonalLoraLinear, orthogonal_lora_init
+from .routing import FeatureMoments
 from .roles import BudgetConfig, LayerSpec, Role, RoleMap, discover_layers, layers_by_role
 from .subspace import SkillSubspace, input_space_gradient, subspace_occupancy_ratio
 from .surgery import get_submodule, replace_submodule
@@ -38,6 +39,10 @@ logger = logging.getLogger(__name__)
 
 #: Key of the decoder expert in the post-skill gradient dict.
 DECODER_EXPERT_KEY = "__decoder_expert__"
+#: Keys of the affine routing rule's statistics (mean, principal directions of the expert's decoder inputs), which
+#: the post-skill pass measures alongside the gradients and returns in the same dict.
+ROUTING_MEAN_KEY = "__routing_mean__"
+ROUTING_AFFINE_BASIS_KEY = "__routing_affine_basis__"
 
 
 @dataclass
@@ -64,6 +69,9 @@ class Consolidation:
     subspaces: dict[str, SkillSubspace]
     routing_basis: Tensor | None  # None when the adapter adds no decoder experts
     record: SkillRecord
+    # the affine rule's statistics of the expert's decoder inputs: mean (d,), principal directions (d, n)
+    routing_mean: Tensor | None = None
+    routing_affine_basis: Tensor | None = None
 
 
 class OrthoSkillAdapter:
@@ -80,10 +88,14 @@ class OrthoSkillAdapter:
         n_basis: int | None = None,
         decoder_experts: bool = True,
         lora_init_svd: str = "auto",
+        routing_rule: str = "affine",
+        routing_rank: int | None = None,
     ) -> None:
         """``decoder_experts=False`` keeps the velocity decoder frozen and adds no expert per skill (the
         paper's "Frozen" decoder ablation, e.g. KeepLoRA); the decoder is still wrapped, with an empty bank,
-        so its output is exactly the base decoder's."""
+        so its output is exactly the base decoder's. ``routing_rule`` is the router's rule at inference
+        (:data:`.routing.RULES`); the post-skill pass measures what both rules need, the affine rule's
+        ``routing_rank`` principal directions per skill (default ``n_basis``)."""
         if rank <= 0:
             raise ValueError(f"LoRA rank must be positive, got {rank}")
         too_small = [layer.name for layer in layers if layer.in_features < rank]
@@ -100,7 +112,7 @@ class OrthoSkillAdapter:
         self.lora_init_svd = lora_init_svd
         decoder = get_submodule(model, decoder_name)
         if not isinstance(decoder, FeatureAwareMoEDecoder):
-            decoder = FeatureAwareMoEDecoder(decoder, n_basis=n_basis)
+            decoder = FeatureAwareMoEDecoder(decoder, n_basis=n_basis, rule=routing_rule, affine_rank=routing_rank)
             replace_submodule(model, decoder_name, decoder)
         self.decoder: FeatureAwareMoEDecoder = decoder
         self.subspaces = {layer.name: SkillSubspace(layer.in_features) for layer in self.layers}
@@ -257,6 +269,7 @@ class OrthoSkillAdapter:
             if report.saturated:
                 saturated.append(layer.name)
         routing = None if index is None else self.decoder.routing_basis_for(gradients[DECODER_EXPERT_KEY])
+        stats = ROUTING_MEAN_KEY in gradients and ROUTING_AFFINE_BASIS_KEY in gradients and index is not None
         by_role = {role.value: sum(added[s.name] for s in specs) for role, specs in layers_by_role(self.layers).items()}
         sor = {
             role.value: subspace_occupancy_ratio([grown[s.name] for s in specs])
@@ -272,7 +285,13 @@ class OrthoSkillAdapter:
             routing_rank=0 if routing is None else int((routing.norm(dim=0) > 0).sum()),
             metadata=dict(metadata or {}),
         )
-        return Consolidation(subspaces=grown, routing_basis=routing, record=record)
+        return Consolidation(
+            subspaces=grown,
+            routing_basis=routing,
+            record=record,
+            routing_mean=gradients[ROUTING_MEAN_KEY] if stats else None,
+            routing_affine_basis=gradients[ROUTING_AFFINE_BASIS_KEY] if stats else None,
+        )
 
     def apply_consolidation(self, consolidation: Consolidation) -> SkillRecord:
         """Close the current skill with a :meth:`consolidate` result (adapters must be merged)."""
@@ -289,6 +308,8 @@ class OrthoSkillAdapter:
             self.subspaces[name] = subspace
         if record.index is not None:
             self.decoder.set_routing_basis(record.index, consolidation.routing_basis)
+            if consolidation.routing_mean is not None:
+                self.decoder.set_routing_stats(record.index, consolidation.routing_mean, consolidation.routing_affine_basis)
             self.decoder.experts[record.index].requires_grad_(False)
         self.decoder.active_expert = None
         self.skills.append(record)
@@ -309,11 +330,25 @@ class OrthoSkillAdapter:
         loss_fn: Callable[[Any], Tensor],
         **kwargs: Any,
     ) -> dict[str, Tensor]:
-        """Run the ``"pre"`` (G′) or ``"post"`` (G_k) gradient pass with :func:`accumulate_gradients`."""
+        """Run the ``"pre"`` (G′) or ``"post"`` (G_k) gradient pass with :func:`accumulate_gradients`.
+
+        The ``"post"`` pass of a skill with a decoder expert also measures the expert's routing statistics (the
+        mean and principal directions of the decoder's input features over the same batches, for the affine
+        rule) and returns them under :data:`ROUTING_MEAN_KEY` / :data:`ROUTING_AFFINE_BASIS_KEY`."""
         targets = {"pre": self.pre_skill_targets, "post": self.post_skill_targets}
         if phase not in targets:
             raise ValueError(f"phase must be 'pre' or 'post', got {phase!r}")
-        return accumulate_gradients(self.model, targets[phase](), batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs)
+        params = targets[phase]()
+        if phase != "post" or self.decoder.active_expert is None:
+            return accumulate_gradients(self.model, params, batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs)
+        moments = FeatureMoments(self.decoder.in_features, device=self.decoder.routing_means.device)
+        handle = self.decoder.register_forward_hook(lambda module, args, output: moments.add(args[0]))
+        try:
+            gradients = accumulate_gradients(self.model, params, batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs)
+        finally:
+            handle.remove()
+        mean, basis = moments.affine_subspace(self.decoder.affine_rank)
+        return {**gradients, ROUTING_MEAN_KEY: mean, ROUTING_AFFINE_BASIS_KEY: basis}
 
     # ------------------------------------------------------------------ reporting
     def occupancy_by_role(self) -> dict[Role, float]:

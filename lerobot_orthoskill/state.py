@@ -142,6 +142,9 @@ class AdapterState:
                 grown_dims[name] = list(grown.skill_dims)
             if consolidation.routing_basis is not None:
                 tensors["consolidated/routing_basis"] = consolidation.routing_basis.detach().to("cpu", torch.float32).contiguous()
+            if consolidation.routing_mean is not None:
+                tensors["consolidated/routing_mean"] = consolidation.routing_mean.detach().to("cpu", torch.float32).contiguous()
+                tensors["consolidated/routing_affine_basis"] = consolidation.routing_affine_basis.detach().to("cpu", torch.float32).contiguous()
             stage = {
                 "skill": adapter.current_skill,
                 "expert_index": adapter.decoder.active_expert,
@@ -274,7 +277,12 @@ class AdapterState:
             for spec in adapter.layers
         }
         routing = None if expert is None else self._tensor("consolidated/routing_basis", tuple(adapter.decoder.routing_bases.shape[1:]))
-        consolidation = Consolidation(subspaces=grown, routing_basis=routing, record=_record_from_dict(stage["record"]))
+        mean = affine = None
+        if expert is not None and "consolidated/routing_mean" in self.tensors:  # (absent in states written before it)
+            mean = self._tensor("consolidated/routing_mean", (adapter.decoder.in_features,))
+            affine = self._tensor("consolidated/routing_affine_basis", tuple(adapter.decoder.routing_affine_bases.shape[1:]))
+        consolidation = Consolidation(subspaces=grown, routing_basis=routing, record=_record_from_dict(stage["record"]),
+                                      routing_mean=mean, routing_affine_basis=affine)  # fmt: skip
         adapter.merge_adapters()
         return adapter.apply_consolidation(consolidation)
 

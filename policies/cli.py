@@ -47,9 +47,9 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     for key, shape in shapes.items():
         if ".experts." in key:
             counts["experts"] += _numel(shape)
-        elif key.endswith("routing_bases"):
+        elif key.endswith(("routing_bases", "routing_means", "routing_affine_bases")):
             counts["routing"] += _numel(shape)
-        elif key.endswith("has_routing_basis"):
+        elif key.endswith(("has_routing_basis", "has_routing_stats")):
             continue
         elif ".lora_" in key:
             counts["lora"] += _numel(shape)
@@ -59,13 +59,17 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     skills = [dict(r, status="learned") for r in meta["skills"]]
     if saved.stage:
         skills.append(dict(saved.stage["record"], status="learned in this checkpoint's run (merged on load; LoRA kept for --resume=true)"))
+    # the affine router's statistics per skill: a mean (d_in) and routing_rank directions (absent before that rule)
+    affine = next((shape for key, shape in shapes.items() if key.endswith("routing_affine_bases")), None)
+    routing_rank = int(affine[-1]) if affine else 0
     # a frozen decoder (--policy.decoder=frozen) adds nothing per skill
-    per_skill = d_in * d_out + d_in * n_basis if meta["fingerprint"].get("decoder_experts", True) else 0
+    per_skill = d_in * (d_out + n_basis + (1 + routing_rank if affine else 0)) if meta["fingerprint"].get("decoder_experts", True) else 0
     return {
         "checkpoint": str(checkpoint),
         "skills": skills,
         "open_stage": saved.stage["skill"] if saved.stage else None,
-        "expert_bank": {"decoder": decoder_name, "experts": meta["num_experts"], "d_in": d_in, "d_out": d_out, "n_basis": n_basis},
+        "expert_bank": {"decoder": decoder_name, "experts": meta["num_experts"], "d_in": d_in, "d_out": d_out, "n_basis": n_basis,
+                        "routing_rank": routing_rank},
         "adapted_layers": len(meta["fingerprint"]["layers"]),
         "parameters": counts,
         "floats_per_skill_at_inference": per_skill,
@@ -85,7 +89,7 @@ def _print_info(summary: dict) -> None:
         sor = ", ".join(f"{role} {v:.3f}" for role, v in record["sor_by_role"].items())
         print(f"  [{record['index']}] {record['name']:<16} {record['status']}")
         print(f"      dataset {data.get('repo_id')} (revision {data.get('revision')}), steps {record.get('metadata', {}).get('steps')}")
-        print(f"      m_k: {dims}   SOR after: {sor}   routing rank {record['routing_rank']}")
+        print(f"      m_k: {dims}   SOR after: {sor}   paper-basis rank {record["routing_rank"]}")
         timing = record.get("metadata", {}).get("timing_s")
         if timing:
             spent = sum(v for k, v in timing.items() if k != "training_loop")
@@ -97,7 +101,8 @@ def _print_info(summary: dict) -> None:
             )
         if record.get("saturated_layers"):
             print(f"      saturated layers: {len(record['saturated_layers'])}")
-    print(f"expert bank: {bank['experts']} experts on {bank['decoder']} ({bank['d_in']} → {bank['d_out']}), n_basis {bank['n_basis']}")
+    print(f"expert bank: {bank['experts']} experts on {bank['decoder']} ({bank['d_in']} → {bank['d_out']}), n_basis {bank['n_basis']}, "
+          f"affine routing rank {bank['routing_rank']}")
     print(f"adapted layers: {summary['adapted_layers']}")
     print(
         f"parameters: base {params['base']:,}; experts {params['experts']:,}; routing bases {params['routing']:,}"
@@ -105,7 +110,7 @@ def _print_info(summary: dict) -> None:
     )
     print(
         f"inference footprint: +{summary['floats_per_skill_at_inference']:,} floats per skill "
-        f"(d_h·(d_a + n_basis)); total {summary['inference_overhead_vs_base']:.4%} of the base"
+        f"(d_h·(d_a + n_basis + 1 + routing rank)); total {summary['inference_overhead_vs_base']:.4%} of the base"
     )
     print(f"subspace bases (training-time state, not needed for inference): {summary['subspace_basis_floats']:,} floats")
 

@@ -15,6 +15,9 @@ from lerobot_orthoskill.roles import DEFAULT_THRESHOLDS, BudgetConfig, Role
 
 logger = logging.getLogger(__name__)
 
+#: --policy.routing values: the two training-free rules (lerobot_orthoskill.routing) and the oracle ablation.
+ROUTING_CHOICES = ("affine", "paper", "oracle")
+
 
 def _override(base: PreTrainedConfig, overrides: dict[str, Any]) -> PreTrainedConfig:
     encoded = draccus.encode(base, PreTrainedConfig)
@@ -79,7 +82,14 @@ class OrthoSkillConfig(PreTrainedConfig):
     # experts (the paper's Frozen-decoder ablation cells, e.g. KeepLoRA = eps_vlm = eps_head = 0.999 + frozen)
     decoder: str = "moe"
     n_basis: int | None = None  # routing basis size per skill; None: the decoder's output dim
-    routing: str = "router"  # "router" (no skill id at inference) or "oracle" (ablation; needs skill ids)
+    # Which expert serves a sample at inference, with no skill id: "affine" (default: the skill whose affine
+    # subspace of decoder features, mean + principal directions of its own data, is nearest), "paper" (the paper's
+    # argmax_i ‖x U_i‖² over the experts' gradient bases, exactly), or "oracle" (ablation; needs skill ids).
+    # "router" is the name checkpoints written before the affine rule carry: it means "paper".
+    routing: str = "affine"
+    # Principal directions per skill of the affine rule (capped at the decoder's input width): 16 routed held-out
+    # frames of six skills 100 % right on the tiny bench base where 3 got 95 % (benchmarks/results/routing.json).
+    routing_rank: int = 16
 
     # ---- gradient passes (pre-skill G′, post-skill G_k)
     grad_max_batches: int | None = 64
@@ -129,8 +139,13 @@ class OrthoSkillConfig(PreTrainedConfig):
             raise ValueError(f"--policy.decoder must be 'moe' or 'frozen', got {self.decoder!r}")
         if self.lora_init_svd not in ("auto", "exact", "randomized"):
             raise ValueError(f"--policy.lora_init_svd must be 'auto', 'exact' or 'randomized', got {self.lora_init_svd!r}")
-        if self.routing not in ("router", "oracle"):
-            raise ValueError(f"--policy.routing must be 'router' or 'oracle', got {self.routing!r}")
+        if self.routing == "router":  # the old name (checkpoints written before the affine rule): the paper's rule
+            logger.info("--policy.routing='router' is the paper's rule (the name before 'affine' existed): using 'paper'")
+            self.routing = "paper"
+        if self.routing_rank <= 0:
+            raise ValueError(f"--policy.routing_rank must be positive, got {self.routing_rank}")
+        if self.routing not in ROUTING_CHOICES:
+            raise ValueError(f"--policy.routing must be one of {ROUTING_CHOICES}, got {self.routing!r}")
         self.budget()  # validates the thresholds now, not after a long model load
         self._base: PreTrainedConfig | None = None
         if self.base_config is not None:

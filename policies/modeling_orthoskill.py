@@ -58,6 +58,8 @@ from .stage import StageData, dataset_identity, require_non_empty
 
 logger = logging.getLogger(__name__)
 
+#: The decoder's buffers of the affine router's statistics (absent from checkpoints written before it).
+ROUTING_STATS_BUFFERS = (".routing_means", ".routing_affine_bases", ".has_routing_stats")
 #: Batch key holding per-sample skill indices, read when ``routing == "oracle"``.
 SKILL_INDEX_KEY = "skill_index"
 MODEL_FILE = "model.safetensors"
@@ -120,6 +122,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             n_basis=config.n_basis,
             decoder_experts=config.decoder == "moe",
             lora_init_svd=config.lora_init_svd,
+            routing_rule="paper" if config.routing == "paper" else "affine",
+            routing_rank=config.routing_rank,
         )
         self.base.requires_grad_(False)
         self._stage: _Stage | None = None
@@ -171,9 +175,26 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             policy._start_training(dataset_meta, saved=saved, resume=resume)
         else:
             saved.restore(policy.adapter, keep_stage_open=False)
+        policy._check_routing_statistics(pretrained_name_or_path)
         policy.to(config.device)
         policy.eval()
         return policy
+
+    def _check_routing_statistics(self, source: str | Path) -> None:
+        """Experts bound before the affine rule existed have no feature statistics: route them by the paper's
+        rule (what they were routed by when they were written) rather than fail at the first action."""
+        decoder = self.adapter.decoder
+        lacking = (decoder.has_routing_basis & ~decoder.has_routing_stats).nonzero().flatten().tolist()
+        if decoder.rule == "affine" and lacking:
+            names = [r.name for r in self.adapter.skills if r.index in lacking]
+            warnings.warn(
+                f"{source}: the experts of skills {names} were saved without the affine router's feature statistics "
+                "(a checkpoint written before that rule): routing by the paper's rule instead. Train a new stage with "
+                "this version to give new skills statistics; old ones keep the paper rule",
+                stacklevel=3,
+            )
+            decoder.rule = "paper"
+            self.config.routing = "paper"
 
     def _load_weights(self, model_file: str, save_id: str | None) -> None:
         try:
@@ -195,6 +216,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         # when the tensor it shares storage with was loaded.
         loaded_ptrs = {own[k].data_ptr() for k in state_dict if k in own}
         missing = {k for k in missing if own[k].data_ptr() not in loaded_ptrs}
+        # checkpoints written before the affine router lack its statistics (zero, unset: see _check_routing_statistics)
+        missing = {k for k in missing if not k.endswith(ROUTING_STATS_BUFFERS)}
         shape_errors = [k for k in set(own) & set(state_dict) if tuple(own[k].shape) != tuple(state_dict[k].shape)]
         if missing or unexpected or shape_errors:
             raise OrthoSkillStateError(

@@ -1,0 +1,77 @@
+"""Training-free routing rules for the decoder-expert bank: which skill's expert serves a sample.
+
+Two rules, both built from one skill's own data only (nothing replayed), both O(d · n) per skill:
+
+* ``paper`` (the paper's, Sec. 4.3): ``k* = argmax_i Σ_t ‖x_t U_i‖²`` with ``U_i`` the top left singular vectors of
+  the expert's accumulated gradient. Raw energies: a feature direction every skill shares (a bias, a large common
+  mean) dominates them, and on a narrow base nothing is left to separate skills with.
+* ``affine`` (the default): each skill is an affine subspace of the decoder's input space, its features' mean
+  ``μ_i`` plus the top ``n`` principal directions ``V_i`` of its centred features; a sample goes to the skill whose
+  subspace is nearest, ``k* = argmin_i Σ_t ‖(x_t − μ_i) − V_i V_iᵀ (x_t − μ_i)‖²``. Centring removes what all skills
+  share; the residual (not the energy) compares skills of different spread fairly.
+
+The ``affine`` statistics come from the same post-skill pass that computes ``G_k`` (a forward hook on the decoder
+collects :class:`FeatureMoments`), so they cost no extra pass over the data. Everything here is pure torch.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+RULES = ("affine", "paper")
+
+
+class FeatureMoments:
+    """Running first and second moments of feature vectors (float64), over every token of every sample seen."""
+
+    def __init__(self, dim: int, device: torch.device | str | None = None) -> None:
+        self.dim = dim
+        self.count = 0
+        self.sum = torch.zeros(dim, dtype=torch.float64, device=device)
+        self.outer = torch.zeros(dim, dim, dtype=torch.float64, device=device)
+
+    @torch.no_grad()
+    def add(self, features: Tensor) -> None:
+        if features.shape[-1] != self.dim:
+            raise ValueError(f"features have {features.shape[-1]} dims, the moments {self.dim}")
+        x = features.detach().reshape(-1, self.dim).to(self.sum.device, torch.float64)
+        if not torch.isfinite(x).all():
+            raise ValueError("decoder input features are not finite; check the data and the base")
+        self.count += x.shape[0]
+        self.sum += x.sum(0)
+        self.outer += x.T @ x
+
+    def affine_subspace(self, n_basis: int) -> tuple[Tensor, Tensor]:
+        """``(μ (d,), V (d, n_basis))`` float32: the mean and the top principal directions of the centred features
+        (columns beyond the data's rank are zero)."""
+        if self.count == 0:
+            raise ValueError("no decoder features were collected: the post-skill pass saw no batch")
+        mean = self.sum / self.count
+        covariance = self.outer / self.count - torch.outer(mean, mean)
+        eigenvalues, eigenvectors = torch.linalg.eigh((covariance + covariance.T) / 2)  # ascending
+        order = eigenvalues.flip(0)[:n_basis]
+        basis = torch.zeros(self.dim, n_basis, dtype=torch.float64, device=mean.device)
+        k = min(n_basis, self.dim)
+        keep = order[:k] > max(float(eigenvalues[-1]), 0.0) * 1e-9
+        basis[:, :k] = eigenvectors.flip(1)[:, :k] * keep
+        return mean.to(torch.float32), basis.to(torch.float32)
+
+
+def affine_scores(features: Tensor, means: Tensor, bases: Tensor) -> Tensor:
+    """``-Σ_t ‖(x_t − μ_i) − V_i V_iᵀ (x_t − μ_i)‖² / T`` per sample and skill → ``(B, K)`` float32 (higher is nearer).
+
+    ``features`` ``(B, d)`` or ``(B, T, d)``; ``means`` ``(K, d)``; ``bases`` ``(K, d, n)`` with orthonormal (or
+    zero) columns. Expanded so that it costs two matmuls, with no ``(B, T, K, d)`` intermediate:
+    ``‖x − μ‖² − ‖(x − μ)V‖²`` with ``(x − μ)V = xV − μV``."""
+    num_skills, dim, n = bases.shape
+    x = features.to(torch.float32)
+    if x.ndim == 2:
+        x = x.unsqueeze(1)
+    means = means.to(torch.float32)
+    bases = bases.to(torch.float32)
+    squared = x.square().sum(-1, keepdim=True) - 2 * x @ means.T + means.square().sum(-1)  # (B, T, K)
+    projected = (x @ bases.permute(1, 0, 2).reshape(dim, num_skills * n)).view(*x.shape[:2], num_skills, n)
+    offsets = torch.einsum("kd,kdn->kn", means, bases)  # μ_i V_i
+    residual = squared - (projected - offsets).square().sum(-1)
+    return -residual.mean(dim=1)

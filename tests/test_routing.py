@@ -1,0 +1,233 @@
+"""The decoder router's rules: the paper's energy rule and the affine-subspace rule (the default)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import safetensors.torch
+import torch
+from torch import nn
+
+from lerobot_orthoskill import FeatureAwareMoEDecoder, OrthoSkillAdapter
+from lerobot_orthoskill.orthoskill import ROUTING_AFFINE_BASIS_KEY, ROUTING_MEAN_KEY
+from lerobot_orthoskill.routing import FeatureMoments, affine_scores
+from lerobot_orthoskill.state import AdapterState
+
+DIM, ACTION, TOKENS = 16, 4, 5
+
+
+def skill_features(skill: int, samples: int, generator: torch.Generator) -> torch.Tensor:
+    """(samples, TOKENS, DIM) features: a direction every skill shares, 10× stronger than the skill's own
+    (a small offset and a unit variation along the skill's own direction), plus small noise."""
+    x = 0.05 * torch.randn(samples, TOKENS, DIM, generator=generator)
+    x[..., 0] += 10.0
+    x[..., 2 + skill] += 0.3 + torch.randn(samples, TOKENS, generator=generator)
+    return x
+
+
+def bound_decoder(skills: int, generator: torch.Generator, rule: str, n_basis: int = 1) -> FeatureAwareMoEDecoder:
+    """A decoder with one expert per skill, bound as a finished skill is: the paper's basis from a gradient made
+    of the skill's features, the affine statistics from its features' moments."""
+    decoder = FeatureAwareMoEDecoder(nn.Linear(DIM, ACTION), n_basis=n_basis, rule=rule)
+    for skill in range(skills):
+        index = decoder.add_expert()
+        x = skill_features(skill, 64, generator)
+        errors = torch.randn(64, TOKENS, ACTION, generator=generator)
+        gradient = torch.einsum("bta,btd->ad", errors, x) / 64  # torch layout (d_out, d_in), as ∂L/∂W_k
+        decoder.bind_routing_basis(index, gradient)
+        moments = FeatureMoments(DIM)
+        moments.add(x)
+        decoder.set_routing_stats(index, *moments.affine_subspace(n_basis))
+    return decoder
+
+
+def accuracy(decoder: FeatureAwareMoEDecoder, skills: int, generator: torch.Generator) -> list[float]:
+    out = []
+    for skill in range(skills):
+        x = skill_features(skill, 100, generator)
+        out.append(float((decoder.select_experts(x).experts == skill).float().mean()))
+    return out
+
+
+def test_a_shared_dominant_direction_defeats_the_paper_rule_but_not_the_affine_one():
+    generator = torch.Generator().manual_seed(0)
+    paper = accuracy(bound_decoder(3, torch.Generator().manual_seed(1), "paper"), 3, generator)
+    affine = accuracy(bound_decoder(3, torch.Generator().manual_seed(1), "affine"), 3, generator)
+    assert min(affine) == 1.0
+    # the energies follow how much of the shared direction each expert's basis caught, not the skill
+    assert min(paper) < 0.5
+
+
+def test_affine_rule_separates_skills_of_equal_norm_and_near_duplicates():
+    generator = torch.Generator().manual_seed(2)
+    decoder = FeatureAwareMoEDecoder(nn.Linear(DIM, ACTION), n_basis=2, rule="affine")
+    # equal norms: every feature on the unit sphere, skills differ in direction only
+    centres = torch.eye(DIM)[:3]
+    for centre in centres:
+        index = decoder.add_expert()
+        x = torch.nn.functional.normalize(centre + 0.1 * torch.randn(200, DIM, generator=generator), dim=-1)
+        moments = FeatureMoments(DIM)
+        moments.add(x)
+        decoder.bind_routing_basis(index, torch.randn(ACTION, DIM, generator=generator))
+        decoder.set_routing_stats(index, *moments.affine_subspace(2))
+    for skill, centre in enumerate(centres):
+        x = torch.nn.functional.normalize(centre + 0.1 * torch.randn(100, DIM, generator=generator), dim=-1)
+        assert (decoder.select_experts(x).experts == skill).float().mean() > 0.95
+    # near-duplicates: the same mean, different directions of variation
+    twins = FeatureAwareMoEDecoder(nn.Linear(DIM, ACTION), n_basis=1, rule="affine")
+    for axis in (1, 2):
+        index = twins.add_expert()
+        x = torch.zeros(200, DIM)
+        x[:, 0] = 1.0
+        x[:, axis] = 3.0 * torch.randn(200, generator=generator)
+        moments = FeatureMoments(DIM)
+        moments.add(x + 0.01 * torch.randn(200, DIM, generator=generator))
+        twins.bind_routing_basis(index, torch.randn(ACTION, DIM, generator=generator))
+        twins.set_routing_stats(index, *moments.affine_subspace(1))
+    probe = torch.zeros(2, DIM)
+    probe[:, 0] = 1.0
+    probe[0, 1], probe[1, 2] = 2.0, 2.0
+    assert twins.select_experts(probe).experts.tolist() == [0, 1]
+
+
+def test_affine_scores_equal_the_direct_residual():
+    generator = torch.Generator().manual_seed(3)
+    x = torch.randn(4, TOKENS, DIM, generator=generator)
+    means = torch.randn(3, DIM, generator=generator)
+    bases = torch.linalg.qr(torch.randn(3, DIM, 2, generator=generator)).Q
+    direct = torch.stack(
+        [
+            -((x - m) - (x - m) @ v @ v.T).square().sum(-1).mean(-1)
+            for m, v in zip(means, bases, strict=True)
+        ],
+        dim=-1,
+    )
+    torch.testing.assert_close(affine_scores(x, means, bases), direct, rtol=1e-4, atol=1e-4)
+
+
+def test_feature_moments_give_the_mean_and_the_principal_directions():
+    generator = torch.Generator().manual_seed(4)
+    x = torch.randn(5000, DIM, generator=generator) * 0.01
+    x[:, 3] += 5.0 * torch.randn(5000, generator=generator)
+    x += torch.arange(DIM, dtype=torch.float32)
+    moments = FeatureMoments(DIM)
+    for part in x.split(700):  # in pieces, as the pass sees batches
+        moments.add(part)
+    mean, basis = moments.affine_subspace(2)
+    torch.testing.assert_close(mean, x.mean(0), rtol=1e-5, atol=1e-4)
+    assert abs(float(basis[3, 0])) > 0.999
+    torch.testing.assert_close(basis.T @ basis, torch.eye(2), rtol=1e-5, atol=1e-5)
+
+
+def test_the_affine_rule_without_statistics_names_the_fix():
+    decoder = FeatureAwareMoEDecoder(nn.Linear(DIM, ACTION), n_basis=2, rule="affine")
+    decoder.add_expert()
+    decoder.bind_routing_basis(0, torch.randn(ACTION, DIM))
+    with pytest.raises(RuntimeError, match="routing=paper"):
+        decoder.select_experts(torch.randn(2, DIM))
+    decoder.rule = "paper"
+    assert decoder.select_experts(torch.randn(2, DIM)).experts.tolist() == [0, 0]
+    with pytest.raises(ValueError, match="routing rule must be one of"):
+        decoder.rule = "nearest"
+
+
+def test_compiled_affine_router_matches_eager():
+    decoder = bound_decoder(3, torch.Generator().manual_seed(5), "affine").eval()
+    x = torch.cat([skill_features(s, 3, torch.Generator().manual_seed(6)) for s in range(3)])
+    x[..., 2:5] += 3.0 * torch.eye(3).repeat_interleave(3, 0)[:, None, :]  # unambiguous samples
+    eager = decoder(x)
+    chosen = decoder.last_decision.experts.clone()
+    compiled = torch.compile(decoder, fullgraph=True, backend="eager")
+    torch.testing.assert_close(compiled(x), eager)
+    assert chosen.tolist() == [0] * 3 + [1] * 3 + [2] * 3
+
+
+class TwoLayer(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.body = nn.Linear(DIM, DIM)
+        self.head = nn.Linear(DIM, ACTION)
+
+    def forward(self, x):
+        return self.head(torch.relu(self.body(x)))
+
+
+def test_the_post_skill_pass_measures_the_statistics_and_the_state_keeps_them():
+    from lerobot_orthoskill.roles import LayerSpec, Role
+
+    torch.manual_seed(0)
+    model = TwoLayer()
+    adapter = OrthoSkillAdapter(model, [LayerSpec("body", Role.VLM, DIM, DIM, 0.99)], "head", rank=2, n_basis=2)
+    assert adapter.decoder.rule == "affine"
+    batches = [torch.randn(8, DIM) for _ in range(3)]
+    loss = lambda x: model(x).square().mean()  # noqa: E731
+    adapter.begin_skill("a", lora_inits={k: v for k, v in adapter.lora_inits(adapter.learn_skill_gradients("pre", batches, loss)).items()})
+    adapter.merge_adapters()
+    gradients = adapter.learn_skill_gradients("post", batches, loss, progress=False)
+    features = torch.relu(model.body(torch.cat(batches))).detach()
+    torch.testing.assert_close(gradients[ROUTING_MEAN_KEY], features.mean(0), rtol=1e-5, atol=1e-5)
+    consolidation = adapter.consolidate(gradients)
+    state = AdapterState.capture(adapter, consolidation)
+    assert "consolidated/routing_mean" in state.tensors and "consolidated/routing_affine_basis" in state.tensors
+    adapter.apply_consolidation(consolidation)
+    assert adapter.decoder.has_routing_stats.tolist() == [True]
+    torch.testing.assert_close(adapter.decoder.routing_affine_bases[0], gradients[ROUTING_AFFINE_BASIS_KEY])
+
+
+@pytest.fixture(scope="module")
+def skill_checkpoint(tmp_path_factory):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
+    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
+    from lerobot_policy_orthoskill.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
+
+    root = tmp_path_factory.mktemp("routing")
+    base = write_xvla_base(build_tiny_xvla(root), root / "base")
+    write_skill_dataset(root / "flip", "flip", episodes=2, frames=12)
+    meta = LeRobotDatasetMetadata("orthoskill/flip", root=root / "flip")
+    config = OrthoSkillConfig(base_path=str(base), skill="flip", lora_rank=4, n_basis=4, grad_max_batches=2, device="cpu")
+    OrthoSkillPolicy(config, dataset_meta=meta).save_pretrained(root / "ckpt")
+    return root / "ckpt"
+
+
+def test_a_new_checkpoint_routes_by_the_affine_rule(skill_checkpoint):
+    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
+
+    policy = OrthoSkillPolicy.from_pretrained(skill_checkpoint)
+    assert policy.config.routing == "affine" and policy.adapter.decoder.rule == "affine"
+    assert policy.adapter.decoder.has_routing_stats.tolist() == [True]
+    assert float(policy.adapter.decoder.routing_means[0].abs().sum()) > 0
+
+
+def test_a_checkpoint_from_before_the_affine_rule_loads_and_keeps_the_paper_rule(skill_checkpoint, tmp_path):
+    """As written before: config routing 'router', no statistics buffers, no consolidated statistics."""
+    import shutil
+
+    from lerobot_orthoskill.state import STATE_TENSORS
+    from lerobot_policy_orthoskill.modeling_orthoskill import MODEL_FILE, OrthoSkillPolicy
+
+    old = tmp_path / "old"
+    shutil.copytree(skill_checkpoint, old)
+    config = json.loads((old / "config.json").read_text())
+    config["routing"] = "router"
+    (old / "config.json").write_text(json.dumps(config))
+    for name, dropped in ((MODEL_FILE, (".routing_means", ".routing_affine_bases", ".has_routing_stats")),
+                          (STATE_TENSORS, ("routing_mean", "routing_affine_basis"))):  # fmt: skip
+        with safetensors.safe_open(old / name, framework="pt") as handle:
+            metadata = handle.metadata()
+        tensors = safetensors.torch.load_file(old / name)
+        kept = {k: v for k, v in tensors.items() if not k.endswith(dropped)}
+        assert len(kept) < len(tensors)
+        safetensors.torch.save_file(kept, old / name, metadata=metadata)
+    policy = OrthoSkillPolicy.from_pretrained(old)
+    assert policy.config.routing == "paper" and policy.adapter.decoder.rule == "paper"
+    fresh = OrthoSkillPolicy.from_pretrained(skill_checkpoint)
+    torch.testing.assert_close(policy.adapter.decoder.routing_bases, fresh.adapter.decoder.routing_bases)
+    # routed by the paper rule, with a warning, when the config asks for the affine rule
+    config["routing"] = "affine"
+    (old / "config.json").write_text(json.dumps(config))
+    with pytest.warns(UserWarning, match="paper's rule instead"):
+        policy = OrthoSkillPolicy.from_pretrained(old)
+    assert policy.adapter.decoder.rule == "paper"
