@@ -7,6 +7,12 @@ multi-task warm-up dataset (``orthoskill/warmup`` from the warm-up tasks). Frame
 ``(observation_t, action_t)`` pairs; ``task`` is the instruction; images are stored as image frames (no
 video, so nothing needs a video decoder). Only successful expert episodes are kept: seeds are tried in
 order from ``--seed`` until ``--episodes`` succeed (or ``--max-attempts`` run out, which is an error).
+
+``--action-noise σ`` records noise-injected demos (DART, Laskey et al. 2017): the env executes the expert's
+action with N(0, σ²) added to its tcp position (metres), and the frame is labelled with the expert's clean
+action. The experts' actions are absolute poses on their plan, so the labels show how to get back to it from
+the states a slightly-off policy visits, which plain demos never show. The noise of an episode is drawn from
+its seed alone.
 Each dataset is written to a temporary folder and moved into place when complete, so an interrupted
 run leaves no half-written dataset behind.
 """
@@ -52,6 +58,7 @@ def record_dataset(
     progress: bool = True,
     obs_type: str = "pixels_agent_pos_env_state",
     spread: float = 1.0,
+    action_noise: float = 0.0,
 ):
     """Write ``repo_id`` under ``root`` with ``episodes_per_task`` successful expert episodes per task.
 
@@ -69,6 +76,8 @@ def record_dataset(
         raise ValueError(f"obs_type must be pixels_agent_pos_env_state or pixels_agent_pos_objects, got {obs_type!r}")
     if episodes_per_task <= 0:
         raise ValueError(f"--episodes must be positive, got {episodes_per_task}")
+    if not 0.0 <= action_noise < 0.05:
+        raise ValueError(f"--action-noise is a position noise in metres per step, in [0, 0.05); got {action_noise}")
     partial = root.with_name(f".{root.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
     max_attempts = max_attempts or 3 * episodes_per_task
@@ -84,7 +93,7 @@ def record_dataset(
             for attempt in range(max_attempts):
                 if kept == episodes_per_task:
                     break
-                if _record_episode(env, dataset, seed + attempt):
+                if _record_episode(env, dataset, seed + attempt, action_noise):
                     kept += 1
                     bar.update(1)
             env.close()
@@ -103,8 +112,9 @@ def record_dataset(
     return LeRobotDataset(repo_id, root=root)
 
 
-def _record_episode(env, dataset, seed: int) -> bool:
+def _record_episode(env, dataset, seed: int, action_noise: float = 0.0) -> bool:
     observation, _ = env.reset(seed=seed)
+    noise = np.random.default_rng([seed, 0xDA27])  # the episode's noise depends on its seed only
     expert = make_expert(env)
     expert.reset()
     instruction = env.unwrapped.task.instruction
@@ -120,7 +130,11 @@ def _record_episode(env, dataset, seed: int) -> bool:
                 "task": instruction,
             }
         )
-        observation, _, terminated, truncated, info = env.step(action)
+        executed = action
+        if action_noise:
+            executed = action.copy()
+            executed[:3] += noise.normal(0.0, action_noise, 3)
+        observation, _, terminated, truncated, info = env.step(executed)
         if terminated or truncated:
             success = bool(info["is_success"])
             break
@@ -143,16 +157,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-attempts", type=int, default=None)
     parser.add_argument("--obs-type", default="pixels_agent_pos_env_state", choices=["pixels_agent_pos_env_state", "pixels_agent_pos_objects"],
                         help="pixels_agent_pos_objects: observation.state = proprio + object poses (38), as the env's obs type of that name")  # fmt: skip
+    parser.add_argument("--action-noise", type=float, default=0.0,
+                        help="DART: Gaussian noise (m) added to the executed tcp position, labels stay the expert's (skills only)")
     parser.add_argument("--spread", type=float, default=1.0,
                         help="share of each skill's initial-state ranges used, about their centres (warm-up tasks: full)")  # fmt: skip
     args = parser.parse_args(argv)
-    jobs = [(f"orthoskill/{t}", args.root / t, [t], args.spread) for t in args.tasks]
+    jobs = [(f"orthoskill/{t}", args.root / t, [t], args.spread, args.action_noise) for t in args.tasks]
     if args.warmup:
-        jobs.append(("orthoskill/warmup", args.root / "warmup", list(WARMUP_TASKS), 1.0))
-    for repo_id, root, tasks, spread in jobs:
+        jobs.append(("orthoskill/warmup", args.root / "warmup", list(WARMUP_TASKS), 1.0, 0.0))
+    for repo_id, root, tasks, spread, action_noise in jobs:
         try:
             dataset = record_dataset(root, repo_id, tasks, args.episodes, args.image_size, args.seed, args.max_attempts,
-                                     obs_type=args.obs_type, spread=spread)  # fmt: skip
+                                     obs_type=args.obs_type, spread=spread, action_noise=action_noise)  # fmt: skip
         except (ValueError, FileExistsError, RuntimeError) as err:
             print(f"orthoskill-record: error: {err}", file=sys.stderr)
             return 2

@@ -92,6 +92,13 @@ def test_config_presets_and_errors():
     assert quick.eval_rollouts >= 20 and BenchConfig(preset="smoke").methods == quick.methods
     with pytest.raises(ValueError, match="--spread"):
         BenchConfig(spread=0.0)
+    with pytest.raises(ValueError, match="--action_noise"):
+        BenchConfig(action_noise=0.5)
+    # noise-injected demos are other demos, for the same base (the base never sees the skills' demos)
+    from lerobot_policy_orthoskill.bench.config import base_key, config_hash, data_key
+
+    plain, noisy = BenchConfig(action_noise=0.0), BenchConfig(action_noise=0.01)
+    assert config_hash(data_key(noisy)) != config_hash(data_key(plain)) and base_key(noisy) == base_key(plain)
     with pytest.raises(ValueError, match="--warmup_tasks"):
         BenchConfig(warmup_tasks=["flip"])  # a skill is not a warm-up task
     with pytest.raises(ValueError, match="cannot exceed --chunk_size"):

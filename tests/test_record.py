@@ -39,6 +39,32 @@ def test_objects_datasets_carry_the_object_poses_in_the_state(tmp_path):
     assert torch.equal(frame["observation.state"][-16:], frame["observation.environment_state"])
 
 
+def test_noise_injected_demos_label_the_clean_expert_action(tmp_path):
+    """DART: the executed tcp position is perturbed, the label is the expert's own action, and an episode's noise
+    depends on its seed alone (the same seed records the same episode)."""
+    import numpy as np
+
+    def frames(folder, noise):
+        dataset = record_dataset(tmp_path / folder, f"orthoskill/{folder}", ["reach"], 1, 16, progress=False, action_noise=noise)
+        return torch.stack([dataset[i]["observation.state"] for i in range(len(dataset))]), torch.stack(
+            [dataset[i]["action"] for i in range(len(dataset))]
+        )
+
+    clean_states, clean_actions = frames("clean", 0.0)
+    noisy_states, noisy_actions = frames("noisy", 0.01)
+    again_states, _ = frames("again", 0.01)
+    # reach's expert plans once from the scene at reset, so its labels are the same plan whatever was executed
+    torch.testing.assert_close(noisy_actions, clean_actions[: len(noisy_actions)])
+    assert torch.equal(noisy_states[0], clean_states[0])  # the first frame comes before any noise
+    tcp = slice(13, 16)
+    offset = (noisy_states[1:, tcp] - clean_states[1 : len(noisy_states), tcp]).abs().max()
+    assert 1e-3 < float(offset) < 0.05  # the visited states moved, by about the noise
+    assert torch.equal(noisy_states, again_states)
+    with pytest.raises(ValueError, match="--action-noise"):
+        record_dataset(tmp_path / "loud", "orthoskill/loud", ["reach"], 1, 16, progress=False, action_noise=0.2)
+    assert np.isfinite(noisy_actions.numpy()).all()
+
+
 def test_bad_requests_write_nothing(recorded, tmp_path):
     with pytest.raises(FileExistsError, match="already exists"):
         record_dataset(recorded / "press", "orthoskill/press", ["press"], 1, SIZE, progress=False)

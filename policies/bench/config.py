@@ -28,6 +28,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "methods": ["orthoskill", "keeplora", "seqlora", "inclora", "ewc", "olora", "peft_osf", "joint", "single", "base"],
         "obs_type": "pixels_agent_pos_objects",
         "spread": 0.5,
+        "action_noise": 0.0,
         "image_size": 32,
         "episodes": 50,
         "heldout_episodes": 3,
@@ -52,6 +53,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "methods": None,  # the default's (filled in below)
         "obs_type": "pixels_agent_pos_objects",
         "spread": 0.5,
+        "action_noise": 0.0,
         "image_size": 32,
         "episodes": 3,
         "heldout_episodes": 1,
@@ -75,6 +77,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "methods": sorted(METHODS),
         "obs_type": "pixels_agent_pos_objects",
         "spread": 1.0,
+        "action_noise": 0.0,
         "image_size": 64,
         "episodes": 50,
         "heldout_episodes": 10,
@@ -115,6 +118,9 @@ class BenchConfig:
     # tasks always use their full ranges
     spread: float | None = None
     episodes: int | None = None  # training demos per skill
+    # DART: the skills' demos are recorded executing the expert's action plus this Gaussian tcp-position noise (m),
+    # labelled with the clean action (orthoskill-record --action-noise); the warm-up demos are plain
+    action_noise: float | None = None
     heldout_episodes: int | None = None  # held-out demos per skill (offline retention matrix)
     warmup_tasks: list[str] | None = None  # what the base is warmed up on (default: every bundled warm-up task)
     warmup_episodes: int | None = None  # demos per warm-up task
@@ -160,6 +166,8 @@ class BenchConfig:
                 raise ValueError(f"ordering {ordering} must list distinct skills from {list(SKILLS)}")
         if len({frozenset(o) for o in self.orderings}) != 1:
             raise ValueError("every ordering must contain the same skills (they are averaged over)")
+        if not 0.0 <= self.action_noise < 0.05:
+            raise ValueError(f"--action_noise is a tcp position noise in metres, in [0, 0.05); got {self.action_noise}")
         if not 0.0 < self.spread <= 1.0:
             raise ValueError(f"--spread must be in (0, 1] (share of each skill's initial-state ranges), got {self.spread}")
         if self.n_action_steps > self.chunk_size:
@@ -191,8 +199,10 @@ def config_hash(payload: Any) -> str:
 
 
 def data_key(cfg: BenchConfig, with_spread: bool = True) -> dict[str, Any]:
-    """What the skills' demos depend on."""
+    """What the skills' demos depend on (``with_spread=False``: their layout only, what the base's key needs)."""
     spread = {"spread": cfg.spread} if with_spread and cfg.spread != 1.0 else {}  # (full ranges: the older key)
+    if with_spread and cfg.action_noise:  # (no noise: the older key)
+        spread["action_noise"] = cfg.action_noise
     return {"v": 1, **spread, "obs_type": cfg.obs_type, "image_size": cfg.image_size, "episodes": cfg.episodes,
             "heldout": cfg.heldout_episodes, "seed": cfg.seed, "skills": sorted(cfg.skills)}  # fmt: skip
 

@@ -44,14 +44,14 @@ def _fresh(path: Path) -> Path:
 
 
 def _record_skill(folder: Path, skill: str, episodes: int, heldout: int, image_size: int, seed: int, obs_type: str,
-                  spread: float) -> None:  # fmt: skip
+                  spread: float, action_noise: float = 0.0) -> None:  # fmt: skip
     """Record one skill's demos and split them into ``train`` / ``heldout`` (run in a worker process)."""
     from lerobot.datasets.dataset_tools import split_dataset
     from lerobot_orthoskill_envs.record import record_dataset
 
     partial = _fresh(folder)
     recorded = record_dataset(partial / "all", f"orthoskill/{skill}", [skill], episodes + heldout, image_size, seed,
-                              obs_type=obs_type, progress=False, spread=spread)  # fmt: skip
+                              obs_type=obs_type, progress=False, spread=spread, action_noise=action_noise)  # fmt: skip
     split_dataset(recorded, {"train": list(range(episodes)), "heldout": list(range(episodes, episodes + heldout))},
                   output_dir=partial)  # fmt: skip
     shutil.rmtree(partial / "all")
@@ -98,7 +98,7 @@ def prepare_data(cfg: BenchConfig, progress: bool = True, part: str = "all", wor
     work = []
     if part != "warmup":
         work += [(_record_skill, (data.root / s, s, cfg.episodes, cfg.heldout_episodes, cfg.image_size, cfg.seed, obs_type,
-                                  cfg.spread)) for s in cfg.skills
+                                  cfg.spread, cfg.action_noise)) for s in cfg.skills
                  if not ((data.root / s / "train").exists() and (data.root / s / "heldout").exists())]  # fmt: skip
     repo_id, root = data.warmup
     if part != "skills" and not root.exists():
