@@ -47,7 +47,8 @@ def _add(name: str, skill: str, mode: str = "full", init: str = "warm", steps: i
 # around a reference: 50 demos, batch 16, lr 1e-3, 32×32 images, chunk 10 / 5 executed, LoRA rank 8, full
 # initial-state ranges, and a weak warm base (reach + touch, 16 demos each, 500 steps).
 PINNED = {"episodes": 50, "heldout_episodes": 3, "batch_size": 16, "image_size": 32, "chunk_size": 10,
-          "n_action_steps": 5, "lora_rank": 8, "warmup_lr": 1e-3, "obs_type": "pixels_agent_pos_objects"}  # fmt: skip
+          "n_action_steps": 5, "lora_rank": 8, "warmup_lr": 1e-3, "obs_type": "pixels_agent_pos_objects",
+          "action_noise": 0.0}  # fmt: skip
 WEAK_BASE = {**PINNED, "lr": 1e-3, "spread": 1.0, "warmup_tasks": ["reach", "touch"], "warmup_episodes": 16,
              "warmup_steps": 500}  # fmt: skip
 # the strong warm base: every warm-up task (reach, touch, lift, tap), 50 demos each, 3000 steps
@@ -82,6 +83,15 @@ for _skill in ALL_SKILLS:
     _add(f"{_skill}_lora600_narrow_lr1e-2", _skill, mode="lora", steps=600, eval_every=200, bench={**NARROW, "lr": 1e-2})
     _add(f"{_skill}_lora16_600_narrow_lr1e-2", _skill, mode="lora", steps=600, eval_every=200,
          bench={**NARROW, "lr": 1e-2, "lora_rank": 16})
+
+# third pass: is the stage's number of optimizer steps the limit? The same LoRA stage run 5× longer (3000 steps),
+# to set beside bc_ceiling.py's state MLP at the same step counts
+for _skill in ("flip", "pick"):
+    _add(f"{_skill}_lora3000_narrow_lr1e-2", _skill, mode="lora", steps=3000, eval_every=1000, bench={**NARROW, "lr": 1e-2})
+# noise-injected demos (DART): bc_ceiling.py's state MLP went from 32 % to 87 % on pick with 1 cm of noise
+for _skill in ALL_SKILLS:
+    _add(f"{_skill}_lora600_narrow_lr1e-2_dart0.01", _skill, mode="lora", steps=600, eval_every=200,
+         bench={**NARROW, "lr": 1e-2, "action_noise": 0.01})
 
 
 def wilson(successes: int, n: int) -> tuple[float, float]:

@@ -28,7 +28,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "methods": ["orthoskill", "keeplora", "seqlora", "inclora", "ewc", "olora", "peft_osf", "joint", "single", "base"],
         "obs_type": "pixels_agent_pos_objects",
         "spread": 0.5,
-        "action_noise": 0.0,
+        # DART demos (learnability study, third pass): LoRA 600 steps, press 10 → 20 of 20, pick 3 → 6 of 20
+        "action_noise": 0.01,
         "image_size": 32,
         "episodes": 50,
         "heldout_episodes": 3,
@@ -53,7 +54,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "methods": None,  # the default's (filled in below)
         "obs_type": "pixels_agent_pos_objects",
         "spread": 0.5,
-        "action_noise": 0.0,
+        "action_noise": 0.01,
         "image_size": 32,
         "episodes": 3,
         "heldout_episodes": 1,
@@ -77,7 +78,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "methods": sorted(METHODS),
         "obs_type": "pixels_agent_pos_objects",
         "spread": 1.0,
-        "action_noise": 0.0,
+        "action_noise": 0.01,
         "image_size": 64,
         "episodes": 50,
         "heldout_episodes": 10,
