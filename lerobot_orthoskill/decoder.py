@@ -8,9 +8,10 @@ expert per sample, with no skill id, by one of two rules (:mod:`.routing`): ``pa
 (mean ``μ_k`` and principal directions ``V_k`` of its own decoder inputs) leaves the smallest residual.
 
 Pooling over tokens. A flow-matching decoder sees ``x`` of shape ``(B, T, d)`` (T action tokens of one
-chunk). A chunk belongs to one skill, so the router sums the per-token energies ``‖x_t U_i‖²`` over
-the chunk and picks one expert per sample; per-token votes would let a few ambiguous tokens split a
-chunk between experts. Energies are computed in float32 with one matmul against all stacked bases.
+chunk). A chunk belongs to one skill, so the router pools the per-token scores over the chunk (the
+paper's energies ``‖x_t U_i‖²`` summed, the affine residuals averaged) and picks one expert per sample;
+per-token votes would let a few ambiguous tokens split a chunk between experts. Scores are computed in
+float32 with one matmul against all stacked bases.
 
 The base decoder may be any module whose forward takes the features first (``nn.Linear``, X-VLA's
 ``DomainAwareLinear(x, domain_id)``, ...): extra arguments are passed through to it untouched, and
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .routing import RULES, affine_scores
+from .routing import RULES, affine_scores_from_terms, affine_terms
 from .subspace import input_space_gradient
 
 
@@ -139,6 +140,7 @@ class FeatureAwareMoEDecoder(nn.Module):
 
     def _apply(self, fn, *args, **kwargs):
         self._routing_cache = None  # .to() / .cuda() / .half() make new buffers
+        self._affine_terms = None
         return super()._apply(fn, *args, **kwargs)
 
     @property
@@ -191,7 +193,7 @@ class FeatureAwareMoEDecoder(nn.Module):
 
     def set_routing_stats(self, index: int, mean: Tensor, basis: Tensor) -> None:
         """The affine rule's statistics of expert ``index``: its features' mean ``(d,)`` and principal
-        directions ``(d, n_basis)`` (see :class:`.routing.FeatureMoments`)."""
+        directions ``(d, affine_rank)`` (see :class:`.routing.FeatureMoments`)."""
         if tuple(mean.shape) != (self.in_features,) or tuple(basis.shape) != tuple(self.routing_affine_bases.shape[1:]):
             raise ValueError(
                 f"routing statistics must be a ({self.in_features},) mean and a {tuple(self.routing_affine_bases.shape[1:])} "
@@ -252,8 +254,7 @@ class FeatureAwareMoEDecoder(nn.Module):
                 "(bind_routing_basis) before routing"
             )
         if self.rule == "affine":
-            self._require_stats(bound)
-            scores = affine_scores(features.reshape(batch, -1, self.in_features), self.routing_means[bound], self.routing_affine_bases[bound])
+            scores = affine_scores_from_terms(features.reshape(batch, -1, self.in_features), self._affine_cache(bound))
             winners = scores.argmax(dim=-1)
             return RoutingDecision(winners if every_expert_bound else bound[winners], scores, forced=False)
         # one matmul against all bound bases side by side: (B, T, d) @ (d, K·n); (B, d) is a chunk of T = 1
@@ -268,7 +269,8 @@ class FeatureAwareMoEDecoder(nn.Module):
         expert's basis in the matmul, unbound ones masked out of the argmax (same choice as the eager path)."""
         num_experts, batch = self.num_experts, features.shape[0]
         if self.rule == "affine":
-            scores = affine_scores(features.reshape(batch, -1, self.in_features), self.routing_means, self.routing_affine_bases)
+            terms = affine_terms(self.routing_means, self.routing_affine_bases)
+            scores = affine_scores_from_terms(features.reshape(batch, -1, self.in_features), terms)
             scores = scores.masked_fill(~(self.has_routing_basis & self.has_routing_stats), float("-inf"))
             return RoutingDecision(scores.argmax(dim=-1), scores, forced=False)
         flat = self.routing_bases.to(torch.float32).permute(1, 0, 2).reshape(self.in_features, num_experts * self.n_basis)
@@ -277,14 +279,23 @@ class FeatureAwareMoEDecoder(nn.Module):
         energies = energies.masked_fill(~self.has_routing_basis, float("-inf"))
         return RoutingDecision(energies.argmax(dim=-1), energies, forced=False)
 
-    def _require_stats(self, bound: Tensor) -> None:
-        missing = bound[~self.has_routing_stats[bound]]
-        if missing.numel():
-            raise RuntimeError(
-                f"experts {missing.tolist()} have no feature statistics for the affine routing rule (they were bound "
-                "by an older version, or by bind_routing_basis alone): set decoder.rule = 'paper' "
-                "(--policy.routing=paper), or give them statistics with set_routing_stats"
-            )
+    def _affine_cache(self, bound: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The affine rule's precomputed terms for the bound experts, cached like :meth:`_routing_matrix` (the
+        statistics are checked once per change, not at every call)."""
+        key = (self.routing_means._version, self.routing_affine_bases._version, self.has_routing_stats._version,
+               self.has_routing_basis._version)  # fmt: skip
+        cached = getattr(self, "_affine_terms", None)
+        if cached is None or cached[0] != key or cached[1] is not bound:
+            missing = bound[~self.has_routing_stats[bound]]
+            if missing.numel():
+                raise RuntimeError(
+                    f"experts {missing.tolist()} have no feature statistics for the affine routing rule (they were "
+                    "bound by an older version, or by bind_routing_basis alone): set decoder.rule = 'paper' "
+                    "(--policy.routing=paper), or give them statistics with set_routing_stats"
+                )
+            cached = (key, bound, affine_terms(self.routing_means[bound], self.routing_affine_bases[bound]))
+            self._affine_terms = cached
+        return cached[2]
 
     def _routing_matrix(self) -> tuple[Tensor, Tensor, bool]:
         """(indices of experts with a routing basis, their bases side by side as one (d, K·n) float32 matrix,

@@ -58,20 +58,32 @@ class FeatureMoments:
         return mean.to(torch.float32), basis.to(torch.float32)
 
 
+def affine_terms(means: Tensor, bases: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """What :func:`affine_scores` needs of the statistics, precomputed once (the decoder caches it): ``μᵀ (d, K)``,
+    the bases side by side ``(d, K·n)``, ``μ_i V_i (K, n)`` and ``‖μ_i‖² (K,)``, float32."""
+    num_skills, dim, n = bases.shape
+    means, bases = means.to(torch.float32), bases.to(torch.float32)
+    flat = bases.permute(1, 0, 2).reshape(dim, num_skills * n).contiguous()
+    return means.T.contiguous(), flat, torch.einsum("kd,kdn->kn", means, bases), means.square().sum(-1)
+
+
+def affine_scores_from_terms(features: Tensor, terms: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
+    """:func:`affine_scores` from :func:`affine_terms`."""
+    means_t, flat, offsets, mean_sq = terms
+    x = features.to(torch.float32)
+    if x.ndim == 2:
+        x = x.unsqueeze(1)
+    num_skills, n = offsets.shape
+    squared = x.square().sum(-1, keepdim=True) - 2 * x @ means_t + mean_sq  # ‖x − μ_i‖², (B, T, K)
+    projected = (x @ flat).view(*x.shape[:2], num_skills, n)  # x V_i
+    residual = squared - (projected - offsets).square().sum(-1)
+    return -residual.mean(dim=1)
+
+
 def affine_scores(features: Tensor, means: Tensor, bases: Tensor) -> Tensor:
     """``-Σ_t ‖(x_t − μ_i) − V_i V_iᵀ (x_t − μ_i)‖² / T`` per sample and skill → ``(B, K)`` float32 (higher is nearer).
 
     ``features`` ``(B, d)`` or ``(B, T, d)``; ``means`` ``(K, d)``; ``bases`` ``(K, d, n)`` with orthonormal (or
     zero) columns. Expanded so that it costs two matmuls, with no ``(B, T, K, d)`` intermediate:
     ``‖x − μ‖² − ‖(x − μ)V‖²`` with ``(x − μ)V = xV − μV``."""
-    num_skills, dim, n = bases.shape
-    x = features.to(torch.float32)
-    if x.ndim == 2:
-        x = x.unsqueeze(1)
-    means = means.to(torch.float32)
-    bases = bases.to(torch.float32)
-    squared = x.square().sum(-1, keepdim=True) - 2 * x @ means.T + means.square().sum(-1)  # (B, T, K)
-    projected = (x @ bases.permute(1, 0, 2).reshape(dim, num_skills * n)).view(*x.shape[:2], num_skills, n)
-    offsets = torch.einsum("kd,kdn->kn", means, bases)  # μ_i V_i
-    residual = squared - (projected - offsets).square().sum(-1)
-    return -residual.mean(dim=1)
+    return affine_scores_from_terms(features, affine_terms(means, bases))

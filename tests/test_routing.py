@@ -231,3 +231,39 @@ def test_a_checkpoint_from_before_the_affine_rule_loads_and_keeps_the_paper_rule
     with pytest.warns(UserWarning, match="paper's rule instead"):
         policy = OrthoSkillPolicy.from_pretrained(old)
     assert policy.adapter.decoder.rule == "paper"
+
+
+def test_the_paper_rule_is_the_energy_rule_bit_for_bit():
+    from lerobot_orthoskill.decoder import routing_energies
+
+    decoder = bound_decoder(3, torch.Generator().manual_seed(7), "paper", n_basis=2)
+    x = torch.cat([skill_features(s, 4, torch.Generator().manual_seed(8)) for s in range(3)])
+    decision = decoder.select_experts(x)
+    assert torch.equal(decision.energies, routing_energies(x, decoder.routing_bases))
+    assert torch.equal(decision.experts, routing_energies(x, decoder.routing_bases).argmax(-1))
+
+
+def test_a_mixed_batch_gives_each_sample_its_own_experts_output():
+    decoder = bound_decoder(3, torch.Generator().manual_seed(9), "affine").eval()
+    for index, expert in enumerate(decoder.experts):
+        expert.data = torch.full_like(expert, float(index + 1))  # distinguishable experts
+    x = torch.cat([skill_features(s, 2, torch.Generator().manual_seed(10)) for s in range(3)])
+    x[..., 2:5] += 3.0 * torch.eye(3).repeat_interleave(2, 0)[:, None, :]
+    mixed = decoder(x)
+    assert decoder.last_decision.experts.tolist() == [0, 0, 1, 1, 2, 2]
+    one_by_one = torch.cat([decoder(x[i : i + 1]) for i in range(len(x))])
+    torch.testing.assert_close(mixed, one_by_one)
+
+
+def test_the_affine_cache_follows_new_statistics_and_experts():
+    decoder = bound_decoder(2, torch.Generator().manual_seed(11), "affine")
+    x = skill_features(1, 8, torch.Generator().manual_seed(12))
+    x[..., 3] += 3.0
+    assert decoder.select_experts(x).experts.tolist() == [1] * 8
+    decoder.set_routing_stats(0, decoder.routing_means[1].clone(), decoder.routing_affine_bases[1].clone())
+    decoder.set_routing_stats(1, torch.full((DIM,), 50.0), decoder.routing_affine_bases[1].clone())
+    assert decoder.select_experts(x).experts.tolist() == [0] * 8  # the cached terms were rebuilt
+    index = decoder.add_expert()
+    with pytest.raises(RuntimeError, match="no feature statistics"):
+        decoder.bind_routing_basis(index, torch.randn(ACTION, DIM))
+        decoder.select_experts(x)
