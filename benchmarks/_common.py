@@ -21,6 +21,19 @@ def build_xvla(size: str, workdir: Path):
     return build_tiny_xvla(workdir, seed=0, **overrides).eval()
 
 
+def start_stage(skill: str, meta, base: Path | None = None, previous: Path | None = None, **config):
+    """The policy's real stage path in-process: the first skill from ``base`` (``config``: OrthoSkillConfig fields),
+    a later one from the ``previous`` skill checkpoint, as ``lerobot-train --policy.path`` starts it."""
+    from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
+    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
+
+    if previous is None:
+        return OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base), skill=skill, **config), dataset_meta=meta)
+    stage_config = OrthoSkillConfig.from_pretrained(previous)
+    stage_config.skill = skill
+    return OrthoSkillPolicy.from_pretrained(previous, config=stage_config, dataset_meta=meta, resume=False)
+
+
 def write_json(path: Path, payload: Any) -> None:
     """Write ``payload`` to ``path`` whole or not at all, and say where."""
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -18,7 +18,7 @@ import platform
 import tempfile
 from pathlib import Path
 
-from _common import SIZES, build_xvla, write_json
+from _common import SIZES, build_xvla, start_stage, write_json
 from safetensors import safe_open
 
 SKILLS = ("flip", "pick", "push")
@@ -40,8 +40,6 @@ def tensor_floats(path: Path, prefix: str = "") -> int:
 def measure(size: str, workdir: Path, n_basis: int) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot_policy_orthoskill.cli import export_checkpoint
-    from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
-    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
     from lerobot_policy_orthoskill.tiny_bases import write_skill_dataset, write_xvla_base
 
     base = write_xvla_base(build_xvla(size, workdir), workdir / "base")
@@ -51,13 +49,7 @@ def measure(size: str, workdir: Path, n_basis: int) -> dict:
     for k, skill in enumerate(SKILLS, start=1):
         write_skill_dataset(workdir / skill, skill, episodes=2, frames=12)
         meta = LeRobotDatasetMetadata(f"orthoskill/{skill}", root=workdir / skill)
-        if previous is None:
-            config = OrthoSkillConfig(base_path=str(base), skill=skill, lora_rank=4, n_basis=n_basis, grad_max_batches=2, device="cpu")
-            policy = OrthoSkillPolicy(config, dataset_meta=meta)
-        else:
-            config = OrthoSkillConfig.from_pretrained(previous)
-            config.skill = skill
-            policy = OrthoSkillPolicy.from_pretrained(previous, config=config, dataset_meta=meta, resume=False)
+        policy = start_stage(skill, meta, base, previous, lora_rank=4, n_basis=n_basis, grad_max_batches=2, device="cpu")
         decoder = policy.adapter.decoder
         d_h, d_a, rank = decoder.in_features, decoder.out_features, decoder.affine_rank
         trained = workdir / f"stage{k}"

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from _common import SIZES, write_json
+from _common import SIZES, start_stage, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 SKILLS = ("flip", "pick", "push", "press")
@@ -224,7 +224,6 @@ def real(size: str, base: Path, datasets: dict[str, dict[str, tuple[str, Path]]]
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_orthoskill.routing import affine_scores
-    from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
     from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
 
     started = time.perf_counter()
@@ -235,13 +234,7 @@ def real(size: str, base: Path, datasets: dict[str, dict[str, tuple[str, Path]]]
         if not (folder / "config.json").exists():
             repo_id, root = paths["train"]
             meta = LeRobotDatasetMetadata(repo_id, root=root)
-            if previous is None:
-                config = OrthoSkillConfig(base_path=str(base), skill=skill, lora_rank=8, n_basis=n_basis, grad_max_batches=16, device="cpu")
-                policy = OrthoSkillPolicy(config, dataset_meta=meta)
-            else:
-                config = OrthoSkillConfig.from_pretrained(previous)
-                config.skill = skill
-                policy = OrthoSkillPolicy.from_pretrained(previous, config=config, dataset_meta=meta, resume=False)
+            policy = start_stage(skill, meta, base, previous, lora_rank=8, n_basis=n_basis, grad_max_batches=16, device="cpu")
             policy.save_pretrained(folder)
         previous = folder
     policy = OrthoSkillPolicy.from_pretrained(previous)
