@@ -1,6 +1,7 @@
 """What each learned skill adds to a checkpoint: parameters and bytes, against the method's formula
-``d_h·(d_a + n_basis + 1 + r)`` (one decoder expert ``d_a × d_h``, the paper router's basis ``d_h × n_basis``, the affine
-router's mean ``d_h`` and ``r = routing_rank`` principal directions ``d_h × r``), with the subspace
+``d_h·(d_a + n_basis) + d_r·(1 + r)`` (one decoder expert ``d_a × d_h``, the paper router's basis ``d_h × n_basis``, the
+affine router's mean ``d_r`` and ``r = routing_rank`` principal directions ``d_r × r`` of its routing features, ``d_r``
+wide: the probe layer's input, as wide as the VLM's hidden size on X-VLA), with the subspace
 bases ``M`` reported apart (training-time state), on a tiny and a mid-size LeRobot X-VLA.
 
     python benchmarks/footprint.py --out benchmarks/results/footprint.json
@@ -51,7 +52,7 @@ def measure(size: str, workdir: Path, n_basis: int) -> dict:
         meta = LeRobotDatasetMetadata(f"orthoskill/{skill}", root=workdir / skill)
         policy = start_stage(skill, meta, base, previous, lora_rank=4, n_basis=n_basis, grad_max_batches=2, device="cpu")
         decoder = policy.adapter.decoder
-        d_h, d_a, rank = decoder.in_features, decoder.out_features, decoder.affine_rank
+        d_h, d_a, rank, d_r = decoder.in_features, decoder.out_features, decoder.affine_rank, decoder.routing_dim
         trained = workdir / f"stage{k}"
         policy.save_pretrained(trained)
         for file in base.iterdir():
@@ -60,8 +61,8 @@ def measure(size: str, workdir: Path, n_basis: int) -> dict:
         closed = export_checkpoint(trained, workdir / f"closed{k}")
         model = closed / "model.safetensors"
         rows.append({
-            "skills": k, "d_h": d_h, "d_a": d_a, "n_basis": n_basis, "routing_rank": rank,
-            "formula_floats_per_skill": d_h * (d_a + n_basis + 1 + rank),
+            "skills": k, "d_h": d_h, "d_a": d_a, "n_basis": n_basis, "routing_rank": rank, "d_route": d_r,
+            "formula_floats_per_skill": d_h * (d_a + n_basis) + d_r * (1 + rank),
             "added_floats": tensor_floats(model) - base_floats, "added_bytes": model.stat().st_size - base_bytes,
             "expert_floats": sum(tensor_floats(model, p) for p in ("base.model.transformer.action_decoder.experts.",)),
             "subspace_basis_floats": tensor_floats(closed / "orthoskill_state.safetensors", "subspace/"),
@@ -89,7 +90,8 @@ def main(argv: list[str] | None = None) -> None:
         for row in result["rows"]:
             extra = row["added_floats_this_skill"] - row["formula_floats_per_skill"]
             print(f"{result['size']:>5} skill {row['skills']}: +{row['added_floats_this_skill']:,} floats "
-                  f"(formula d_h·(d_a + n_basis + 1 + r) = {row['d_h']}·({row['d_a']} + {row['n_basis']} + 1 + {row['routing_rank']}) = "
+                  f"(formula d_h·(d_a + n_basis) + d_r·(1 + r) = {row['d_h']}·({row['d_a']} + {row['n_basis']}) + "
+                  f"{row['d_route']}·(1 + {row['routing_rank']}) = "
                   f"{row["formula_floats_per_skill"]:,}; +{extra}: the two routing flags, bools), +{row['added_bytes_this_skill']:,} bytes; "
                   f"total {row['added_floats'] / result['base_floats']:.3%} of the base; subspace bases "
                   f"+{row['basis_floats_this_skill']:,} floats (training-time state)")  # fmt: skip

@@ -19,7 +19,12 @@ the same skills' training features: the paper's energy normalised by ‖x‖², 
 the skills' mean, the nearest normalised centroid, the affine rule with more directions, a Mahalanobis distance
 with shrinkage on normalised features (FeCAM-style, O(d²) per skill) and a ridge classifier on the features'
 second moments (RanPAC-style, one shared d × d matrix). Plus a synthetic case: every skill's features share one
-direction 10× stronger than the skill's own. Results: ``benchmarks/results/routing.json``.
+direction 10× stronger than the skill's own. The same candidates are scored on the frozen features too
+(``rules_frozen_features``: the input of the routing probe, the first adapted layer, once per chunk), which the
+plugin's affine rule reads by default (``plugin_affine``). Results: ``benchmarks/results/routing.json``.
+
+Held-out demo frames through untrained stages cannot show the decoder-input drift that later skills cause on the
+frames of earlier ones in closed loop; ``benchmarks/routing_drift.py`` measures that on a bench run's checkpoints.
 """
 
 from __future__ import annotations
@@ -105,16 +110,17 @@ def scores(rule: str, x: torch.Tensor, stats: dict[str, Any], experts: int) -> t
     raise ValueError(rule)
 
 
-def rule_names(n_basis: int) -> list[str]:
-    return ["paper", "paper_normalised", "paper_centred", "centroid", *(f"affine_n{n}" for n in sorted({n_basis, 8, 16})),
-            "fecam", "ridge"]  # fmt: skip
+def rule_names(n_basis: int, paper: bool = True) -> list[str]:
+    names = ["paper", "paper_normalised", "paper_centred"] if paper else []
+    return [*names, "centroid", *(f"affine_n{n}" for n in sorted({n_basis, 8, 16})), "fecam", "ridge"]
 
 
-def accuracy_table(test: dict[str, list[torch.Tensor]], stats: dict[str, Any], n_basis: int) -> dict[str, Any]:
-    """Per rule and expert count: routing accuracy per skill, per decoder call and per chunk."""
+def accuracy_table(test: dict[str, list[torch.Tensor]], stats: dict[str, Any], n_basis: int, paper: bool = True) -> dict[str, Any]:
+    """Per rule and expert count: routing accuracy per skill, per decoder call and per chunk (``paper=False``: the
+    features are not the decoder's, which the paper's gradient bases live in)."""
     skills = list(test)
     table: dict[str, Any] = {}
-    for rule in rule_names(n_basis):
+    for rule in rule_names(n_basis, paper):
         table[rule] = {}
         for experts in CHECKPOINTS:
             if experts > len(skills):
@@ -198,12 +204,17 @@ def frames_batch(repo_id: str, root: Path, policy_config, frames: int) -> dict[s
     return default_collate([dataset[int(i)] for i in index])
 
 
-def decoder_inputs(policy, batch: dict[str, Any], train: bool) -> list[torch.Tensor]:
-    """The decoder's input features at every call: the training loss's forward (``train``), else every denoising
-    step of ``predict_action_chunk``."""
+def decoder_inputs(policy, batch: dict[str, Any], train: bool) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """The decoder's input features at every call and the routing probe's input (the frozen features: once per
+    forward pass): the training loss's forward (``train``), else every denoising step of ``predict_action_chunk``."""
+    from lerobot_orthoskill.surgery import get_submodule
+
     captured: list[torch.Tensor] = []
+    probed: list[torch.Tensor] = []
     decoder = policy.adapter.decoder
     handle = decoder.register_forward_hook(lambda module, args, output: captured.append(args[0].detach().float()))
+    probe = get_submodule(policy.adapter.model, policy.adapter.routing_probe)
+    probe_handle = probe.register_forward_pre_hook(lambda module, args: probed.append(args[0].detach().float()))
     try:
         with torch.no_grad(), torch.random.fork_rng():
             torch.manual_seed(0)
@@ -214,7 +225,8 @@ def decoder_inputs(policy, batch: dict[str, Any], train: bool) -> list[torch.Ten
                     policy.predict_action_chunk({k: v for k, v in batch.items() if not k.startswith("action")})
     finally:
         handle.remove()
-    return captured
+        probe_handle.remove()
+    return captured, probed
 
 
 def real(size: str, base: Path, datasets: dict[str, dict[str, tuple[str, Path]]], workdir: Path, n_basis: int,
@@ -240,26 +252,31 @@ def real(size: str, base: Path, datasets: dict[str, dict[str, tuple[str, Path]]]
     policy = OrthoSkillPolicy.from_pretrained(previous)
     base_config = PreTrainedConfig.from_pretrained(base)
     pre, _ = make_pre_post_processors(base_config, pretrained_path=str(base))
-    train, test = {}, {}
+    train, test, train_frozen, test_frozen = {}, {}, {}, {}
     for skill, paths in datasets.items():
-        train[skill] = torch.cat([x.reshape(-1, x.shape[-1]) for x in decoder_inputs(policy, pre(frames_batch(*paths["train"], policy.config, train_frames)), True)])
-        test[skill] = decoder_inputs(policy, pre(frames_batch(*paths["heldout"], policy.config, heldout_frames)), False)
+        features, frozen = decoder_inputs(policy, pre(frames_batch(*paths["train"], policy.config, train_frames)), True)
+        train[skill] = torch.cat([x.reshape(-1, x.shape[-1]) for x in features])
+        train_frozen[skill] = torch.cat([x.reshape(-1, x.shape[-1]) for x in frozen])
+        test[skill], test_frozen[skill] = decoder_inputs(policy, pre(frames_batch(*paths["heldout"], policy.config, heldout_frames)), False)
     decoder = policy.adapter.decoder
     stats = fit_rules(train, decoder.routing_bases.clone(), n_basis)
     table = accuracy_table(test, stats, n_basis)
+    # the same rules on the frozen features (the probe layer's input, once per chunk)
+    table_frozen = accuracy_table(test_frozen, fit_rules(train_frozen, decoder.routing_bases.clone(), n_basis), n_basis, paper=False)
     # the plugin's own affine statistics (from the post-skill pass), through the decoder as it routes
     plugin = {}
     for experts in CHECKPOINTS:
         per_skill = {}
         for index, skill in enumerate(list(datasets)[:experts]):
             hits = []
-            for x in test[skill]:
+            for x in test_frozen[skill] if decoder.feature_source == "external" else test[skill]:
                 s = affine_scores(x, decoder.routing_means[:experts], decoder.routing_affine_bases[:experts])
                 hits.append((s.argmax(-1) == index).float().mean().item())
             per_skill[skill] = float(np.mean(hits))
         plugin[str(experts)] = {"per_call": per_skill, "mean_per_call": float(np.mean(list(per_skill.values())))}
     return {"size": size, "hidden": decoder.in_features, "n_basis": n_basis, "train_tokens": {k: int(len(v)) for k, v in train.items()},
-            "heldout_calls": {k: len(v) for k, v in test.items()}, "rules": table, "plugin_affine": plugin,
+            "heldout_calls": {k: len(v) for k, v in test.items()}, "rules": table, "rules_frozen_features": table_frozen,
+            "routing_probe": policy.adapter.routing_probe, "plugin_affine": plugin,
             "seconds": time.perf_counter() - started}  # fmt: skip
 
 
@@ -288,8 +305,9 @@ def main() -> None:
     for size in args.sizes:
         base = prepare_base(cfg, data) if size == "tiny" else mid_base(args.workdir, cfg)
         result["bases"][size] = real(size, base, datasets, args.workdir, cfg.n_basis, args.train_frames, args.heldout_frames)
-        summary = {rule: round(v["6"]["mean_per_call"], 3) for rule, v in result["bases"][size]["rules"].items()}
-        print(size, "mean accuracy per call with 6 experts:", summary, flush=True)
+        for table in ("rules", "rules_frozen_features"):
+            summary = {rule: round(v["6"]["mean_per_call"], 3) for rule, v in result["bases"][size][table].items()}
+            print(size, table, "mean accuracy per call with 6 experts:", summary, flush=True)
     write_json(args.out, result)
 
 

@@ -13,6 +13,12 @@ paper's energies ``‖x_t U_i‖²`` summed, the affine residuals averaged) and 
 per-token votes would let a few ambiguous tokens split a chunk between experts. Scores are computed in
 float32 with one matmul against all stacked bases.
 
+What the affine rule reads. ``feature_source="decoder"``: the decoder's own input, at every call (every
+denoising step). ``feature_source="external"``: features handed over with :meth:`set_routing_context`
+before the decoder runs (the adapter hands over the input of a frozen layer at the start of the network,
+which no skill's training changes; see :class:`~lerobot_orthoskill.OrthoSkillAdapter`); the decision is
+made once per context, so every denoising step of a chunk uses the same expert.
+
 The base decoder may be any module whose forward takes the features first (``nn.Linear``, X-VLA's
 ``DomainAwareLinear(x, domain_id)``, ...): extra arguments are passed through to it untouched, and
 with no expert the output is exactly the base's.
@@ -29,6 +35,9 @@ from torch import Tensor, nn
 
 from .routing import RULES, affine_scores_from_terms, affine_terms
 from .subspace import input_space_gradient
+
+#: What the affine rule reads: the decoder's input, or features set with ``set_routing_context``.
+FEATURE_SOURCES = ("decoder", "external")
 
 
 def linear_dims(module: nn.Module) -> tuple[int, int]:
@@ -105,7 +114,11 @@ class FeatureAwareMoEDecoder(nn.Module):
         out_features: int | None = None,
         rule: str = "paper",
         affine_rank: int | None = None,
+        feature_source: str = "decoder",
+        routing_dim: int | None = None,
     ) -> None:
+        """``feature_source`` and ``routing_dim`` (the width of the external features; default ``in_features``)
+        choose what the affine rule reads (module docstring); the paper rule always reads the decoder's input."""
         super().__init__()
         if in_features is None or out_features is None:
             in_features, out_features = linear_dims(base)
@@ -119,17 +132,24 @@ class FeatureAwareMoEDecoder(nn.Module):
                 f"n_basis must be in [1, d_action={out_features}] (the expert gradient has rank ≤ d_action), "
                 f"got {self.n_basis}"
             )
+        if feature_source not in FEATURE_SOURCES:
+            raise ValueError(f"feature_source must be one of {FEATURE_SOURCES}, got {feature_source!r}")
+        self.feature_source = feature_source
+        self.routing_dim = in_features if routing_dim is None else int(routing_dim)
+        if feature_source == "decoder" and self.routing_dim != in_features:
+            raise ValueError(f"routing_dim {self.routing_dim} differs from the decoder's input width {in_features}: "
+                             "features of another width need feature_source='external'")  # fmt: skip
         self.experts = nn.ParameterList()
         self.register_buffer("routing_bases", torch.zeros(0, in_features, self.n_basis), persistent=True)
         self.register_buffer("has_routing_basis", torch.zeros(0, dtype=torch.bool), persistent=True)
         # the affine rule's statistics: per skill the mean and principal directions of its decoder inputs
-        self.register_buffer("routing_means", torch.zeros(0, in_features), persistent=True)
+        self.register_buffer("routing_means", torch.zeros(0, self.routing_dim), persistent=True)
         # principal directions kept per skill by the affine rule (its own size: it describes the features, not the
         # expert's d_action-bounded gradient); default n_basis, at most d
-        self.affine_rank = min(in_features, self.n_basis if affine_rank is None else int(affine_rank))
+        self.affine_rank = min(self.routing_dim, self.n_basis if affine_rank is None else int(affine_rank))
         if self.affine_rank <= 0:
             raise ValueError(f"affine_rank must be positive, got {affine_rank}")
-        self.register_buffer("routing_affine_bases", torch.zeros(0, in_features, self.affine_rank), persistent=True)
+        self.register_buffer("routing_affine_bases", torch.zeros(0, self.routing_dim, self.affine_rank), persistent=True)
         self.register_buffer("has_routing_stats", torch.zeros(0, dtype=torch.bool), persistent=True)
         self.rule = rule
         self.active_expert: int | None = None
@@ -137,6 +157,16 @@ class FeatureAwareMoEDecoder(nn.Module):
         self.last_decision: RoutingDecision | None = None
         self.routing_log: list[RoutingDecision] | None = None
         self._routing_cache: tuple | None = None
+        self._context: Tensor | None = None  # external routing features (feature_source="external")
+        self._context_decision: RoutingDecision | None = None
+
+    def set_routing_context(self, features: Tensor | None) -> None:
+        """The features the affine rule reads for the next decoder calls (``feature_source="external"``):
+        ``(B, d_r)`` or ``(B, T, d_r)``; the choice is made at the first call and kept until the next context."""
+        if features is not None and features.shape[-1] != self.routing_dim:
+            raise ValueError(f"routing features have {features.shape[-1]} dims, the router's statistics {self.routing_dim}")
+        self._context = None if features is None else features.detach()
+        self._context_decision = None
 
     def _apply(self, fn, *args, **kwargs):
         self._routing_cache = None  # .to() / .cuda() / .half() make new buffers
@@ -170,12 +200,13 @@ class FeatureAwareMoEDecoder(nn.Module):
             [self.routing_bases, self.routing_bases.new_zeros(1, *self.routing_bases.shape[1:])]
         )
         self.has_routing_basis = torch.cat([self.has_routing_basis, self.has_routing_basis.new_zeros(1)])
-        self.routing_means = torch.cat([self.routing_means, self.routing_means.new_zeros(1, self.in_features)])
+        self.routing_means = torch.cat([self.routing_means, self.routing_means.new_zeros(1, self.routing_dim)])
         self.routing_affine_bases = torch.cat(
             [self.routing_affine_bases, self.routing_affine_bases.new_zeros(1, *self.routing_affine_bases.shape[1:])]
         )
         self.has_routing_stats = torch.cat([self.has_routing_stats, self.has_routing_stats.new_zeros(1)])
         self._routing_cache = None
+        self._context_decision = None
         return self.num_experts - 1
 
     def expert_gradient_target(self, index: int) -> nn.Parameter:
@@ -190,13 +221,14 @@ class FeatureAwareMoEDecoder(nn.Module):
             raise ValueError(f"routing basis must be {tuple(self.routing_bases.shape[1:])}, got {tuple(basis.shape)}")
         self.routing_bases[index] = basis.to(self.routing_bases)
         self.has_routing_basis[index] = True
+        self._context_decision = None
 
     def set_routing_stats(self, index: int, mean: Tensor, basis: Tensor) -> None:
         """The affine rule's statistics of expert ``index``: its features' mean ``(d,)`` and principal
         directions ``(d, affine_rank)`` (see :class:`.routing.FeatureMoments`)."""
-        if tuple(mean.shape) != (self.in_features,) or tuple(basis.shape) != tuple(self.routing_affine_bases.shape[1:]):
+        if tuple(mean.shape) != (self.routing_dim,) or tuple(basis.shape) != tuple(self.routing_affine_bases.shape[1:]):
             raise ValueError(
-                f"routing statistics must be a ({self.in_features},) mean and a {tuple(self.routing_affine_bases.shape[1:])} "
+                f"routing statistics must be a ({self.routing_dim},) mean and a {tuple(self.routing_affine_bases.shape[1:])} "
                 f"basis, got {tuple(mean.shape)} and {tuple(basis.shape)}"
             )
         if not (torch.isfinite(mean).all() and torch.isfinite(basis).all()):
@@ -204,6 +236,7 @@ class FeatureAwareMoEDecoder(nn.Module):
         self.routing_means[index] = mean.to(self.routing_means)
         self.routing_affine_bases[index] = basis.to(self.routing_affine_bases)
         self.has_routing_stats[index] = True
+        self._context_decision = None
 
     def bind_routing_basis(self, index: int, expert_gradient: Tensor) -> Tensor:
         """Set ``U_index`` from the expert's accumulated gradient (torch layout ``d_out × d_in``)."""
@@ -254,9 +287,15 @@ class FeatureAwareMoEDecoder(nn.Module):
                 "(bind_routing_basis) before routing"
             )
         if self.rule == "affine":
-            scores = affine_scores_from_terms(features.reshape(batch, -1, self.in_features), self._affine_cache(bound))
+            routed = self._routing_features(features)
+            if self.feature_source == "external" and self._context_decision is not None:
+                return self._context_decision  # decided at the first call of this context (chunk)
+            scores = affine_scores_from_terms(routed, self._affine_cache(bound))
             winners = scores.argmax(dim=-1)
-            return RoutingDecision(winners if every_expert_bound else bound[winners], scores, forced=False)
+            decision = RoutingDecision(winners if every_expert_bound else bound[winners], scores, forced=False)
+            if self.feature_source == "external":
+                self._context_decision = decision
+            return decision
         # one matmul against all bound bases side by side: (B, T, d) @ (d, K·n); (B, d) is a chunk of T = 1
         projections = features.reshape(batch, -1, self.in_features).to(torch.float32) @ flat
         energies = projections.view(batch, -1, bound.numel(), self.n_basis).square().sum(dim=(1, 3))
@@ -270,7 +309,7 @@ class FeatureAwareMoEDecoder(nn.Module):
         num_experts, batch = self.num_experts, features.shape[0]
         if self.rule == "affine":
             terms = affine_terms(self.routing_means, self.routing_affine_bases)
-            scores = affine_scores_from_terms(features.reshape(batch, -1, self.in_features), terms)
+            scores = affine_scores_from_terms(self._routing_features(features), terms)
             scores = scores.masked_fill(~(self.has_routing_basis & self.has_routing_stats), float("-inf"))
             return RoutingDecision(scores.argmax(dim=-1), scores, forced=False)
         flat = self.routing_bases.to(torch.float32).permute(1, 0, 2).reshape(self.in_features, num_experts * self.n_basis)
@@ -278,6 +317,21 @@ class FeatureAwareMoEDecoder(nn.Module):
         energies = projections.view(batch, -1, num_experts, self.n_basis).square().sum(dim=(1, 3))
         energies = energies.masked_fill(~self.has_routing_basis, float("-inf"))
         return RoutingDecision(energies.argmax(dim=-1), energies, forced=False)
+
+    def _routing_features(self, features: Tensor) -> Tensor:
+        """``(B, T, d_r)``: what the affine rule scores, the decoder's input or the external context."""
+        batch = features.shape[0]
+        if self.feature_source == "decoder":
+            return features.reshape(batch, -1, self.in_features)
+        if self._context is None:
+            raise RuntimeError(
+                "the router reads external features (feature_source='external') but none were set before this decoder "
+                "call: the routing probe layer did not run first (check OrthoSkillAdapter's routing_probe)"
+            )
+        if self._context.shape[0] != batch:
+            raise RuntimeError(f"the routing features are for a batch of {self._context.shape[0]}, the decoder got {batch}: "
+                               "the probe layer must run in the same forward pass as the decoder")  # fmt: skip
+        return self._context.reshape(batch, -1, self.routing_dim)
 
     def _affine_cache(self, bound: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """The affine rule's precomputed terms for the bound experts, cached like :meth:`_routing_matrix` (the

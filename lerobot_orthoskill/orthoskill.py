@@ -43,6 +43,23 @@ DECODER_EXPERT_KEY = "__decoder_expert__"
 #: the post-skill pass measures alongside the gradients and returns in the same dict.
 ROUTING_MEAN_KEY = "__routing_mean__"
 ROUTING_AFFINE_BASIS_KEY = "__routing_affine_basis__"
+#: What the affine routing rule reads (see :class:`OrthoSkillAdapter`).
+ROUTING_FEATURES = ("frozen", "decoder")
+
+
+def _input_width(model: nn.Module, name: str, layers: Sequence[LayerSpec]) -> int:
+    """Input width of the routing probe: an adapted layer's, or any module's ``in_features``."""
+    for layer in layers:
+        if layer.name == name:
+            return layer.in_features
+    try:
+        module = get_submodule(model, name)
+    except (AttributeError, KeyError, ValueError) as err:
+        raise ValueError(f"routing probe {name!r} is not a module of the model ({err})") from err
+    width = getattr(module, "in_features", None)
+    if width is None:
+        raise ValueError(f"routing probe {name!r} ({type(module).__name__}) has no in_features: name a linear layer")
+    return int(width)
 
 
 @dataclass
@@ -90,12 +107,21 @@ class OrthoSkillAdapter:
         lora_init_svd: str = "auto",
         routing_rule: str = "affine",
         routing_rank: int | None = None,
+        routing_features: str = "decoder",
+        routing_probe: str | None = None,
     ) -> None:
         """``decoder_experts=False`` keeps the velocity decoder frozen and adds no expert per skill (the
         paper's "Frozen" decoder ablation, e.g. KeepLoRA); the decoder is still wrapped, with an empty bank,
         so its output is exactly the base decoder's. ``routing_rule`` is the router's rule at inference
         (:data:`.routing.RULES`); the post-skill pass measures what both rules need, the affine rule's
-        ``routing_rank`` principal directions per skill (default ``n_basis``)."""
+        ``routing_rank`` principal directions per skill (default ``n_basis``).
+
+        ``routing_features`` is what the affine rule reads (:data:`ROUTING_FEATURES`): ``"decoder"``, the
+        decoder's input at every call; or ``"frozen"``, the input of the ``routing_probe`` layer (default: the
+        first adapted layer, in module order), read once per forward pass. Everything before the first adapted
+        layer is frozen, so a skill's routing features are the same after any later skill as when its
+        statistics were taken: later skills' updates, which reach the decoder's input for old skills' frames
+        too (imperfect protection, states the demos never covered), cannot move them."""
         if rank <= 0:
             raise ValueError(f"LoRA rank must be positive, got {rank}")
         too_small = [layer.name for layer in layers if layer.in_features < rank]
@@ -110,11 +136,27 @@ class OrthoSkillAdapter:
         if lora_init_svd not in ("auto", "exact", "randomized"):
             raise ValueError(f"lora_init_svd must be 'auto', 'exact' or 'randomized', got {lora_init_svd!r}")
         self.lora_init_svd = lora_init_svd
+        if routing_features not in ROUTING_FEATURES:
+            raise ValueError(f"routing_features must be one of {ROUTING_FEATURES}, got {routing_features!r}")
+        self.routing_features = routing_features
+        self.routing_probe: str | None = None
+        routing_dim = None
+        if routing_features == "frozen":
+            self.routing_probe = routing_probe or self.layers[0].name
+            routing_dim = _input_width(model, self.routing_probe, self.layers)
+        elif routing_probe is not None:
+            raise ValueError("routing_probe is read with routing_features='frozen' only")
         decoder = get_submodule(model, decoder_name)
         if not isinstance(decoder, FeatureAwareMoEDecoder):
-            decoder = FeatureAwareMoEDecoder(decoder, n_basis=n_basis, rule=routing_rule, affine_rank=routing_rank)
+            decoder = FeatureAwareMoEDecoder(
+                decoder, n_basis=n_basis, rule=routing_rule, affine_rank=routing_rank,
+                feature_source="external" if routing_features == "frozen" else "decoder", routing_dim=routing_dim,
+            )  # fmt: skip
             replace_submodule(model, decoder_name, decoder)
         self.decoder: FeatureAwareMoEDecoder = decoder
+        self._probe_listeners: list[Callable[[Tensor], None]] = []
+        self._probe_handle = None
+        self._attach_probe()
         self.subspaces = {layer.name: SkillSubspace(layer.in_features) for layer in self.layers}
         self.skills: list[SkillRecord] = []
         self.current_skill: str | None = None
@@ -198,6 +240,7 @@ class OrthoSkillAdapter:
             if tuple(down.shape) != (layer.in_features, self.rank):
                 raise ValueError(f"A of {layer.name} must be ({layer.in_features}, {self.rank}), got {tuple(down.shape)}")
             replace_submodule(self.model, layer.name, OrthogonalLoraLinear(base, down, self.lora_alpha))
+        self._attach_probe()
 
     def activate_stage(self, name: str, expert_index: int | None) -> None:
         """Mark skill ``name`` as being learned with decoder expert ``expert_index`` (trainable; None: no expert)."""
@@ -228,6 +271,7 @@ class OrthoSkillAdapter:
             module = get_submodule(self.model, layer.name)
             if isinstance(module, OrthogonalLoraLinear):
                 replace_submodule(self.model, layer.name, module.merge_into_base())
+        self._attach_probe()
 
     def post_skill_targets(self) -> dict[str, nn.Parameter]:
         """The adapted weights and the current expert, whose gradients ``G_k`` :meth:`end_skill` needs.
@@ -341,12 +385,17 @@ class OrthoSkillAdapter:
         params = targets[phase]()
         if phase != "post" or self.decoder.active_expert is None:
             return accumulate_gradients(self.model, params, batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs)
-        moments = FeatureMoments(self.decoder.in_features, device=self.decoder.routing_means.device)
-        handle = self.decoder.register_forward_hook(lambda module, args, output: moments.add(args[0]))
+        moments = FeatureMoments(self.decoder.routing_dim, device=self.decoder.routing_means.device)
+        if self.routing_probe is None:
+            handle = self.decoder.register_forward_hook(lambda module, args, output: moments.add(args[0]))
+            release = handle.remove
+        else:
+            self._probe_listeners.append(moments.add)
+            release = lambda: self._probe_listeners.remove(moments.add)  # noqa: E731
         try:
             gradients = accumulate_gradients(self.model, params, batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs)
         finally:
-            handle.remove()
+            release()
         mean, basis = moments.affine_subspace(self.decoder.affine_rank)
         return {**gradients, ROUTING_MEAN_KEY: mean, ROUTING_AFFINE_BASIS_KEY: basis}
 
@@ -362,6 +411,26 @@ class OrthoSkillAdapter:
         return subspace_occupancy_ratio(list(self.subspaces.values()))
 
     # ------------------------------------------------------------------ internals
+    def _attach_probe(self) -> None:
+        """Hook the routing probe's current module (surgery replaces it: LoRA in, merge out) so that its input
+        reaches the decoder's router, and the post-skill pass's statistics, at every forward pass."""
+        if self.routing_probe is None:
+            return
+        if self._probe_handle is not None:
+            self._probe_handle.remove()
+        probe = get_submodule(self.model, self.routing_probe)
+        self._probe_handle = probe.register_forward_pre_hook(self._on_probe_input)
+
+    def _on_probe_input(self, module: nn.Module, args: tuple) -> None:
+        features = args[0] if args else None
+        if not isinstance(features, Tensor):
+            raise TypeError(f"the routing probe {self.routing_probe} got no tensor as its first input; pick another "
+                            "layer with routing_probe")  # fmt: skip
+        features = features.detach()
+        self.decoder.set_routing_context(features)
+        for listener in self._probe_listeners:
+            listener(features)
+
     def _require_plain_layers(self, what: str) -> None:
         adapted = [n.name for n in self.layers if isinstance(get_submodule(self.model, n.name), OrthogonalLoraLinear)]
         if adapted:

@@ -101,7 +101,14 @@ def fingerprint(adapter: OrthoSkillAdapter) -> dict[str, Any]:
     }
     if not adapter.decoder_experts:  # only when set, so format-1 files written before the option still match
         found["decoder_experts"] = False
+    if adapter.routing_probe is not None:  # likewise: states without it routed on the decoder's input
+        found["routing_probe"] = [adapter.routing_probe, adapter.decoder.routing_dim]
     return found
+
+
+def _routing_source(found: Mapping[str, Any]) -> str:
+    probe = found.get("routing_probe")
+    return "the decoder's input" if probe is None else f"the input of {probe[0]} (width {probe[1]})"
 
 
 def _record_from_dict(data: Mapping[str, Any]) -> SkillRecord:
@@ -222,6 +229,11 @@ class AdapterState:
             problems.append(f"LoRA rank {saved.get('rank')} vs {ours['rank']}")
         if saved.get("decoder") != ours["decoder"]:
             problems.append(f"decoder {saved.get('decoder')} vs {ours['decoder']}")
+        if saved.get("routing_probe") != ours.get("routing_probe"):
+            problems.append(
+                f"routing features: the checkpoint's statistics are of {_routing_source(saved)}, this model routes on "
+                f"{_routing_source(ours)} (set --policy.routing_features / routing_probe as the checkpoint was trained)"
+            )
         saved_layers = {tuple(x[:1]): x for x in saved.get("layers", [])}
         our_layers = {tuple(x[:1]): x for x in ours["layers"]}
         only_saved = sorted(k[0] for k in saved_layers.keys() - our_layers.keys())
@@ -279,7 +291,7 @@ class AdapterState:
         routing = None if expert is None else self._tensor("consolidated/routing_basis", tuple(adapter.decoder.routing_bases.shape[1:]))
         mean = affine = None
         if expert is not None and "consolidated/routing_mean" in self.tensors:  # (absent in states written before it)
-            mean = self._tensor("consolidated/routing_mean", (adapter.decoder.in_features,))
+            mean = self._tensor("consolidated/routing_mean", (adapter.decoder.routing_dim,))
             affine = self._tensor("consolidated/routing_affine_basis", tuple(adapter.decoder.routing_affine_bases.shape[1:]))
         consolidation = Consolidation(subspaces=grown, routing_basis=routing, record=_record_from_dict(stage["record"]),
                                       routing_mean=mean, routing_affine_basis=affine)  # fmt: skip

@@ -59,17 +59,22 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     skills = [dict(r, status="learned") for r in meta["skills"]]
     if saved.stage:
         skills.append(dict(saved.stage["record"], status="learned in this checkpoint's run (merged on load; LoRA kept for --resume=true)"))
-    # the affine router's statistics per skill: a mean (d_in) and routing_rank directions (absent before that rule)
+    # the affine router's statistics per skill: a mean and routing_rank directions of its routing features (the
+    # probe layer's input, or the decoder's: absent before that rule)
     affine = next((shape for key, shape in shapes.items() if key.endswith("routing_affine_bases")), None)
     routing_rank = int(affine[-1]) if affine else 0
+    probe = meta["fingerprint"].get("routing_probe")
+    d_route = int(affine[-2]) if affine else d_in
     # a frozen decoder (--policy.decoder=frozen) adds nothing per skill
-    per_skill = d_in * (d_out + n_basis + (1 + routing_rank if affine else 0)) if meta["fingerprint"].get("decoder_experts", True) else 0
+    per_skill = d_in * (d_out + n_basis) + (d_route * (1 + routing_rank) if affine else 0)
+    per_skill = per_skill if meta["fingerprint"].get("decoder_experts", True) else 0
     return {
         "checkpoint": str(checkpoint),
         "skills": skills,
         "open_stage": saved.stage["skill"] if saved.stage else None,
         "expert_bank": {"decoder": decoder_name, "experts": meta["num_experts"], "d_in": d_in, "d_out": d_out, "n_basis": n_basis,
-                        "routing_rank": routing_rank},
+                        "routing_rank": routing_rank, "routing_features": "decoder input" if probe is None else f"input of {probe[0]}",
+                        "d_route": d_route},
         "adapted_layers": len(meta["fingerprint"]["layers"]),
         "parameters": counts,
         "floats_per_skill_at_inference": per_skill,
@@ -102,7 +107,7 @@ def _print_info(summary: dict) -> None:
         if record.get("saturated_layers"):
             print(f"      saturated layers: {len(record['saturated_layers'])}")
     print(f"expert bank: {bank['experts']} experts on {bank['decoder']} ({bank['d_in']} → {bank['d_out']}), n_basis {bank['n_basis']}, "
-          f"affine routing rank {bank['routing_rank']}")
+          f"affine routing rank {bank['routing_rank']} on the {bank['routing_features']} (width {bank['d_route']})")
     print(f"adapted layers: {summary['adapted_layers']}")
     print(
         f"parameters: base {params['base']:,}; experts {params['experts']:,}; routing bases {params['routing']:,}"
@@ -110,7 +115,7 @@ def _print_info(summary: dict) -> None:
     )
     print(
         f"inference footprint: +{summary['floats_per_skill_at_inference']:,} floats per skill "
-        f"(d_h·(d_a + n_basis + 1 + routing rank)); total {summary['inference_overhead_vs_base']:.4%} of the base"
+        f"(d_h·(d_a + n_basis) + d_route·(1 + routing rank)); total {summary['inference_overhead_vs_base']:.4%} of the base"
     )
     print(f"subspace bases (training-time state, not needed for inference): {summary['subspace_basis_floats']:,} floats")
 

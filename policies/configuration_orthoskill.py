@@ -17,6 +17,8 @@ logger = logging.getLogger(__name__)
 
 #: --policy.routing values: the two training-free rules (lerobot_orthoskill.routing) and the oracle ablation.
 ROUTING_CHOICES = ("affine", "paper", "oracle")
+#: --policy.routing_features values: what the affine rule reads (lerobot_orthoskill.ROUTING_FEATURES).
+ROUTING_FEATURE_CHOICES = ("frozen", "decoder")
 
 
 def _override(base: PreTrainedConfig, overrides: dict[str, Any]) -> PreTrainedConfig:
@@ -90,6 +92,13 @@ class OrthoSkillConfig(PreTrainedConfig):
     # Principal directions per skill of the affine rule (capped at the decoder's input width): 16 routed held-out
     # frames of six skills 100 % right on the tiny bench base where 3 got 95 % (benchmarks/results/routing.json).
     routing_rank: int = 16
+    # What the affine rule reads. "frozen" (default): the input of the first adapted layer (or of routing_probe),
+    # computed by frozen modules only, so no later skill can move an old skill's routing features; read once per
+    # forward pass, one decision per chunk. On the bench's default run the decoder's input of old skills' frames
+    # moved by up to 2x its spread when a later skill trained and the router followed it (issue 13's note).
+    # "decoder": the decoder's input at every denoising step (before this option; the paper rule always reads it).
+    routing_features: str = "frozen"
+    routing_probe: str | None = None  # a module name (policy.base.named_modules()); None: the first adapted layer
 
     # ---- gradient passes (pre-skill G′, post-skill G_k)
     grad_max_batches: int | None = 64
@@ -146,6 +155,12 @@ class OrthoSkillConfig(PreTrainedConfig):
             raise ValueError(f"--policy.routing_rank must be positive, got {self.routing_rank}")
         if self.routing not in ROUTING_CHOICES:
             raise ValueError(f"--policy.routing must be one of {ROUTING_CHOICES}, got {self.routing!r}")
+        if self.routing_features not in ROUTING_FEATURE_CHOICES:
+            raise ValueError(
+                f"--policy.routing_features must be one of {ROUTING_FEATURE_CHOICES}, got {self.routing_features!r}"
+            )
+        if self.routing_probe is not None and self.routing_features != "frozen":
+            raise ValueError("--policy.routing_probe is read with --policy.routing_features=frozen only")
         self.budget()  # validates the thresholds now, not after a long model load
         self._base: PreTrainedConfig | None = None
         if self.base_config is not None:

@@ -124,6 +124,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             lora_init_svd=config.lora_init_svd,
             routing_rule="paper" if config.routing == "paper" else "affine",
             routing_rank=config.routing_rank,
+            routing_features=config.routing_features,
+            routing_probe=config.routing_probe,
         )
         self.base.requires_grad_(False)
         self._stage: _Stage | None = None
@@ -166,6 +168,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             config.pretrained_path = Path(str(pretrained_name_or_path))
         files = _checkpoint_files(pretrained_name_or_path, **hub)
         saved = AdapterState.read(files[STATE_JSON], files[STATE_TENSORS])
+        _match_routing_features(config, saved, pretrained_name_or_path)
         policy = cls(config, _from_checkpoint=True)
         saved.prepare_structure(policy.adapter)
         policy._load_weights(files[MODEL_FILE], saved.meta.get("save_id"))
@@ -446,6 +449,18 @@ class OrthoSkillPolicy(PreTrainedPolicy):
 
 
 # ---------------------------------------------------------------------- helpers
+def _match_routing_features(config: OrthoSkillConfig, saved: AdapterState, source: str | Path) -> None:
+    """A checkpoint's routing statistics were measured on the features its fingerprint names; every expert of one
+    bank shares them, so the checkpoint decides (an older checkpoint, without the entry, routed on the decoder's
+    input; its config.json reads as the new default)."""
+    probe = saved.meta["fingerprint"].get("routing_probe")
+    features, name = ("decoder", None) if probe is None else ("frozen", probe[0])
+    if (config.routing_features, config.routing_probe if probe is None else config.routing_probe or name) != (features, name):
+        logger.info("%s: its routing statistics are of %s: routing_features=%s, routing_probe=%s", source,
+                    "the decoder's input" if probe is None else f"the input of {name}", features, name)  # fmt: skip
+    config.routing_features, config.routing_probe = features, name
+
+
 def _cli_arg(name: str) -> str | None:
     """A ``--name=value`` of the running LeRobot command (how ``lerobot-train --resume=true`` reaches us)."""
     from lerobot.configs import parser

@@ -197,7 +197,9 @@ def test_lerobot_train_refuses_a_known_skill_and_writes_nothing(world):
 
 def test_the_routing_log_reads_decisions(world):
     policy = OrthoSkillPolicy.from_pretrained(world["ckpt"])
-    batch = next(iter(policy.adapter.decoder.parameters())).new_zeros(3, 5, policy.adapter.decoder.in_features)
+    decoder = policy.adapter.decoder
+    batch = next(iter(decoder.parameters())).new_zeros(3, 5, decoder.in_features)
+    decoder.set_routing_context(batch.new_zeros(3, 7, decoder.routing_dim))  # what the probe layer hands over
     with warnings.catch_warnings(), policy.record_routing() as log:
         policy.adapter.decoder(batch, torch.zeros(3, dtype=torch.long))
     assert len(log) == 1 and log[0].experts.tolist() == [0, 0, 0] and log[0].energies.shape == (3, 1)

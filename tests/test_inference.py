@@ -157,7 +157,10 @@ def test_export_closes_the_stage_and_info_reports_the_footprint(checkpoint, tmp_
     summary = checkpoint_summary(checkpoint)
     bank = summary["expert_bank"]
     assert bank["routing_rank"] == 16  # the affine router's default directions per skill
-    assert summary["floats_per_skill_at_inference"] == bank["d_in"] * (bank["d_out"] + bank["n_basis"] + 1 + bank["routing_rank"])
+    assert bank["routing_features"].startswith("input of model.vlm.") and bank["d_route"] > 0  # the frozen probe
+    assert summary["floats_per_skill_at_inference"] == (
+        bank["d_in"] * (bank["d_out"] + bank["n_basis"]) + bank["d_route"] * (1 + bank["routing_rank"])
+    )
     assert summary["parameters"]["routing"] == summary["floats_per_skill_at_inference"] - bank["d_in"] * bank["d_out"]
     assert summary["parameters"]["experts"] == bank["d_in"] * bank["d_out"] and summary["parameters"]["lora"] > 0
     assert main(["export", str(checkpoint), str(tmp_path / "deploy")]) == 0

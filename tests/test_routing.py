@@ -14,6 +14,8 @@ from lerobot_orthoskill.orthoskill import ROUTING_AFFINE_BASIS_KEY, ROUTING_MEAN
 from lerobot_orthoskill.routing import FeatureMoments, affine_scores
 from lerobot_orthoskill.state import AdapterState
 
+from xvla_helpers import xvla_batch
+
 DIM, ACTION, TOKENS = 16, 4, 5
 
 
@@ -205,14 +207,19 @@ def test_a_checkpoint_from_before_the_affine_rule_loads_and_keeps_the_paper_rule
     """As written before: config routing 'router', no statistics buffers, no consolidated statistics."""
     import shutil
 
-    from lerobot_orthoskill.state import STATE_TENSORS
+    from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS
     from lerobot_policy_orthoskill.modeling_orthoskill import MODEL_FILE, OrthoSkillPolicy
 
     old = tmp_path / "old"
     shutil.copytree(skill_checkpoint, old)
     config = json.loads((old / "config.json").read_text())
     config["routing"] = "router"
+    for field in ("routing_features", "routing_probe"):  # fields written since
+        config.pop(field)
     (old / "config.json").write_text(json.dumps(config))
+    state = json.loads((old / STATE_JSON).read_text())
+    state["fingerprint"].pop("routing_probe")  # states written before frozen routing features lack it
+    (old / STATE_JSON).write_text(json.dumps(state))
     for name, dropped in ((MODEL_FILE, (".routing_means", ".routing_affine_bases", ".has_routing_stats")),
                           (STATE_TENSORS, ("routing_mean", "routing_affine_basis"))):  # fmt: skip
         with safetensors.safe_open(old / name, framework="pt") as handle:
@@ -267,3 +274,141 @@ def test_the_affine_cache_follows_new_statistics_and_experts():
     with pytest.raises(RuntimeError, match="no feature statistics"):
         decoder.bind_routing_basis(index, torch.randn(ACTION, DIM))
         decoder.select_experts(x)
+
+
+# ---------------------------------------------------------------------- frozen routing features
+class StemModel(nn.Module):
+    """A frozen stem (never adapted: narrower than the adapted layers' threshold in a real base), then two adapted
+    layers and the decoder: the first adapted layer's input is a function of the stem alone."""
+
+    def __init__(self):
+        super().__init__()
+        self.stem = nn.Linear(DIM, DIM)
+        self.body = nn.Linear(DIM, DIM)
+        self.neck = nn.Linear(DIM, DIM)
+        self.head = nn.Linear(DIM, ACTION)
+
+    def forward(self, x):
+        return self.head(torch.relu(self.neck(torch.relu(self.body(torch.tanh(self.stem(x)))))))
+
+
+def _learn(adapter, model, name, inputs, targets, steps=200):
+    loss = lambda batch: (model(batch[0]) - batch[1]).square().mean()  # noqa: E731
+    batches = [(inputs[i : i + 16], targets[i : i + 16]) for i in range(0, len(inputs), 16)]
+    adapter.begin_skill(name, adapter.learn_skill_gradients("pre", batches, loss, progress=False))
+    optimizer = torch.optim.Adam(adapter.trainable_parameters().values(), lr=3e-2)
+    for step in range(steps):
+        optimizer.zero_grad()
+        loss(batches[step % len(batches)]).backward()
+        optimizer.step()
+    adapter.merge_adapters()
+    adapter.end_skill(adapter.learn_skill_gradients("post", batches, loss, progress=False))
+
+
+def test_frozen_routing_features_stay_put_when_a_later_skill_moves_the_decoders_input():
+    """Skill b retrains the adapted layers hard on inputs that overlap skill a's: the decoder's input for a's
+    frames moves, the probe's (the first adapted layer's input) does not, and a's frames still route to a."""
+    from lerobot_orthoskill.roles import LayerSpec, Role
+
+    torch.manual_seed(0)
+    model = StemModel()
+    layers = [LayerSpec("body", Role.VLM, DIM, DIM, 0.5), LayerSpec("neck", Role.ACTION_HEAD, DIM, DIM, 0.5)]
+    adapter = OrthoSkillAdapter(model, layers, "head", rank=4, n_basis=2, routing_features="frozen")
+    assert adapter.routing_probe == "body" and adapter.decoder.feature_source == "external"
+    g = torch.Generator().manual_seed(1)
+    a_in, b_in = 0.1 * torch.randn(2, 64, DIM, generator=g)  # each skill varies along its own two directions
+    a_in[:, :2] += 2.0 + 0.5 * torch.randn(64, 2, generator=g)
+    b_in[:, 2:4] += 2.0 + 0.5 * torch.randn(64, 2, generator=g)
+    _learn(adapter, model, "a", a_in, torch.randn(64, ACTION, generator=g))
+
+    seen = []
+    hook = model.body.register_forward_pre_hook(lambda module, args: seen.append(args[0].clone()))
+    decoder_in = []
+    hook2 = adapter.decoder.register_forward_hook(lambda module, args, output: decoder_in.append(args[0].clone()))
+    with torch.no_grad():
+        model(a_in)
+    hook.remove(), hook2.remove()
+    _learn(adapter, model, "b", b_in, 5 * torch.randn(64, ACTION, generator=g))
+    after, decoder_after = [], []
+    hook = get_probe(adapter).register_forward_pre_hook(lambda module, args: after.append(args[0].clone()))
+    hook2 = adapter.decoder.register_forward_hook(lambda module, args, output: decoder_after.append(args[0].clone()))
+    with torch.no_grad():
+        model(a_in)
+        routed_a = adapter.decoder.last_decision.experts
+        model(b_in)
+        routed_b = adapter.decoder.last_decision.experts
+    hook.remove(), hook2.remove()
+    assert torch.equal(after[0], seen[0])  # bit-identical: nothing upstream of the probe is trained
+    assert (decoder_after[0] - decoder_in[0]).norm() > 1e-3 * decoder_in[0].norm()  # ... while the decoder's input moved
+    assert routed_a.tolist() == [0] * 64 and routed_b.tolist() == [1] * 64
+
+
+def get_probe(adapter):
+    from lerobot_orthoskill.surgery import get_submodule
+
+    return get_submodule(adapter.model, adapter.routing_probe)
+
+
+def external_decoder(skills: int, generator: torch.Generator) -> FeatureAwareMoEDecoder:
+    """Affine statistics on external features of width DIM + 3, the decoder itself DIM wide."""
+    decoder = FeatureAwareMoEDecoder(nn.Linear(DIM, ACTION), n_basis=1, rule="affine", feature_source="external",
+                                     routing_dim=DIM + 3, affine_rank=2)  # fmt: skip
+    for skill in range(skills):
+        index = decoder.add_expert()
+        decoder.bind_routing_basis(index, torch.randn(ACTION, DIM, generator=generator))
+        moments = FeatureMoments(DIM + 3)
+        moments.add(torch.nn.functional.pad(skill_features(skill, 64, generator), (0, 3)))
+        decoder.set_routing_stats(index, *moments.affine_subspace(2))
+    return decoder
+
+
+def test_external_features_are_decided_once_per_context_and_checked():
+    g = torch.Generator().manual_seed(13)
+    decoder = external_decoder(3, g).eval()
+    with pytest.raises(RuntimeError, match="none were set"):
+        decoder(torch.randn(2, TOKENS, DIM))
+    context = torch.nn.functional.pad(torch.cat([skill_features(s, 2, g) for s in range(3)]), (0, 3))
+    context[..., 2:5] += 3.0 * torch.eye(3).repeat_interleave(2, 0)[:, None, :]
+    decoder.set_routing_context(context)
+    with decoder.record_routing() as log:
+        for _ in range(4):  # four denoising steps of one chunk, whatever the decoder's own input
+            decoder(torch.randn(6, TOKENS, DIM, generator=g))
+    assert all(d.experts.tolist() == [0, 0, 1, 1, 2, 2] for d in log)
+    decoder.set_routing_context(context.flip(0))  # the next chunk: decided anew
+    decoder(torch.randn(6, TOKENS, DIM))
+    assert decoder.last_decision.experts.tolist() == [2, 2, 1, 1, 0, 0]
+    with pytest.raises(RuntimeError, match="batch of 6"):
+        decoder(torch.randn(2, TOKENS, DIM))
+    with pytest.raises(ValueError, match="have 16 dims, the router.s statistics 19"):
+        decoder.set_routing_context(torch.randn(2, DIM))
+    compiled = torch.compile(decoder, fullgraph=True, backend="eager")
+    x = torch.randn(6, TOKENS, DIM)
+    decoder.set_routing_context(context)
+    eager = decoder(x)
+    decoder.set_routing_context(context)
+    torch.testing.assert_close(compiled(x), eager)
+
+
+def test_a_policy_routes_on_its_first_adapted_layer_once_per_chunk(skill_checkpoint, monkeypatch):
+    import lerobot_orthoskill.decoder as decoder_module
+    from lerobot_policy_orthoskill.cli import checkpoint_summary
+    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
+
+    policy = OrthoSkillPolicy.from_pretrained(skill_checkpoint)
+    adapter = policy.adapter
+    assert adapter.routing_probe == adapter.layers[0].name and policy.config.routing_features == "frozen"
+    assert adapter.decoder.routing_dim == adapter.layers[0].in_features
+    state = json.loads((skill_checkpoint / "orthoskill_state.json").read_text())
+    assert state["fingerprint"]["routing_probe"] == [adapter.routing_probe, adapter.decoder.routing_dim]
+    summary = checkpoint_summary(skill_checkpoint)
+    assert summary["expert_bank"]["routing_features"] == f"input of {adapter.routing_probe}"
+    fires, scored = [], []
+    handle = get_probe(adapter).register_forward_pre_hook(lambda module, args: fires.append(1))
+    score = decoder_module.affine_scores_from_terms
+    monkeypatch.setattr(decoder_module, "affine_scores_from_terms", lambda *a: scored.append(1) or score(*a))
+    batch = {k: v for k, v in xvla_batch(policy.base, batch_size=2).items() if k != "action"}
+    with torch.no_grad(), adapter.decoder.record_routing() as log:
+        policy.predict_action_chunk(batch)
+    handle.remove()
+    # the probe ran once (the VLM's pass), the router scored once, and every denoising step used that decision
+    assert len(fires) == 1 and len(scored) == 1 and len(log) == policy.base.config.num_denoising_steps > 1
