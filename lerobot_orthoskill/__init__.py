@@ -13,7 +13,7 @@ from .metrics import (
     forward_transfer,
     negative_backward_transfer,
 )
-from .orthoskill import DECODER_EXPERT_KEY, OrthoSkillAdapter, SkillRecord
+from .orthoskill import DECODER_EXPERT_KEY, ROUTING_FEATURES, OrthoSkillAdapter, SkillRecord
 from .roles import DEFAULT_THRESHOLDS, BudgetConfig, LayerSpec, Role, RoleMap, discover_layers
 from .routing import RULES as ROUTING_RULES
 from .routing import FeatureMoments, affine_scores
@@ -31,6 +31,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "FeatureMoments",
+    "ROUTING_FEATURES",
     "ROUTING_RULES",
     "affine_scores",
     "DECODER_EXPERT_KEY",

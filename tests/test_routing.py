@@ -412,3 +412,29 @@ def test_a_policy_routes_on_its_first_adapted_layer_once_per_chunk(skill_checkpo
     handle.remove()
     # the probe ran once (the VLM's pass), the router scored once, and every denoising step used that decision
     assert len(fires) == 1 and len(scored) == 1 and len(log) == policy.base.config.num_denoising_steps > 1
+
+
+def test_a_checkpoint_routed_on_decoder_features_keeps_them(skill_checkpoint, tmp_path):
+    """Written by the affine rule before frozen features existed: no routing_features in config.json, no probe in
+    the state's fingerprint. It loads routing on the decoder's input (what its statistics were taken on)."""
+    import shutil
+
+    from lerobot_orthoskill.state import STATE_JSON
+    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
+
+    old = tmp_path / "decoder_features"
+    shutil.copytree(skill_checkpoint, old)
+    config = json.loads((old / "config.json").read_text())
+    for field in ("routing_features", "routing_probe"):
+        config.pop(field)
+    (old / "config.json").write_text(json.dumps(config))
+    state = json.loads((old / STATE_JSON).read_text())
+    state["fingerprint"].pop("routing_probe")
+    (old / STATE_JSON).write_text(json.dumps(state))
+    policy = OrthoSkillPolicy.from_pretrained(old)
+    assert policy.config.routing_features == "decoder" and policy.adapter.routing_probe is None
+    assert policy.adapter.decoder.feature_source == "decoder" and policy.adapter.decoder.rule == "affine"
+    batch = {k: v for k, v in xvla_batch(policy.base, batch_size=2).items() if k != "action"}
+    with torch.no_grad(), policy.record_routing() as log:
+        policy.predict_action_chunk(batch)
+    assert len(log) == policy.base.config.num_denoising_steps and all(d.experts.tolist() == [0, 0] for d in log)
