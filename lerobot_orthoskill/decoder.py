@@ -157,6 +157,7 @@ class FeatureAwareMoEDecoder(nn.Module):
         self.last_decision: RoutingDecision | None = None
         self.routing_log: list[RoutingDecision] | None = None
         self._routing_cache: tuple | None = None
+        self._base_only = False
         self._context: Tensor | None = None  # external routing features (feature_source="external")
         self._context_decision: RoutingDecision | None = None
 
@@ -183,6 +184,7 @@ class FeatureAwareMoEDecoder(nn.Module):
             raise ValueError(f"routing rule must be one of {RULES}, got {rule!r}")
         self._rule = rule
         self._routing_cache = None
+        self._context_decision = None
 
     @property
     def num_experts(self) -> int:
@@ -253,6 +255,16 @@ class FeatureAwareMoEDecoder(nn.Module):
             yield
         finally:
             self._oracle = previous
+
+    @contextmanager
+    def base_only(self) -> Iterator[None]:
+        """The base decoder alone, every expert bypassed: what a new skill's decoder computes while its expert
+        is still zero (the pre-skill gradient pass takes ``G′`` there, where that skill's training starts)."""
+        previous, self._base_only = self._base_only, True
+        try:
+            yield
+        finally:
+            self._base_only = previous
 
     @contextmanager
     def record_routing(self) -> Iterator[list[RoutingDecision]]:
@@ -368,7 +380,7 @@ class FeatureAwareMoEDecoder(nn.Module):
 
     def forward(self, features: Tensor, *args, **kwargs) -> Tensor:
         output = self.base(features, *args, **kwargs)
-        if not self.experts:
+        if not self.experts or self._base_only:
             return output
         decision = self.select_experts(features)
         self.last_decision = decision

@@ -376,6 +376,10 @@ class OrthoSkillAdapter:
     ) -> dict[str, Tensor]:
         """Run the ``"pre"`` (G′) or ``"post"`` (G_k) gradient pass with :func:`accumulate_gradients`.
 
+        The ``"pre"`` pass runs with every decoder expert bypassed (:meth:`FeatureAwareMoEDecoder.base_only`): the
+        new skill's expert starts at zero, so its training starts from the base decoder's output, and ``G′`` is
+        taken there.
+
         The ``"post"`` pass of a skill with a decoder expert also measures the expert's routing statistics (the
         mean and principal directions of the decoder's input features over the same batches, for the affine
         rule) and returns them under :data:`ROUTING_MEAN_KEY` / :data:`ROUTING_AFFINE_BASIS_KEY`."""
@@ -383,7 +387,13 @@ class OrthoSkillAdapter:
         if phase not in targets:
             raise ValueError(f"phase must be 'pre' or 'post', got {phase!r}")
         params = targets[phase]()
-        if phase != "post" or self.decoder.active_expert is None:
+        if phase == "pre":
+            # G′ is the gradient where the skill's training starts: its expert is born zero, so the decoder is the
+            # base's alone there; routing the new skill's frames to an old skill's expert (what the router would
+            # do now) would take G′ at another function than the one trained
+            with self.decoder.base_only():
+                return accumulate_gradients(self.model, params, batches, loss_fn, desc="pre-skill gradients", **kwargs)
+        if self.decoder.active_expert is None:
             return accumulate_gradients(self.model, params, batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs)
         moments = FeatureMoments(self.decoder.routing_dim, device=self.decoder.routing_means.device)
         if self.routing_probe is None:

@@ -168,3 +168,25 @@ def test_frozen_decoder_adds_no_expert_and_keeps_the_decoder_exact():
     assert torch.equal(adapter.decoder(features), adapter.decoder.base(features))
     learn(model, adapter, "b", skill_data(1))  # a second skill protects the first's bases the same way
     assert [s.index for s in adapter.skills] == [None, None]
+
+
+def test_the_pre_skill_pass_takes_g_prime_where_the_new_skills_training_starts():
+    """The new skill's expert is born zero, so training starts from the base decoder alone: G′ is taken there,
+    not through whichever old expert the router would pick for the new skill's frames."""
+    from lerobot_orthoskill.gradients import accumulate_gradients
+
+    model, adapter = make()
+    learn(model, adapter, "a", skill_data(1))
+    assert adapter.decoder.experts[0].abs().sum() > 0  # the old expert changes the decoder's output
+    data = skill_data(2)
+    g_prime = adapter.learn_skill_gradients("pre", data, loss_fn(model), progress=False)
+    targets = adapter.pre_skill_targets()
+    with adapter.decoder.oracle(0):
+        through_old_expert = accumulate_gradients(model, targets, data, loss_fn(model), progress=False)
+    saved = adapter.decoder.experts[0].data.clone()
+    adapter.decoder.experts[0].data.zero_()  # what the decoder computes once the new, zero expert is active
+    at_start = accumulate_gradients(model, targets, data, loss_fn(model), progress=False)
+    adapter.decoder.experts[0].data.copy_(saved)
+    for name in targets:
+        torch.testing.assert_close(g_prime[name], at_start[name])
+    assert any(not torch.allclose(g_prime[n], through_old_expert[n]) for n in targets)
