@@ -94,7 +94,7 @@ class OrthoSkillConfig(PreTrainedConfig):
     routing_rank: int = 16
     # What the affine rule reads. "frozen" (default): the input of the first adapted layer (or of routing_probe),
     # computed by frozen modules only, so no later skill can move an old skill's routing features; read once per
-    # forward pass, one decision per chunk. On the bench's default run the decoder's input of old skills' frames
+    # pass of that layer (once per chunk when it is in the VLM). On the bench's default run the decoder's input of old skills' frames
     # moved by up to 2x its spread when a later skill trained and the router followed it (issue 13's note).
     # "decoder": the decoder's input at every denoising step (before this option; the paper rule always reads it).
     routing_features: str = "frozen"

@@ -88,7 +88,8 @@ def run(
     cfg = policy.config
     preprocessor, _ = make_xvla_pre_post_processors(cfg)
     role_map, min_dims = resolve_roles("xvla", policy)
-    adapter = OrthoSkillAdapter.from_role_map(policy, role_map, min_dims, rank=rank, n_basis=n_basis)
+    # the plugin's default router: the affine rule on the frozen features (the first adapted layer's input)
+    adapter = OrthoSkillAdapter.from_role_map(policy, role_map, min_dims, rank=rank, n_basis=n_basis, routing_features="frozen")
     action_dim = cfg.output_features["action"].shape[0]
     generator = torch.Generator().manual_seed(seed)
     held_out = {j: [make_batch(j, cfg, batch_size, generator, preprocessor) for _ in range(2)] for j in range(num_skills)}
