@@ -160,9 +160,3 @@ def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
     from gymnasium_robotics.utils import rotations
 
     return rotations.quat2mat(np.asarray(quat, dtype=float))
-
-
-def matrix_to_quat(matrix: np.ndarray) -> np.ndarray:
-    from gymnasium_robotics.utils import rotations
-
-    return rotations.mat2quat(np.asarray(matrix, dtype=float))

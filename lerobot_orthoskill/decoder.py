@@ -211,9 +211,6 @@ class FeatureAwareMoEDecoder(nn.Module):
         self._context_decision = None
         return self.num_experts - 1
 
-    def expert_gradient_target(self, index: int) -> nn.Parameter:
-        return self.experts[index]
-
     def routing_basis_for(self, expert_gradient: Tensor) -> Tensor:
         """``U`` (d_in × n_basis, float32) from an expert's accumulated gradient (torch layout ``d_out × d_in``)."""
         return routing_basis_from_gradient(input_space_gradient(expert_gradient), self.n_basis)

@@ -417,9 +417,6 @@ class OrthoSkillAdapter:
             for role, specs in layers_by_role(self.layers).items()
         }
 
-    def occupancy(self) -> float:
-        return subspace_occupancy_ratio(list(self.subspaces.values()))
-
     # ------------------------------------------------------------------ internals
     def _attach_probe(self) -> None:
         """Hook the routing probe's current module (surgery replaces it: LoRA in, merge out) so that its input
@@ -445,8 +442,3 @@ class OrthoSkillAdapter:
         adapted = [n.name for n in self.layers if isinstance(get_submodule(self.model, n.name), OrthogonalLoraLinear)]
         if adapted:
             raise RuntimeError(f"{what} needs merged layers, but {len(adapted)} still carry LoRA adapters")
-
-    @torch.no_grad()
-    def subspace_tensors(self) -> dict[str, Tensor]:
-        """Every layer's basis (float32, contiguous, on CPU) keyed by layer name, for safetensors."""
-        return {name: s.basis.detach().cpu().contiguous() for name, s in self.subspaces.items()}

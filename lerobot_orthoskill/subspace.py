@@ -158,15 +158,6 @@ class SkillSubspace:
     def copy(self) -> SkillSubspace:
         return SkillSubspace(self.dim, self.basis.clone(), list(self.skill_dims))
 
-    def to(self, device: torch.device | str) -> SkillSubspace:
-        self.basis = self.basis.to(device)
-        return self
-
-    def project_off(self, gradient: Tensor) -> Tensor:
-        """Eq. 1 / Eq. 3: ``G − M Mᵀ G`` in float32."""
-        self._check_rows(gradient)
-        return project_off(gradient, self.basis.to(gradient.device))
-
     def grow(self, gradient: Tensor, threshold: float) -> GrowthReport:
         """Add the fewest directions of ``(I − MMᵀ)G`` that reach the energy ``threshold`` (Eq. 2).
 

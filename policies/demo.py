@@ -1,9 +1,9 @@
 """``orthoskill-demo``: learn skills one after another on a small offline X-VLA, with no replay.
 
-Until the bundled MuJoCo benchmark lands this is the main job: it builds a tiny random-init LeRobot
-X-VLA (offline, CPU), makes one synthetic dataset per skill (each skill has its own instruction,
-camera tint and action trajectory, i.e. its own action distribution) and runs the OrthoSkill
-lifecycle on each in turn — pre-skill gradient pass, orthogonal LoRA + new decoder expert, training
+A one-minute tour of the lifecycle without the sim (the benchmark on the bundled MuJoCo envs is
+``orthoskill-bench``): it builds a tiny random-init LeRobot X-VLA (offline, CPU), makes one synthetic
+dataset per skill (each skill has its own instruction, camera tint and action trajectory, i.e. its own
+action distribution) and runs the OrthoSkill lifecycle on each in turn — pre-skill gradient pass, orthogonal LoRA + new decoder expert, training
 of B and the expert only, merge, post-skill pass, basis growth. After every stage it measures the
 action error of every skill learned so far on held-out samples (an offline retention matrix: row =
 after stage i, column = skill j, lower is better) and how the router assigns them, then prints SOR

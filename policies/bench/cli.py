@@ -1,6 +1,6 @@
 """``orthoskill-bench``: the continual-skill-learning benchmark on the bundled MuJoCo envs, end to end.
 
-    MUJOCO_GL=egl orthoskill-bench                      # the quick preset (2 CPU cores, ~20 min)
+    MUJOCO_GL=egl orthoskill-bench                      # the quick preset (~50 min on 2 CPU cores)
     MUJOCO_GL=egl orthoskill-bench --preset=full        # every method, three orderings (GPU recommended)
     MUJOCO_GL=egl orthoskill-bench --methods='[orthoskill,seqlora]' --stage_steps=300 --workdir=/tmp/b
 
