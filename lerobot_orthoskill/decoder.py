@@ -165,7 +165,9 @@ class FeatureAwareMoEDecoder(nn.Module):
         """The features the affine rule reads for the next decoder calls (``feature_source="external"``):
         ``(B, d_r)`` or ``(B, T, d_r)``; the choice is made at the first call and kept until the next context."""
         if features is not None and features.shape[-1] != self.routing_dim:
-            raise ValueError(f"routing features have {features.shape[-1]} dims, the router's statistics {self.routing_dim}")
+            raise ValueError(
+                f"routing features have {features.shape[-1]} dims, the router's statistics {self.routing_dim}"
+            )
         self._context = None if features is None else features.detach()
         self._context_decision = None
 
@@ -338,8 +340,10 @@ class FeatureAwareMoEDecoder(nn.Module):
                 "call: the routing probe layer did not run first (check OrthoSkillAdapter's routing_probe)"
             )
         if self._context.shape[0] != batch:
-            raise RuntimeError(f"the routing features are for a batch of {self._context.shape[0]}, the decoder got {batch}: "
-                               "the probe layer must run in the same forward pass as the decoder")  # fmt: skip
+            raise RuntimeError(
+                f"the routing features are for a batch of {self._context.shape[0]}, the decoder got {batch}: "
+                "the probe layer must run in the same forward pass as the decoder"
+            )
         return self._context.reshape(batch, -1, self.routing_dim)
 
     def _affine_cache(self, bound: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:

@@ -89,14 +89,15 @@ class OrthoSkillConfig(PreTrainedConfig):
     # argmax_i ‖x U_i‖² over the experts' gradient bases, exactly), or "oracle" (ablation; needs skill ids).
     # "router" is the name checkpoints written before the affine rule carry: it means "paper".
     routing: str = "affine"
-    # Principal directions per skill of the affine rule (capped at the decoder's input width): 16 routed held-out
+    # Principal directions per skill of the affine rule (capped at the routing features' width): 16 routed held-out
     # frames of six skills 100 % right on the tiny bench base where 3 got 95 % (benchmarks/results/routing.json).
     routing_rank: int = 16
     # What the affine rule reads. "frozen" (default): the input of the first adapted layer (or of routing_probe),
-    # computed by frozen modules only, so no later skill can move an old skill's routing features; read once per
-    # pass of that layer (once per chunk when it is in the VLM). On the bench's default run the decoder's input of old skills' frames
-    # moved by up to 2x its spread when a later skill trained and the router followed it (issue 13's note).
-    # "decoder": the decoder's input at every denoising step (before this option; the paper rule always reads it).
+    # computed by frozen modules only, so no later skill can move an old skill's routing features; read at every
+    # pass of that layer (once per chunk when it is in the VLM). On the bench's default run the decoder's input of
+    # old skills' frames moved by up to 2x its spread when a later skill trained, and the router followed it
+    # (benchmarks/results/routing_drift.json). "decoder": the decoder's input at every denoising step (the only
+    # source before this option; the paper rule always reads it).
     routing_features: str = "frozen"
     routing_probe: str | None = None  # a module name (policy.base.named_modules()); None: the first adapted layer
 
