@@ -62,7 +62,7 @@ def record(task: str, episodes: int, noise: float, spread: float, workdir: Path,
     import gymnasium as gym
 
     import lerobot_orthoskill_envs
-    from lerobot_orthoskill_envs.experts import make_expert
+    from lerobot_orthoskill_envs.experts import make_expert, noisy_execution
 
     env = gym.make(lerobot_orthoskill_envs.gym_id(task), image_size=16, obs_type="pixels_agent_pos_objects", spread=spread)
     rng = np.random.default_rng(seed + 12345)
@@ -79,10 +79,7 @@ def record(task: str, episodes: int, noise: float, spread: float, workdir: Path,
             action = expert.act(step).astype(np.float32)
             episode_states.append(observation["agent_pos"])
             episode_actions.append(action)
-            executed = action.copy()
-            if noise:
-                executed[:3] += rng.normal(0.0, noise, 3)
-            observation, _, terminated, truncated, info = env.step(executed)
+            observation, _, terminated, truncated, info = env.step(noisy_execution(action, rng, noise))
             if terminated or truncated:
                 success = bool(info["is_success"])
                 break

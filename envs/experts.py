@@ -315,6 +315,16 @@ EXPERTS = {
 }
 
 
+def noisy_execution(action: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
+    """What the env executes in a noise-injected (DART) demo: the expert's ``action`` with N(0, scale²) metres added to
+    its tcp position (a copy; the frame keeps the clean action as its label). ``scale`` 0: the action itself."""
+    if not scale:
+        return action
+    executed = action.copy()
+    executed[:3] += rng.normal(0.0, scale, 3)
+    return executed
+
+
 def make_expert(env) -> WaypointExpert:
     task = env.unwrapped.task.name
     if task not in EXPERTS:

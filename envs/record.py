@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 import lerobot_orthoskill_envs
 
 from .env import CAMERAS, state_dim
-from .experts import EXPERTS, make_expert
+from .experts import EXPERTS, make_expert, noisy_execution
 from .robot import ACTION_DIM
 from .tasks import ENV_STATE_DIM, SKILLS, TASKS, WARMUP_TASKS
 
@@ -130,11 +130,7 @@ def _record_episode(env, dataset, seed: int, action_noise: float = 0.0) -> bool:
                 "task": instruction,
             }
         )
-        executed = action
-        if action_noise:
-            executed = action.copy()
-            executed[:3] += noise.normal(0.0, action_noise, 3)
-        observation, _, terminated, truncated, info = env.step(executed)
+        observation, _, terminated, truncated, info = env.step(noisy_execution(action, noise, action_noise))
         if terminated or truncated:
             success = bool(info["is_success"])
             break
