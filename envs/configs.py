@@ -3,8 +3,8 @@
 Feature names follow LeRobot: ``observation.images.wrist``, ``observation.images.third_person``,
 ``observation.state`` (22; 38 with ``obs_type=pixels_agent_pos_objects``), optionally
 ``observation.environment_state`` (16), ``action`` (15).
-Importing this module only registers the config (cheap); the MuJoCo env package is imported by LeRobot
-when it first makes an env (``package_name``).
+Importing this module only registers the config; it does not import MuJoCo (sizes come from :mod:`.spec`), which
+LeRobot imports only when it first makes an env (``package_name``).
 """
 
 from __future__ import annotations
@@ -15,11 +15,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from .env import OBS_TYPES, state_dim
-from .robot import ACTION_DIM
-from .tasks import ENV_STATE_DIM, TASKS
-
-CAMERAS = ("wrist", "third_person")
+from .spec import CAMERAS, CONTROL_MODES, ENV_STATE_DIM, OBS_TYPES, TASK_NAMES, action_dim, state_dim
 
 
 @EnvConfig.register_subclass("orthoskill")
@@ -37,16 +33,16 @@ class OrthoSkillEnv(EnvConfig):
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.task not in TASKS:
-            raise ValueError(f"--env.task={self.task!r} is not a bundled task; choose one of {sorted(TASKS)}")
-        if self.control_mode not in ("ee", "joint"):
-            raise ValueError(f"--env.control_mode must be ee or joint, got {self.control_mode!r}")
+        if self.task not in TASK_NAMES:
+            raise ValueError(f"--env.task={self.task!r} is not a bundled task; choose one of {sorted(TASK_NAMES)}")
+        if self.control_mode not in CONTROL_MODES:
+            raise ValueError(f"--env.control_mode must be one of {CONTROL_MODES}, got {self.control_mode!r}")
         if self.obs_type not in OBS_TYPES:
             raise ValueError(f"--env.obs_type must be one of {OBS_TYPES}, got {self.obs_type!r}")
         if not 0.0 <= self.spread <= 1.0:
             raise ValueError(f"--env.spread must be in [0, 1] (share of each initial-state range), got {self.spread}")
         self.features = {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM if self.control_mode == "ee" else 13,)),
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim(self.control_mode),)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim(self.obs_type),)),
             **{f"pixels/{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)) for c in CAMERAS},
         }

@@ -27,17 +27,9 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
-from .robot import ACTION_HIGH, ACTION_LOW, STATE_DIM, ArmHand, rotation_from_6d
-from .tasks import ENV_STATE_DIM, make_task
-
-CAMERAS = ("wrist", "third_person")
-OBS_TYPES = ("pixels_agent_pos", "pixels_agent_pos_env_state", "pixels_agent_pos_objects")
-
-
-def state_dim(obs_type: str) -> int:
-    """Size of ``agent_pos`` (``observation.state``) for an observation type."""
-    return STATE_DIM + ENV_STATE_DIM if obs_type == "pixels_agent_pos_objects" else STATE_DIM
-CONTROL_MODES = ("ee", "joint")
+from .robot import ACTION_HIGH, ACTION_LOW, ArmHand, rotation_from_6d
+from .spec import CAMERAS, CONTROL_MODES, ENV_STATE_DIM, OBS_TYPES, state_dim  # noqa: F401 (CAMERAS re-exported)
+from .tasks import make_task
 
 
 class XArmHandEnv(MujocoEnv):

@@ -21,8 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .robot import ACTION_DIM
-from .tasks import ENV_STATE_DIM
+from .spec import ACTION_DIM, ENV_STATE_DIM
 
 try:  # LeRobot is a dependency of the distribution, but the envs themselves run without it
     from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature

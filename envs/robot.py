@@ -19,6 +19,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from .spec import ACTION_DIM, STATE_DIM  # noqa: F401 (re-exported: the robot's sizes)
+
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 HAND_ACTUATORS = ("thumb_rotation", "thumb_bend", "index", "middle", "ring", "pinky")
 TCP_SITE = "tcp"
@@ -27,8 +29,6 @@ POSITION_LOW = np.array([0.10, -0.45, -0.02], dtype=np.float32)
 POSITION_HIGH = np.array([0.75, 0.45, 0.60], dtype=np.float32)
 ACTION_LOW = np.concatenate([POSITION_LOW, -np.ones(6, np.float32), np.zeros(6, np.float32)])
 ACTION_HIGH = np.concatenate([POSITION_HIGH, np.ones(6, np.float32), np.ones(6, np.float32)])
-ACTION_DIM = 15
-STATE_DIM = 7 + 6 + 3 + 6
 
 #: The tool pointing straight down (palm toward -y): tool x = world x, tool z = world -z.
 DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])

@@ -16,9 +16,9 @@ import mujoco
 import numpy as np
 
 from .robot import quat_to_matrix
+from .spec import ENV_STATE_DIM, EPISODE_LIMITS, INSTRUCTIONS, SKILLS, WARMUP_TASKS, check_task  # noqa: F401 (re-exported)
 
 SCENES = Path(__file__).parent / "assets" / "scenes"
-ENV_STATE_DIM = 16
 
 
 @dataclass
@@ -95,8 +95,8 @@ def _separated_xy(task, rng, low, high, min_distance, count=2, tries=20_000):
 @dataclass
 class Reach(Task):
     name: str = "reach"
-    instruction: str = "reach the green target"
-    max_steps: int = 40
+    instruction: str = INSTRUCTIONS["reach"]
+    max_steps: int = EPISODE_LIMITS["reach"]
     objects: tuple[str, ...] = ("world",)
 
     def reset(self, model, data, rng):
@@ -116,8 +116,8 @@ class Reach(Task):
 @dataclass
 class Touch(Task):
     name: str = "touch"
-    instruction: str = "touch the orange block with the fingers"
-    max_steps: int = 50
+    instruction: str = INSTRUCTIONS["touch"]
+    max_steps: int = EPISODE_LIMITS["touch"]
     objects: tuple[str, ...] = ("block",)
 
     def reset(self, model, data, rng):
@@ -138,8 +138,8 @@ class Press(Task):
     """Press the red button, then the blue one, with the fingers open (closure ≤ 0.3)."""
 
     name: str = "press"
-    instruction: str = "press two buttons in sequence red then blue"
-    max_steps: int = 80
+    instruction: str = INSTRUCTIONS["press"]
+    max_steps: int = EPISODE_LIMITS["press"]
     objects: tuple[str, ...] = ("button_a", "button_b")
     pressed_depth: float = 0.005
     max_closure: float = 0.3
@@ -174,8 +174,8 @@ class Push(Task):
     """Push the tripod until its centre is over the sponge."""
 
     name: str = "push"
-    instruction: str = "push tripod onto sponge"
-    max_steps: int = 100
+    instruction: str = INSTRUCTIONS["push"]
+    max_steps: int = EPISODE_LIMITS["push"]
     objects: tuple[str, ...] = ("tripod", "sponge")
 
     def reset(self, model, data, rng):
@@ -197,8 +197,8 @@ class Pick(Task):
     """Put the apple on the plate (resting on it, released)."""
 
     name: str = "pick"
-    instruction: str = "pick up apple and place it on plate"
-    max_steps: int = 130
+    instruction: str = INSTRUCTIONS["pick"]
+    max_steps: int = EPISODE_LIMITS["pick"]
     objects: tuple[str, ...] = ("apple", "plate")
 
     def reset(self, model, data, rng):
@@ -219,8 +219,8 @@ class Flip(Task):
     """Stand the cup (lying on its side) upright."""
 
     name: str = "flip"
-    instruction: str = "flip the cup upright"
-    max_steps: int = 130
+    instruction: str = INSTRUCTIONS["flip"]
+    max_steps: int = EPISODE_LIMITS["flip"]
     objects: tuple[str, ...] = ("cup",)
 
     def reset(self, model, data, rng):
@@ -248,8 +248,8 @@ class Lift(Pick):
     """Warm-up: grasp the apple and hold it up (pick's scene; no carrying, no placing)."""
 
     name: str = "lift"
-    instruction: str = "lift the apple"
-    max_steps: int = 60
+    instruction: str = INSTRUCTIONS["lift"]
+    max_steps: int = EPISODE_LIMITS["lift"]
     lift_height: float = 0.12
 
     @property
@@ -265,8 +265,8 @@ class Tap(Press):
     """Warm-up: press the blue button alone, fingers open (press's scene; no sequence)."""
 
     name: str = "tap"
-    instruction: str = "tap the blue button"
-    max_steps: int = 40
+    instruction: str = INSTRUCTIONS["tap"]
+    max_steps: int = EPISODE_LIMITS["tap"]
 
     @property
     def scene(self) -> Path:
@@ -283,15 +283,12 @@ class Tap(Press):
 
 
 TASKS: dict[str, type[Task]] = {t.name: t for t in (Flip, Pick, Push, Press, Reach, Touch, Lift, Tap)}  # type: ignore[misc]
-SKILLS = ("flip", "pick", "push", "press")
-#: What a base is warmed up on before continual learning: none of the four skills, but the motions they are made
-#: of (reaching, touching, grasping and lifting, pressing a button), as a pretrained VLA would know them.
-WARMUP_TASKS = ("reach", "touch", "lift", "tap")
+if set(TASKS) != set(EPISODE_LIMITS):  # the env ids are registered from spec.py, before this module is imported
+    raise RuntimeError(f"spec.EPISODE_LIMITS lists {sorted(EPISODE_LIMITS)} but the tasks are {sorted(TASKS)}")
 
 
 def make_task(name: str, spread: float = 1.0) -> Task:
-    if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; the bundled tasks are {sorted(TASKS)}")
+    check_task(name)
     if not 0.0 <= spread <= 1.0:
         raise ValueError(f"spread must be in [0, 1] (the share of each initial-state range used), got {spread}")
     return TASKS[name](spread=spread)

@@ -21,7 +21,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from lerobot_policy_orthoskill.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
+from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
 
 FAST = ["--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0", "--batch_size=4",
         "--steps=40", "--save_freq=20", "--log_freq=20"]  # fmt: skip

@@ -69,8 +69,10 @@ def accumulate_gradients(
     desc: str = "accumulating gradients",
     progress: bool = True,
     reduce: bool = True,
+    squared: bool = False,
 ) -> dict[str, Tensor]:
-    """Mean gradient of ``loss_fn(batch)`` w.r.t. each of ``params`` over ``batches``.
+    """Mean gradient of ``loss_fn(batch)`` w.r.t. each of ``params`` over ``batches``; with ``squared``, the mean of
+    each batch gradient's elementwise square instead (the diagonal empirical Fisher that EWC weighs by).
 
     Returns float32 tensors shaped like the parameters (torch layout). ``eval_mode`` runs the model
     in eval mode (no dropout) so the subspace estimate is not blurred by dropout noise; the model's
@@ -84,7 +86,8 @@ def accumulate_gradients(
     by_param = {id(p): name for name, p in params.items()}
 
     def fold(param: Tensor) -> None:
-        sums[by_param[id(param)]].add_(param.grad.detach().to(torch.float32))
+        grad = param.grad.detach().to(torch.float32)
+        sums[by_param[id(param)]].add_(grad.square() if squared else grad)
         param.grad = None
 
     was_training = model.training

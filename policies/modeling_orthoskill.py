@@ -74,7 +74,7 @@ class _Stage:
     data: StageData | None
     steps: int = 0
     # Wall seconds of this run's bookkeeping (gradient passes, SVDs) and of its training loop, recorded in the
-    # skill's metadata so the cost of the method is visible per checkpoint (benchmarks/bookkeeping.py reads it).
+    # skill's metadata so the cost of the method is visible per checkpoint (benchmarks/perf/bookkeeping.py reads it).
     timing: dict[str, float] = field(default_factory=dict)
     first_step_at: float | None = None
     last_step_at: float | None = None

@@ -15,7 +15,7 @@ over all of them, so both passes see the same frames.
 Reading the frames (LeRobot's dataset ``__getitem__``) costs more than the forward/backward on small models, so
 the passes keep what they read (``grad_cache_mb``): the post-skill pass at each save reuses the pre-skill pass's
 frames. ``grad_num_workers`` reads them with dataloader workers instead of in-process; on the 2-core machines this
-was measured on, starting the workers cost more than they saved (benchmarks/bookkeeping.py), so it is 0 by default.
+was measured on, starting the workers cost more than they saved (benchmarks/perf/bookkeeping.py), so it is 0 by default.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ IMAGE_KEY = "observation.images.wrist"
 
 @pytest.fixture(scope="session")
 def tokenizer_dir(tmp_path_factory):
-    from lerobot_policy_orthoskill.tiny_bases import write_word_tokenizer
+    from orthoskill_bench.fixtures.tiny_bases import write_word_tokenizer
 
     return write_word_tokenizer(tmp_path_factory.mktemp("tokenizer"))
 
@@ -25,7 +25,7 @@ def tiny_xvla(tokenizer_dir):
     """A fresh random-init tiny XVLAPolicy (seeded, eval mode)."""
     from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
 
-    from lerobot_policy_orthoskill.tiny_bases import tiny_xvla_config
+    from orthoskill_bench.fixtures.tiny_bases import tiny_xvla_config
 
     torch.manual_seed(0)
     return XVLAPolicy(tiny_xvla_config(tokenizer_dir)).eval()

@@ -1,0 +1,69 @@
+"""What the benchmark scripts share: the two X-VLA sizes they measure, interleaved timing and an atomic JSON write."""
+
+from __future__ import annotations
+
+import json
+import statistics
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+#: The base the tests and the quick benchmark use (~0.39 M parameters), and a mid-size one (~14.4 M): an 8× wider
+#: action head with 4 blocks and a wider Florence text side.
+SIZES: dict[str, dict[str, Any]] = {"tiny": {}, "mid": {"hidden_size": 512, "depth": 4, "num_heads": 8}}
+
+
+def build_xvla(size: str, workdir: Path):
+    """A random-init LeRobot X-VLA of the given size (its tokenizer written under ``workdir``), in eval mode."""
+    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, tiny_florence_config
+
+    overrides = dict(SIZES[size])
+    if size == "mid":
+        overrides["florence_config"] = tiny_florence_config(text_dim=256, vision_dim=64)
+    return build_tiny_xvla(workdir, seed=0, **overrides).eval()
+
+
+def start_stage(skill: str, meta, base: Path | None = None, previous: Path | None = None, **config):
+    """The policy's real stage path in-process: the first skill from ``base`` (``config``: OrthoSkillConfig fields),
+    a later one from the ``previous`` skill checkpoint, as ``lerobot-train --policy.path`` starts it."""
+    from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
+    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
+
+    if previous is None:
+        return OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base), skill=skill, **config), dataset_meta=meta)
+    stage_config = OrthoSkillConfig.from_pretrained(previous)
+    stage_config.skill = skill
+    return OrthoSkillPolicy.from_pretrained(previous, config=stage_config, dataset_meta=meta, resume=False)
+
+
+def write_json(path: Path, payload: Any) -> None:
+    """Write ``payload`` to ``path`` whole or not at all, and say where."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(payload, indent=2))
+    tmp.replace(path)
+    print(f"wrote {path}")
+
+
+def interleaved_timings(
+    calls: dict[str, Callable[[], float]], reps: int, warmup: int = 2, progress: str | None = None
+) -> dict[str, list[float]]:
+    """Seconds of each call, ``reps`` times after ``warmup`` untimed rounds; each ``calls[name]()`` returns its own
+    seconds. The calls alternate which goes first, so neither always runs on the other's warm caches. ``progress``:
+    a progress bar's label (none without one)."""
+    from tqdm.auto import tqdm
+
+    names = list(calls)
+    times: dict[str, list[float]] = {name: [] for name in names}
+    for rep in tqdm(range(warmup + reps), desc=progress, leave=False, disable=progress is None):
+        for name in names if rep % 2 == 0 else names[::-1]:
+            seconds = calls[name]()
+            if rep >= warmup:
+                times[name].append(seconds)
+    return times
+
+
+def paired_ratio(numerator: list[float], denominator: list[float]) -> float:
+    """Median of the per-pair ratios: the machine's speed drifts by more than the effect (±20 % between minutes on
+    the 2-core machine), and both calls of a pair ran under the same conditions."""
+    return statistics.median(n / d for n, d in zip(numerator, denominator, strict=True))

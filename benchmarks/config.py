@@ -1,0 +1,231 @@
+"""``orthoskill-bench`` configuration: a draccus dataclass like LeRobot's, with two presets.
+
+Fields left at ``None`` take the preset's value (``--preset=quick`` by default), so
+``orthoskill-bench --preset=full --stage_steps=5000`` changes one thing of a preset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from lerobot_orthoskill_envs.tasks import SKILLS, WARMUP_TASKS
+
+from .methods import METHODS, resolve
+
+#: Three orderings of the four skills for ``full`` (the paper's real-world order first; the others put a
+#: different skill first and last, as the paper's three simulated orderings do for its three skills).
+ORDERINGS = (("flip", "pick", "push", "press"), ("press", "push", "pick", "flip"), ("pick", "flip", "press", "push"))
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # The CPU default, sized from the learnability study (docs/results/learnability/) for one cold run on 2 CPU
+    # cores, recording included: every baseline of the paper's main table, one ordering, 20 rollouts per cell.
+    "quick": {
+        "orderings": [list(ORDERINGS[0])],
+        "methods": ["orthoskill", "keeplora", "seqlora", "inclora", "ewc", "olora", "peft_osf", "joint", "single", "base"],
+        "obs_type": "pixels_agent_pos_objects",
+        "spread": 0.5,
+        # DART demos (learnability study, third pass): LoRA 600 steps, press 10 → 20 of 20, pick 3 → 6 of 20
+        "action_noise": 0.01,
+        "image_size": 32,
+        "episodes": 50,
+        "heldout_episodes": 3,
+        "warmup_episodes": 50,
+        "warmup_steps": 3000,
+        "warmup_lr": 1e-3,
+        "stage_steps": 400,
+        "batch_size": 16,
+        "lr": 1e-2,  # LoRA learns faster at 1e-2 than at 3e-3 on all four skills (learnability study, second pass)
+        "chunk_size": 10,
+        "n_action_steps": 5,
+        "lora_rank": 8,
+        "n_basis": 3,
+        "eval_rollouts": 20,
+        "heldout_frames": 48,
+        "grad_max_batches": 16,
+    },
+    # CI's run of the main job: every code path of the default (all its methods, two skills) in a few minutes on
+    # 2 CPU cores; its numbers mean nothing (a handful of demos, steps and rollouts).
+    "smoke": {
+        "orderings": [["press", "push"]],
+        "methods": None,  # the default's (filled in below)
+        "obs_type": "pixels_agent_pos_objects",
+        "spread": 0.5,
+        "action_noise": 0.01,
+        "image_size": 32,
+        "episodes": 3,
+        "heldout_episodes": 1,
+        "warmup_episodes": 2,
+        "warmup_steps": 20,
+        "warmup_lr": 1e-3,
+        "stage_steps": 10,
+        "batch_size": 4,
+        "lr": 1e-3,
+        "chunk_size": 10,
+        "n_action_steps": 5,
+        "lora_rank": 4,
+        "n_basis": 3,
+        "eval_rollouts": 2,
+        "heldout_frames": 8,
+        "grad_max_batches": 2,
+    },
+    # Every method, the three orderings, more data, steps and rollouts: hours on CPU, a GPU recommended.
+    "full": {
+        "orderings": [list(o) for o in ORDERINGS],
+        "methods": sorted(METHODS),
+        "obs_type": "pixels_agent_pos_objects",
+        "spread": 1.0,
+        "action_noise": 0.01,
+        "image_size": 64,
+        "episodes": 50,
+        "heldout_episodes": 10,
+        "warmup_episodes": 50,
+        "warmup_steps": 5000,
+        "warmup_lr": 1e-3,
+        "stage_steps": 3000,
+        "batch_size": 16,
+        "lr": 3e-3,
+        "chunk_size": 10,
+        "n_action_steps": 5,
+        "lora_rank": 16,
+        "n_basis": 3,
+        "eval_rollouts": 20,
+        "heldout_frames": 256,
+        "grad_max_batches": 64,
+    },
+}
+
+PRESETS["smoke"]["methods"] = list(PRESETS["quick"]["methods"])
+
+
+@dataclass
+class BenchConfig:
+    preset: str = "quick"
+    # Everything the run writes (datasets, checkpoints, evaluations) goes under here, keyed by config hashes,
+    # so a killed run continues where it stopped and a changed setting reruns only what it affects.
+    workdir: Path = Path("outputs/orthoskill-bench")
+    # Where report.md and the plots go (default: <workdir>/report).
+    report_dir: Path | None = None
+    methods: list[str] | None = None
+    orderings: list[list[str]] | None = None
+    # "pixels_agent_pos_objects": both cameras + proprio with the object poses appended (X-VLA reads only
+    # observation.state); "pixels_agent_pos": both cameras + proprio only.
+    obs_type: str | None = None
+    image_size: int | None = None
+    # share of each skill's initial-state ranges used, about their centres (the envs' --env.spread); warm-up
+    # tasks always use their full ranges
+    spread: float | None = None
+    episodes: int | None = None  # training demos per skill
+    # DART: the skills' demos are recorded executing the expert's action plus this Gaussian tcp-position noise (m),
+    # labelled with the clean action (orthoskill-record --action-noise); the warm-up demos are plain
+    action_noise: float | None = None
+    heldout_episodes: int | None = None  # held-out demos per skill (offline retention matrix)
+    warmup_tasks: list[str] | None = None  # what the base is warmed up on (default: every bundled warm-up task)
+    warmup_episodes: int | None = None  # demos per warm-up task
+    warmup_steps: int | None = None
+    warmup_lr: float | None = None  # peak learning rate of the warm-up (the stages use --lr)
+    stage_steps: int | None = None  # lerobot-train steps per skill (joint: K × this)
+    batch_size: int | None = None
+    lr: float | None = None
+    chunk_size: int | None = None  # the base's action chunk (steps predicted per call)
+    n_action_steps: int | None = None  # steps of each chunk executed before the next call
+    lora_rank: int | None = None
+    n_basis: int | None = None
+    eval_rollouts: int | None = None  # sim episodes per (stage, skill)
+    heldout_frames: int | None = None
+    grad_max_batches: int | None = None  # orthoskill's gradient passes
+    seed: int = 0
+    eval_seed: int = 100_000  # first sim seed of the evaluation (disjoint from the demo seeds)
+    device: str = "cpu"
+    rerun: bool = True  # also write a rerun recording of sample rollouts
+    num_workers: int = 1  # lerobot-train dataloader workers per stage
+    jobs: int = 2  # method chains trained at the same time (each stage is its own lerobot-train process)
+    # torch threads of each lerobot-train stage and of the evaluations: part of the settings (not taken from the
+    # machine) so that a result depends on the settings alone; jobs × threads ≈ the machine's cores
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        for key, value in PRESETS[self.preset].items():
+            if getattr(self, key) is None:
+                setattr(self, key, value)
+        resolve(self.methods)
+        if self.warmup_tasks is None:
+            self.warmup_tasks = list(WARMUP_TASKS)
+        unknown = [t for t in self.warmup_tasks if t not in WARMUP_TASKS]
+        if unknown or not self.warmup_tasks:
+            raise ValueError(f"--warmup_tasks must list warm-up tasks from {list(WARMUP_TASKS)}, got {self.warmup_tasks}")
+        if not self.orderings:
+            raise ValueError("--orderings needs at least one skill ordering")
+        for ordering in self.orderings:
+            unknown = [s for s in ordering if s not in SKILLS]
+            if unknown or len(set(ordering)) != len(ordering) or not ordering:
+                raise ValueError(f"ordering {ordering} must list distinct skills from {list(SKILLS)}")
+        if len({frozenset(o) for o in self.orderings}) != 1:
+            raise ValueError("every ordering must contain the same skills (they are averaged over)")
+        if not 0.0 <= self.action_noise < 0.05:
+            raise ValueError(f"--action_noise is a tcp position noise in metres, in [0, 0.05); got {self.action_noise}")
+        if not 0.0 < self.spread <= 1.0:
+            raise ValueError(f"--spread must be in (0, 1] (share of each skill's initial-state ranges), got {self.spread}")
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(f"--n_action_steps ({self.n_action_steps}) cannot exceed --chunk_size ({self.chunk_size})")
+        if self.obs_type not in ("pixels_agent_pos_objects", "pixels_agent_pos"):
+            raise ValueError(f"--obs_type must be pixels_agent_pos_objects or pixels_agent_pos, got {self.obs_type!r}")
+        positive = ("threads", "jobs", "image_size", "episodes", "heldout_episodes", "warmup_episodes", "warmup_steps", "stage_steps",
+                    "batch_size", "chunk_size", "n_action_steps", "lora_rank", "n_basis", "eval_rollouts", "heldout_frames", "grad_max_batches")  # fmt: skip
+        bad = [k for k in positive if getattr(self, k) <= 0]
+        if bad:
+            raise ValueError(f"these settings must be positive: {bad}")
+        # absolute: the saved base config and every stage's arguments hold paths under it
+        self.workdir = Path(self.workdir).resolve()
+        if self.report_dir is None:
+            self.report_dir = self.workdir / "report"
+
+    @property
+    def skills(self) -> list[str]:
+        return list(self.orderings[0])
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        return {k: str(v) if isinstance(v, Path) else v for k, v in data.items()}
+
+
+def config_hash(payload: Any) -> str:
+    """A short stable hash of a JSON-able payload (cache keys)."""
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def data_key(cfg: BenchConfig, with_spread: bool = True) -> dict[str, Any]:
+    """What the skills' demos depend on (``with_spread=False``: their layout only, what the base's key needs)."""
+    spread = {"spread": cfg.spread} if with_spread and cfg.spread != 1.0 else {}  # (full ranges: the older key)
+    if with_spread and cfg.action_noise:  # (no noise: the older key)
+        spread["action_noise"] = cfg.action_noise
+    return {"v": 1, **spread, "obs_type": cfg.obs_type, "image_size": cfg.image_size, "episodes": cfg.episodes,
+            "heldout": cfg.heldout_episodes, "seed": cfg.seed, "skills": sorted(cfg.skills)}  # fmt: skip
+
+
+def warmup_data_key(cfg: BenchConfig) -> dict[str, Any]:
+    """What the warm-up demos depend on."""
+    return {"v": 2, "tasks": list(cfg.warmup_tasks), "obs_type": cfg.obs_type, "image_size": cfg.image_size,
+            "episodes": cfg.warmup_episodes, "seed": cfg.seed}  # fmt: skip
+
+
+def base_key(cfg: BenchConfig) -> dict[str, Any]:
+    # the warm base never sees the skills' demos (their spread does not change it); the rest of their key stays
+    # in it because the base's input features follow their layout
+    from orthoskill_bench.fixtures.tiny_bases import TOKENIZER_WORDS
+
+    return {"v": 3, "vocabulary": config_hash(TOKENIZER_WORDS), "data": data_key(cfg, with_spread=False), "warmup_data": warmup_data_key(cfg), "chunk": cfg.chunk_size, "n_action_steps": cfg.n_action_steps, "steps": cfg.warmup_steps, "batch": cfg.batch_size, "lr": cfg.warmup_lr, "seed": cfg.seed,
+            "threads": cfg.threads}
+
+
+def training_key(cfg: BenchConfig) -> dict[str, Any]:
+    """What every stage of every method shares."""
+    return {"base": base_key(cfg), "steps": cfg.stage_steps, "batch": cfg.batch_size, "lr": cfg.lr,
+            "rank": cfg.lora_rank, "n_basis": cfg.n_basis, "grad_max_batches": cfg.grad_max_batches, "seed": cfg.seed,
+            "threads": cfg.threads}  # fmt: skip
+

@@ -1,0 +1,102 @@
+"""What each learned skill adds to a checkpoint: parameters and bytes, against the method's formula
+``d_h·(d_a + n_basis) + d_r·(1 + r)`` (one decoder expert ``d_a × d_h``, the paper router's basis ``d_h × n_basis``, the
+affine router's mean ``d_r`` and ``r = routing_rank`` principal directions ``d_r × r`` of its routing features, ``d_r``
+wide: the probe layer's input, as wide as the VLM's hidden size on X-VLA), with the subspace
+bases ``M`` reported apart (training-time state), on a tiny and a mid-size LeRobot X-VLA.
+
+    python -m orthoskill_bench.perf.footprint --out benchmarks/results/footprint.json
+
+Skills are learned in this process through the policy's real lifecycle (pre-skill pass, adapters, save with the
+post-skill consolidation, reload for the next skill), on small synthetic LeRobotDatasets, with no training steps:
+what a skill adds does not depend on how long it trained. After each skill the checkpoint is exported closed
+(``orthoskill export``: LoRA merged, nothing open) and its files are counted against the bare base's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import tempfile
+from pathlib import Path
+
+from orthoskill_bench.common import SIZES, build_xvla, start_stage, write_json
+from safetensors import safe_open
+
+SKILLS = ("flip", "pick", "push")
+
+
+def tensor_floats(path: Path, prefix: str = "") -> int:
+    with safe_open(str(path), framework="pt") as handle:
+        total = 0
+        for key in handle.keys():  # noqa: SIM118
+            if key.startswith(prefix):
+                shape = handle.get_slice(key).get_shape()
+                n = 1
+                for d in shape:
+                    n *= d
+                total += n
+        return total
+
+
+def measure(size: str, workdir: Path, n_basis: int) -> dict:
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot_policy_orthoskill.cli import export_checkpoint
+    from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset, write_xvla_base
+
+    base = write_xvla_base(build_xvla(size, workdir), workdir / "base")
+    base_floats = tensor_floats(base / "model.safetensors")
+    base_bytes = (base / "model.safetensors").stat().st_size
+    previous, rows = None, []
+    for k, skill in enumerate(SKILLS, start=1):
+        write_skill_dataset(workdir / skill, skill, episodes=2, frames=12)
+        meta = LeRobotDatasetMetadata(f"orthoskill/{skill}", root=workdir / skill)
+        policy = start_stage(skill, meta, base, previous, lora_rank=4, n_basis=n_basis, grad_max_batches=2, device="cpu")
+        decoder = policy.adapter.decoder
+        d_h, d_a, rank, d_r = decoder.in_features, decoder.out_features, decoder.affine_rank, decoder.routing_dim
+        trained = workdir / f"stage{k}"
+        policy.save_pretrained(trained)
+        for file in base.iterdir():
+            if file.name.startswith(("policy_preprocessor", "policy_postprocessor")):
+                (trained / file.name).write_bytes(file.read_bytes())
+        closed = export_checkpoint(trained, workdir / f"closed{k}")
+        model = closed / "model.safetensors"
+        rows.append({
+            "skills": k, "d_h": d_h, "d_a": d_a, "n_basis": n_basis, "routing_rank": rank, "d_route": d_r,
+            "formula_floats_per_skill": d_h * (d_a + n_basis) + d_r * (1 + rank),
+            "added_floats": tensor_floats(model) - base_floats, "added_bytes": model.stat().st_size - base_bytes,
+            "expert_floats": sum(tensor_floats(model, p) for p in ("base.model.transformer.action_decoder.experts.",)),
+            "subspace_basis_floats": tensor_floats(closed / "orthoskill_state.safetensors", "subspace/"),
+            "state_file_bytes": (closed / "orthoskill_state.safetensors").stat().st_size,
+        })  # fmt: skip
+        previous = trained
+    for before, after in zip([None, *rows[:-1]], rows, strict=True):
+        after["added_floats_this_skill"] = after["added_floats"] - (before["added_floats"] if before else 0)
+        after["added_bytes_this_skill"] = after["added_bytes"] - (before["added_bytes"] if before else 0)
+        after["basis_floats_this_skill"] = after["subspace_basis_floats"] - (before["subspace_basis_floats"] if before else 0)
+    return {"size": size, "base_floats": base_floats, "base_bytes": base_bytes, "rows": rows}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sizes", nargs="*", default=list(SIZES), choices=list(SIZES))
+    parser.add_argument("--n-basis", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/footprint.json"))
+    args = parser.parse_args(argv)
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in args.sizes:
+            results.append(measure(size, Path(tmp) / size, args.n_basis))
+    for result in results:
+        for row in result["rows"]:
+            extra = row["added_floats_this_skill"] - row["formula_floats_per_skill"]
+            print(f"{result['size']:>5} skill {row['skills']}: +{row['added_floats_this_skill']:,} floats "
+                  f"(formula d_h·(d_a + n_basis) + d_r·(1 + r) = {row['d_h']}·({row['d_a']} + {row['n_basis']}) + "
+                  f"{row['d_route']}·(1 + {row['routing_rank']}) = "
+                  f"{row["formula_floats_per_skill"]:,}; +{extra}: the two routing flags, bools), +{row['added_bytes_this_skill']:,} bytes; "
+                  f"total {row['added_floats'] / result['base_floats']:.3%} of the base; subspace bases "
+                  f"+{row['basis_floats_this_skill']:,} floats (training-time state)")  # fmt: skip
+    write_json(args.out, {"machine": platform.machine(), "results": results})
+
+
+if __name__ == "__main__":
+    main()

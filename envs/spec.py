@@ -1,0 +1,85 @@
+"""What LeRobot and the policy need to know about the bundled envs, without importing MuJoCo.
+
+The plugin registers the ``orthoskill`` env type and its robot's normalization steps on import, and every
+``lerobot-*`` command imports the plugin: those modules read their sizes and names from here, so a policy-only
+install (no ``[sim]`` extra) imports and trains without MuJoCo. The simulation modules (``robot``, ``tasks``,
+``env``) take their constants from here too, so the two cannot drift apart.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+#: ``observation.state`` of the robot alone: 7 arm joints, 6 hand closures, tcp position (3) and rotation (6D).
+STATE_DIM = 7 + 6 + 3 + 6
+#: ``observation.environment_state``: two object poses (position 3 + quaternion 4 each) and 2 task-specific values.
+ENV_STATE_DIM = 16
+#: Action in ``ee`` control: tcp position (3), rotation (6D), hand closures (6).
+ACTION_DIM = 15
+#: Action in ``joint`` control: the seven arm joint targets and the six hand closures.
+JOINT_ACTION_DIM = 13
+CAMERAS = ("wrist", "third_person")
+
+
+class ObsType(StrEnum):
+    """What an observation holds (see :mod:`lerobot_orthoskill_envs.env`)."""
+
+    PIXELS_AGENT_POS = "pixels_agent_pos"
+    PIXELS_AGENT_POS_ENV_STATE = "pixels_agent_pos_env_state"
+    PIXELS_AGENT_POS_OBJECTS = "pixels_agent_pos_objects"
+
+
+class ControlMode(StrEnum):
+    """How an action drives the robot: an end-effector pose (through IK) or joint targets."""
+
+    EE = "ee"
+    JOINT = "joint"
+
+
+OBS_TYPES = tuple(o.value for o in ObsType)
+CONTROL_MODES = tuple(c.value for c in ControlMode)
+
+#: Episode limit (env steps at 10 Hz) of every bundled task: the four skills, then the warm-ups.
+EPISODE_LIMITS: dict[str, int] = {
+    "flip": 130,
+    "pick": 130,
+    "push": 100,
+    "press": 80,
+    "reach": 40,
+    "touch": 50,
+    "lift": 60,
+    "tap": 40,
+}
+#: The language instruction of every bundled task (``task`` in its datasets, ``task_description`` in its env).
+INSTRUCTIONS: dict[str, str] = {
+    "flip": "flip the cup upright",
+    "pick": "pick up apple and place it on plate",
+    "push": "push tripod onto sponge",
+    "press": "press two buttons in sequence red then blue",
+    "reach": "reach the green target",
+    "touch": "touch the orange block with the fingers",
+    "lift": "lift the apple",
+    "tap": "tap the blue button",
+}
+SKILLS = ("flip", "pick", "push", "press")
+#: What a base is warmed up on before continual learning: none of the four skills, but the motions they are made
+#: of (reaching, touching, grasping and lifting, pressing a button), as a pretrained VLA would know them.
+WARMUP_TASKS = ("reach", "touch", "lift", "tap")
+TASK_NAMES = tuple(EPISODE_LIMITS)
+
+
+def state_dim(obs_type: str) -> int:
+    """Size of ``agent_pos`` (``observation.state``) for an observation type."""
+    return STATE_DIM + ENV_STATE_DIM if ObsType(obs_type) is ObsType.PIXELS_AGENT_POS_OBJECTS else STATE_DIM
+
+
+def action_dim(control_mode: str) -> int:
+    """Size of the action for a control mode."""
+    return ACTION_DIM if ControlMode(control_mode) is ControlMode.EE else JOINT_ACTION_DIM
+
+
+def check_task(name: str) -> str:
+    """``name`` if it is a bundled task, else a ValueError that lists them."""
+    if name not in EPISODE_LIMITS:
+        raise ValueError(f"unknown task {name!r}; the bundled tasks are {sorted(EPISODE_LIMITS)}")
+    return name

@@ -1,0 +1,180 @@
+"""Two continual stages through the real ``lerobot-train`` CLI, on a tiny X-VLA and two tiny datasets.
+
+The module's fixture runs: stage 1 (flip, from ``--policy.base_path``), stage 2 (pick, from the
+stage-1 checkpoint), a resume of stage 1 from its mid-stage checkpoint, and the same resume with the
+plain X-VLA base (LeRobot's own resume, the reference for exactness).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+from lerobot_orthoskill.lora import OrthogonalLoraLinear
+from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
+from lerobot_policy_orthoskill.stage import StageData
+from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
+from train_cli import ORTHOSKILL, copy_checkpoint_for_resume, dataset_args, last_checkpoint, run_train, state, weights
+
+STAGE_STEPS = 40
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("continual")
+    base = write_xvla_base(build_tiny_xvla(root), root / "base")
+    for skill in ("flip", "pick"):
+        write_skill_dataset(root / "data" / skill, skill, episodes=4, frames=16)
+    data = root / "data"
+    out = root / "out"
+    steps = [f"--steps={STAGE_STEPS}", f"--save_freq={STAGE_STEPS // 2}"]
+    stage1 = run_train(
+        "--policy.type=orthoskill", f"--policy.base_path={base}", "--policy.skill=flip", *ORTHOSKILL,
+        *dataset_args(data, "flip"), f"--output_dir={out / 'flip'}", *steps,
+    )  # fmt: skip
+    stage2 = run_train(
+        f"--policy.path={last_checkpoint(out / 'flip')}", "--policy.skill=pick",
+        *dataset_args(data, "pick"), f"--output_dir={out / 'pick'}", *steps,
+    )  # fmt: skip
+    half = f"{STAGE_STEPS // 2:06d}"
+    resumed = run_train("--resume=true", f"--config_path={copy_checkpoint_for_resume(out / 'flip', half, out / 'flip_resumed')}",
+                        f"--output_dir={out / 'flip_resumed'}")  # fmt: skip
+    # LeRobot's own resume of the plain base on the same data: the exactness reference.
+    run_train(f"--policy.path={base}", "--policy.optimizer_lr=1e-3", *dataset_args(data, "flip"), f"--output_dir={out / 'xvla'}", *steps)
+    run_train("--resume=true", f"--config_path={copy_checkpoint_for_resume(out / 'xvla', half, out / 'xvla_resumed')}",
+              f"--output_dir={out / 'xvla_resumed'}")  # fmt: skip
+    return {"root": root, "base": base, "data": data, "out": out, "half": half,
+            "logs": {"stage1": stage1.stderr, "stage2": stage2.stderr, "resumed": resumed.stderr}}  # fmt: skip
+
+
+def _meta(runs, skill):
+    return LeRobotDatasetMetadata(f"orthoskill/{skill}", root=runs["data"] / skill)
+
+
+def _batches(policy, runs, skill, n=4):
+    stage = StageData(policy.config, _meta(runs, skill))
+    return list(stage.batches(shard=False))[:n]
+
+
+def _decoder_inputs(policy, batches):
+    """The action head's output features (the decoder's input) on each batch, same noise for every model."""
+    seen = []
+    handle = policy.adapter.decoder.register_forward_pre_hook(lambda _m, args: seen.append(args[0].detach().clone()))
+    try:
+        with torch.no_grad():
+            for i, batch in enumerate(batches):
+                torch.manual_seed(i)
+                policy.base.forward(batch)
+    finally:
+        handle.remove()
+    return torch.cat([x.flatten(0, -2) for x in seen])
+
+
+def test_each_stage_leaves_a_consolidated_skill_checkpoint(runs):
+    flip, pick = last_checkpoint(runs["out"] / "flip"), last_checkpoint(runs["out"] / "pick")
+    s1, s2 = state(flip), state(pick)
+    assert s1["skills"] == [] and s1["stage"]["skill"] == "flip" and s1["stage"]["steps"] == STAGE_STEPS
+    assert [r["name"] for r in s2["skills"]] == ["flip"] and s2["stage"]["skill"] == "pick"
+    record = s2["skills"][0]
+    assert record["metadata"]["dataset"]["repo_id"] == "orthoskill/flip" and record["metadata"]["steps"] == STAGE_STEPS
+    assert record["added_dims_by_role"]["vlm"] > 0 and record["added_dims_by_role"]["action_head"] > 0
+    # the run's bookkeeping cost is on record: both gradient passes, the SVDs and the training loop it is set against
+    timing = record["metadata"]["timing_s"]
+    assert set(timing) == {"pre_gradient_pass", "pre_svd", "post_gradient_pass", "post_svd", "training_loop"}
+    assert all(v > 0 for v in timing.values()) and record["metadata"]["post_skill_passes"] >= 1
+    assert 0 < record["sor_by_role"]["vlm"] < 1 and 0 < record["sor_by_role"]["action_head"] < 1
+    for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "orthoskill_state.safetensors"):
+        assert (pick / name).is_file()
+    # Loaded for inference the stage is closed: merged, both skills routable, nothing trainable.
+    policy = OrthoSkillPolicy.from_pretrained(pick)
+    assert [r.name for r in policy.adapter.skills] == ["flip", "pick"] and not policy.adapter.in_skill
+    assert bool(policy.adapter.decoder.has_routing_basis.all())
+    assert not any(isinstance(m, OrthogonalLoraLinear) for m in policy.modules())
+    assert "pre-skill gradient pass" in runs["logs"]["stage2"]
+
+
+def test_stage_one_expert_is_bit_identical_after_stage_two(runs):
+    w1 = weights(last_checkpoint(runs["out"] / "flip"))
+    w2 = weights(last_checkpoint(runs["out"] / "pick"))
+    key = next(k for k in w1 if k.endswith("experts.0"))
+    assert torch.equal(w1[key], w2[key])
+    assert not torch.equal(w2[key.replace("experts.0", "experts.1")], torch.zeros_like(w2[key.replace("experts.0", "experts.1")]))
+
+
+def test_old_skill_features_drift_far_less_than_with_sequential_lora(runs):
+    after_flip = OrthoSkillPolicy.from_pretrained(last_checkpoint(runs["out"] / "flip"))
+    after_pick = OrthoSkillPolicy.from_pretrained(last_checkpoint(runs["out"] / "pick"))
+    flip_batches = _batches(after_flip, runs, "flip")
+    reference = _decoder_inputs(after_flip, flip_batches)
+    ortho_drift = (_decoder_inputs(after_pick, flip_batches) - reference).norm() / reference.norm()
+
+    # Plain sequential LoRA from the same stage-1 model, same layers, rank, lr and steps on pick's data.
+    from peft import LoraConfig, inject_adapter_in_model
+
+    seq = copy.deepcopy(after_flip)
+    targets = [spec.name for spec in seq.adapter.layers]
+    inject_adapter_in_model(LoraConfig(r=4, lora_alpha=4, target_modules=targets, lora_dropout=0.0), seq.base)
+    params = [p for n, p in seq.base.named_parameters() if "lora_" in n]
+    assert params and all(p.requires_grad for p in params)
+    optimizer = torch.optim.AdamW(params, lr=1e-3, weight_decay=0.0)
+    pick_batches = _batches(seq, runs, "pick", n=32)
+    seq.train()
+    torch.manual_seed(0)
+    for step in range(STAGE_STEPS):
+        loss, _ = seq.base.forward(pick_batches[step % len(pick_batches)])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    seq.eval()
+    seq_drift = (_decoder_inputs(seq, flip_batches) - reference).norm() / reference.norm()
+    assert seq_drift > 0.02, f"the baseline barely trained (drift {seq_drift:.4f}); the comparison would be void"
+    assert ortho_drift < 0.25 * seq_drift, f"orthoskill drift {ortho_drift:.4f} vs sequential LoRA {seq_drift:.4f}"
+
+
+def test_router_sends_each_skill_to_its_own_expert(runs):
+    policy = OrthoSkillPolicy.from_pretrained(last_checkpoint(runs["out"] / "pick"))
+    for expert, skill in enumerate(("flip", "pick")):
+        decisions = []
+        with policy.record_routing() as log:
+            for batch in _batches(policy, runs, skill):
+                policy.predict_action_chunk({k: v for k, v in batch.items() if k != "action"})
+        decisions = torch.cat([d.experts for d in log])
+        share = (decisions == expert).float().mean().item()
+        assert share >= 0.9, f"{skill}: only {share:.0%} of decoder calls routed to expert {expert}"
+
+
+def test_checkpoint_reloads_and_predicts_the_same_actions(runs, tmp_path):
+    policy = OrthoSkillPolicy.from_pretrained(last_checkpoint(runs["out"] / "pick"))
+    batch = {k: v for k, v in _batches(policy, runs, "flip", n=1)[0].items() if k != "action"}
+    torch.manual_seed(0)
+    expected = policy.predict_action_chunk(batch)
+    policy.save_pretrained(tmp_path / "again")
+    reloaded = OrthoSkillPolicy.from_pretrained(tmp_path / "again")
+    torch.manual_seed(0)
+    assert torch.equal(reloaded.predict_action_chunk(batch), expected)
+
+
+def test_resume_continues_the_stage_as_exactly_as_lerobot_resumes_its_own_policies(runs):
+    out, half = runs["out"], runs["half"]
+    log = runs["logs"]["resumed"]
+    assert "resuming skill 'flip'" in log and "pre-skill gradient pass" not in log
+    mid = weights(out / "flip" / "checkpoints" / half / "pretrained_model")
+    resumed = weights(last_checkpoint(out / "flip_resumed"))
+    straight = weights(last_checkpoint(out / "flip"))
+    lora_a = [k for k in mid if "lora_A" in k]
+    assert lora_a and all(torch.equal(mid[k], resumed[k]) for k in lora_a), "resume changed A"
+    assert state(last_checkpoint(out / "flip_resumed"))["stage"]["steps"] == STAGE_STEPS
+
+    def gap(a, b):
+        return max((a[k].float() - b[k].float()).abs().max().item() for k in a)
+
+    moved = gap(straight, mid)
+    ours = gap(resumed, straight)
+    # LeRobot restores the RNG before it builds the dataloader iterator, which draws from it, so no
+    # resume of a flow-matching policy (noise sampled in forward) is bit-exact; ours must be no worse.
+    lerobot = gap(weights(last_checkpoint(out / "xvla_resumed")), weights(last_checkpoint(out / "xvla")))
+    assert moved > 0
+    assert ours <= max(2 * lerobot, 1e-6), f"resume gap {ours:.2e} vs LeRobot's own {lerobot:.2e} (training moved {moved:.2e})"
