@@ -53,7 +53,9 @@ def main(argv: list[str] | None = None) -> int:
         from .evaluate import env_config
 
         final = Path(chains[0]["stages"][-1]["checkpoint"])
-        extras["latency"] = inference_latency(final, base, env_config(cfg.skills[0], cfg.image_size, cfg.obs_type, cfg.spread))
+        extras["latency"] = inference_latency(
+            final, base, env_config(cfg.skills[0], cfg.image_size, cfg.obs_type, cfg.spread)
+        )
         extras["latency_skills"] = len(chains[0]["ordering"])
         if cfg.rerun:
             record_rollouts(final, chains[0]["ordering"], cfg, cfg.report_dir / "rollouts.rrd")
@@ -64,8 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{'method':<36}{'Final SR':>10}{'NBT':>8}{'final FVU':>12}{'FVU rise':>10}")
     for entry in summary["methods"].values():
         if "metrics" in entry:
-            print(f"{entry['label']:<36}{entry['metrics']['final_sr']['mean']:>10.0%}{entry['metrics']['nbt']['mean']:>8.2f}"
-                  f"{entry['retention']['final_fvu']['mean']:>12.4g}{entry['retention']['mean_increase']['mean']:>10.4g}")  # fmt: skip
+            print(
+                f"{entry['label']:<36}{entry['metrics']['final_sr']['mean']:>10.0%}{entry['metrics']['nbt']['mean']:>8.2f}"
+                f"{entry['retention']['final_fvu']['mean']:>12.4g}{entry['retention']['mean_increase']['mean']:>10.4g}"
+            )
         else:
             print(f"{entry['label']:<36}{entry['final_sr']:>10.0%}{'—':>8}{entry['final_fvu']:>12.4g}{'—':>10}")
     print("\n".join(extras["notes"]))

@@ -25,7 +25,18 @@ PRESETS: dict[str, dict[str, Any]] = {
     # cores, recording included: every baseline of the paper's main table, one ordering, 20 rollouts per cell.
     "quick": {
         "orderings": [list(ORDERINGS[0])],
-        "methods": ["orthoskill", "keeplora", "seqlora", "inclora", "ewc", "olora", "peft_osf", "joint", "single", "base"],
+        "methods": [
+            "orthoskill",
+            "keeplora",
+            "seqlora",
+            "inclora",
+            "ewc",
+            "olora",
+            "peft_osf",
+            "joint",
+            "single",
+            "base",
+        ],
         "obs_type": "pixels_agent_pos_objects",
         "spread": 0.5,
         # DART demos (learnability study, third pass): LoRA 600 steps, press 10 → 20 of 20, pick 3 → 6 of 20
@@ -158,7 +169,9 @@ class BenchConfig:
             self.warmup_tasks = list(WARMUP_TASKS)
         unknown = [t for t in self.warmup_tasks if t not in WARMUP_TASKS]
         if unknown or not self.warmup_tasks:
-            raise ValueError(f"--warmup_tasks must list warm-up tasks from {list(WARMUP_TASKS)}, got {self.warmup_tasks}")
+            raise ValueError(
+                f"--warmup_tasks must list warm-up tasks from {list(WARMUP_TASKS)}, got {self.warmup_tasks}"
+            )
         if not self.orderings:
             raise ValueError("--orderings needs at least one skill ordering")
         for ordering in self.orderings:
@@ -170,13 +183,31 @@ class BenchConfig:
         if not 0.0 <= self.action_noise < 0.05:
             raise ValueError(f"--action_noise is a tcp position noise in metres, in [0, 0.05); got {self.action_noise}")
         if not 0.0 < self.spread <= 1.0:
-            raise ValueError(f"--spread must be in (0, 1] (share of each skill's initial-state ranges), got {self.spread}")
+            raise ValueError(
+                f"--spread must be in (0, 1] (share of each skill's initial-state ranges), got {self.spread}"
+            )
         if self.n_action_steps > self.chunk_size:
             raise ValueError(f"--n_action_steps ({self.n_action_steps}) cannot exceed --chunk_size ({self.chunk_size})")
         if self.obs_type not in ("pixels_agent_pos_objects", "pixels_agent_pos"):
             raise ValueError(f"--obs_type must be pixels_agent_pos_objects or pixels_agent_pos, got {self.obs_type!r}")
-        positive = ("threads", "jobs", "image_size", "episodes", "heldout_episodes", "warmup_episodes", "warmup_steps", "stage_steps",
-                    "batch_size", "chunk_size", "n_action_steps", "lora_rank", "n_basis", "eval_rollouts", "heldout_frames", "grad_max_batches")  # fmt: skip
+        positive = (
+            "threads",
+            "jobs",
+            "image_size",
+            "episodes",
+            "heldout_episodes",
+            "warmup_episodes",
+            "warmup_steps",
+            "stage_steps",
+            "batch_size",
+            "chunk_size",
+            "n_action_steps",
+            "lora_rank",
+            "n_basis",
+            "eval_rollouts",
+            "heldout_frames",
+            "grad_max_batches",
+        )
         bad = [k for k in positive if getattr(self, k) <= 0]
         if bad:
             raise ValueError(f"these settings must be positive: {bad}")
@@ -204,14 +235,28 @@ def data_key(cfg: BenchConfig, with_spread: bool = True) -> dict[str, Any]:
     spread = {"spread": cfg.spread} if with_spread and cfg.spread != 1.0 else {}  # (full ranges: the older key)
     if with_spread and cfg.action_noise:  # (no noise: the older key)
         spread["action_noise"] = cfg.action_noise
-    return {"v": 1, **spread, "obs_type": cfg.obs_type, "image_size": cfg.image_size, "episodes": cfg.episodes,
-            "heldout": cfg.heldout_episodes, "seed": cfg.seed, "skills": sorted(cfg.skills)}  # fmt: skip
+    return {
+        "v": 1,
+        **spread,
+        "obs_type": cfg.obs_type,
+        "image_size": cfg.image_size,
+        "episodes": cfg.episodes,
+        "heldout": cfg.heldout_episodes,
+        "seed": cfg.seed,
+        "skills": sorted(cfg.skills),
+    }
 
 
 def warmup_data_key(cfg: BenchConfig) -> dict[str, Any]:
     """What the warm-up demos depend on."""
-    return {"v": 2, "tasks": list(cfg.warmup_tasks), "obs_type": cfg.obs_type, "image_size": cfg.image_size,
-            "episodes": cfg.warmup_episodes, "seed": cfg.seed}  # fmt: skip
+    return {
+        "v": 2,
+        "tasks": list(cfg.warmup_tasks),
+        "obs_type": cfg.obs_type,
+        "image_size": cfg.image_size,
+        "episodes": cfg.warmup_episodes,
+        "seed": cfg.seed,
+    }
 
 
 def base_key(cfg: BenchConfig) -> dict[str, Any]:
@@ -219,13 +264,31 @@ def base_key(cfg: BenchConfig) -> dict[str, Any]:
     # in it because the base's input features follow their layout
     from orthoskill_bench.fixtures.tiny_bases import TOKENIZER_WORDS
 
-    return {"v": 3, "vocabulary": config_hash(TOKENIZER_WORDS), "data": data_key(cfg, with_spread=False), "warmup_data": warmup_data_key(cfg), "chunk": cfg.chunk_size, "n_action_steps": cfg.n_action_steps, "steps": cfg.warmup_steps, "batch": cfg.batch_size, "lr": cfg.warmup_lr, "seed": cfg.seed,
-            "threads": cfg.threads}
+    return {
+        "v": 3,
+        "vocabulary": config_hash(TOKENIZER_WORDS),
+        "data": data_key(cfg, with_spread=False),
+        "warmup_data": warmup_data_key(cfg),
+        "chunk": cfg.chunk_size,
+        "n_action_steps": cfg.n_action_steps,
+        "steps": cfg.warmup_steps,
+        "batch": cfg.batch_size,
+        "lr": cfg.warmup_lr,
+        "seed": cfg.seed,
+        "threads": cfg.threads,
+    }
 
 
 def training_key(cfg: BenchConfig) -> dict[str, Any]:
     """What every stage of every method shares."""
-    return {"base": base_key(cfg), "steps": cfg.stage_steps, "batch": cfg.batch_size, "lr": cfg.lr,
-            "rank": cfg.lora_rank, "n_basis": cfg.n_basis, "grad_max_batches": cfg.grad_max_batches, "seed": cfg.seed,
-            "threads": cfg.threads}  # fmt: skip
-
+    return {
+        "base": base_key(cfg),
+        "steps": cfg.stage_steps,
+        "batch": cfg.batch_size,
+        "lr": cfg.lr,
+        "rank": cfg.lora_rank,
+        "n_basis": cfg.n_basis,
+        "grad_max_batches": cfg.grad_max_batches,
+        "seed": cfg.seed,
+        "threads": cfg.threads,
+    }

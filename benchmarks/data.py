@@ -43,23 +43,48 @@ def _fresh(path: Path) -> Path:
     return partial
 
 
-def _record_skill(folder: Path, skill: str, episodes: int, heldout: int, image_size: int, seed: int, obs_type: str,
-                  spread: float, action_noise: float = 0.0) -> None:  # fmt: skip
+def _record_skill(
+    folder: Path,
+    skill: str,
+    episodes: int,
+    heldout: int,
+    image_size: int,
+    seed: int,
+    obs_type: str,
+    spread: float,
+    action_noise: float = 0.0,
+) -> None:
     """Record one skill's demos and split them into ``train`` / ``heldout`` (run in a worker process)."""
     from lerobot.datasets.dataset_tools import split_dataset
+
     from lerobot_orthoskill_envs.record import record_dataset
 
     partial = _fresh(folder)
-    recorded = record_dataset(partial / "all", f"orthoskill/{skill}", [skill], episodes + heldout, image_size, seed,
-                              obs_type=obs_type, progress=False, spread=spread, action_noise=action_noise)  # fmt: skip
-    split_dataset(recorded, {"train": list(range(episodes)), "heldout": list(range(episodes, episodes + heldout))},
-                  output_dir=partial)  # fmt: skip
+    recorded = record_dataset(
+        partial / "all",
+        f"orthoskill/{skill}",
+        [skill],
+        episodes + heldout,
+        image_size,
+        seed,
+        obs_type=obs_type,
+        progress=False,
+        spread=spread,
+        action_noise=action_noise,
+    )
+    split_dataset(
+        recorded,
+        {"train": list(range(episodes)), "heldout": list(range(episodes, episodes + heldout))},
+        output_dir=partial,
+    )
     shutil.rmtree(partial / "all")
     shutil.rmtree(folder, ignore_errors=True)
     partial.rename(folder)
 
 
-def _record_warmup(root: Path, repo_id: str, tasks: list[str], episodes: int, image_size: int, seed: int, obs_type: str) -> None:
+def _record_warmup(
+    root: Path, repo_id: str, tasks: list[str], episodes: int, image_size: int, seed: int, obs_type: str
+) -> None:
     from lerobot_orthoskill_envs.record import record_dataset
 
     partial = _fresh(root)
@@ -75,8 +100,10 @@ def _one_thread() -> None:
 
 def bench_data(cfg: BenchConfig) -> BenchData:
     """Where the demos of ``cfg`` live (recorded or not)."""
-    return BenchData(cfg.workdir / "data" / config_hash(data_key(cfg)),
-                     cfg.workdir / "data" / f"warmup_{config_hash(warmup_data_key(cfg))}")  # fmt: skip
+    return BenchData(
+        cfg.workdir / "data" / config_hash(data_key(cfg)),
+        cfg.workdir / "data" / f"warmup_{config_hash(warmup_data_key(cfg))}",
+    )
 
 
 def prepare_data(cfg: BenchConfig, progress: bool = True, part: str = "all", workers: int | None = None) -> BenchData:
@@ -94,15 +121,45 @@ def prepare_data(cfg: BenchConfig, progress: bool = True, part: str = "all", wor
         raise ValueError(f"part must be warmup, skills or all, got {part!r}")
     data = bench_data(cfg)
     data.root.mkdir(parents=True, exist_ok=True)
-    obs_type = "pixels_agent_pos_objects" if cfg.obs_type == "pixels_agent_pos_objects" else "pixels_agent_pos_env_state"
+    obs_type = (
+        "pixels_agent_pos_objects" if cfg.obs_type == "pixels_agent_pos_objects" else "pixels_agent_pos_env_state"
+    )
     work = []
     if part != "warmup":
-        work += [(_record_skill, (data.root / s, s, cfg.episodes, cfg.heldout_episodes, cfg.image_size, cfg.seed, obs_type,
-                                  cfg.spread, cfg.action_noise)) for s in cfg.skills
-                 if not ((data.root / s / "train").exists() and (data.root / s / "heldout").exists())]  # fmt: skip
+        work += [
+            (
+                _record_skill,
+                (
+                    data.root / s,
+                    s,
+                    cfg.episodes,
+                    cfg.heldout_episodes,
+                    cfg.image_size,
+                    cfg.seed,
+                    obs_type,
+                    cfg.spread,
+                    cfg.action_noise,
+                ),
+            )
+            for s in cfg.skills
+            if not ((data.root / s / "train").exists() and (data.root / s / "heldout").exists())
+        ]
     repo_id, root = data.warmup
     if part != "skills" and not root.exists():
-        work.append((_record_warmup, (root, repo_id, list(cfg.warmup_tasks), cfg.warmup_episodes, cfg.image_size, cfg.seed + 50_000, obs_type)))
+        work.append(
+            (
+                _record_warmup,
+                (
+                    root,
+                    repo_id,
+                    list(cfg.warmup_tasks),
+                    cfg.warmup_episodes,
+                    cfg.image_size,
+                    cfg.seed + 50_000,
+                    obs_type,
+                ),
+            )
+        )
     if work:
         workers = max(1, min(workers or cfg.jobs, len(work)))
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_one_thread) as pool:

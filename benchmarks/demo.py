@@ -89,10 +89,14 @@ def run(
     preprocessor, _ = make_xvla_pre_post_processors(cfg)
     role_map, min_dims = resolve_roles("xvla", policy)
     # the plugin's default router: the affine rule on the frozen features (the first adapted layer's input)
-    adapter = OrthoSkillAdapter.from_role_map(policy, role_map, min_dims, rank=rank, n_basis=n_basis, routing_features="frozen")
+    adapter = OrthoSkillAdapter.from_role_map(
+        policy, role_map, min_dims, rank=rank, n_basis=n_basis, routing_features="frozen"
+    )
     action_dim = cfg.output_features["action"].shape[0]
     generator = torch.Generator().manual_seed(seed)
-    held_out = {j: [make_batch(j, cfg, batch_size, generator, preprocessor) for _ in range(2)] for j in range(num_skills)}
+    held_out = {
+        j: [make_batch(j, cfg, batch_size, generator, preprocessor) for _ in range(2)] for j in range(num_skills)
+    }
 
     def loss_fn(batch):
         return policy.forward(batch)[0]
@@ -130,7 +134,9 @@ def run(
 
 def format_report(result: dict) -> str:
     names = result["skills"]
-    lines = ["Offline retention matrix: action MSE on held-out samples (row: after stage, column: skill; lower is better)"]
+    lines = [
+        "Offline retention matrix: action MSE on held-out samples (row: after stage, column: skill; lower is better)"
+    ]
     lines.append("stage        " + "".join(f"{n:>10}" for n in names))
     for i, row in enumerate(result["action_mse"]):
         lines.append(f"{i + 1}: {names[i]:<9}" + "".join(f"{v:>10.4f}" if v == v else f"{'—':>10}" for v in row))
@@ -148,7 +154,9 @@ def format_report(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--steps", type=int, default=300, help="training steps per skill (default 300)")
     parser.add_argument("--skills", type=int, default=3, help="number of skills, 1-4 (default 3)")
     parser.add_argument("--seed", type=int, default=0)
@@ -163,7 +171,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.steps <= 0 or args.batch_size <= 0:
         parser.error("--steps and --batch-size must be positive")
     with tempfile.TemporaryDirectory() as workdir:
-        result = run(args.steps, args.skills, args.seed, args.batch_size, args.rank, args.lr, args.n_basis, Path(workdir))
+        result = run(
+            args.steps, args.skills, args.seed, args.batch_size, args.rank, args.lr, args.n_basis, Path(workdir)
+        )
     print(format_report(result))
     if args.json is not None:
         tmp = args.json.with_suffix(args.json.suffix + ".tmp")

@@ -57,8 +57,14 @@ def episodes_for(episode_tasks: Iterable[tuple[int, Sequence[str]]], group: str)
     return sorted(index for index, tasks in episode_tasks if any(_normalize(t) in wanted for t in tasks))
 
 
-def stage_commands(ordering: Sequence[str], dataset: str, base: str, episodes: dict[str, list[int]], out: str = "out/libero",
-                   steps: int = 40_000) -> list[str]:  # fmt: skip
+def stage_commands(
+    ordering: Sequence[str],
+    dataset: str,
+    base: str,
+    episodes: dict[str, list[int]],
+    out: str = "out/libero",
+    steps: int = 40_000,
+) -> list[str]:
     """The ``lerobot-train`` commands of one ordering (paper Table 5 settings: batch 16, peak lr 5e-5, 1000
     warm-up steps, cosine, LoRA rank 64; ε_VLM 0.99 / ε_Head 0.9999 are the policy type's defaults)."""
     commands, previous = [], None
@@ -87,13 +93,17 @@ def main(argv: list[str] | None = None) -> int:
     episodes = {group: episodes_for(pairs, group) for group in SKILL_GROUPS}
     empty = [g for g, e in episodes.items() if not e]
     if empty:
-        raise SystemExit(f"{args.dataset} has no episodes of {empty}: it must contain the LIBERO-90 tasks of the paper's Table 6")
+        raise SystemExit(
+            f"{args.dataset} has no episodes of {empty}: it must contain the LIBERO-90 tasks of the paper's Table 6"
+        )
     for ordering in ORDERINGS:
         print(f"# ordering {' -> '.join(ordering)}")
         print("\n".join(stage_commands(ordering, args.dataset, args.base, episodes)))
     print(f"# after each stage, evaluate every learned group's tasks ({ROLLOUTS_PER_TASK} rollouts each) with e.g.")
-    print("# lerobot-eval --policy.path=<stage checkpoint> --env.type=libero --env.task=libero_90 "
-          f"--eval.n_episodes={ROLLOUTS_PER_TASK} --env.task_ids=[<the group's task ids in libero_90>]")
+    print(
+        "# lerobot-eval --policy.path=<stage checkpoint> --env.type=libero --env.task=libero_90 "
+        f"--eval.n_episodes={ROLLOUTS_PER_TASK} --env.task_ids=[<the group's task ids in libero_90>]"
+    )
     return 0
 
 

@@ -26,7 +26,11 @@ import torch
 from safetensors.torch import load_file, save_file
 
 STATE_FILE = "regularizer.safetensors"
-ENV_KIND, ENV_STATE, ENV_LAMBDA = "ORTHOSKILL_BENCH_REGULARIZER", "ORTHOSKILL_BENCH_REGULARIZER_STATE", "ORTHOSKILL_BENCH_REGULARIZER_LAMBDA"
+ENV_KIND, ENV_STATE, ENV_LAMBDA = (
+    "ORTHOSKILL_BENCH_REGULARIZER",
+    "ORTHOSKILL_BENCH_REGULARIZER_STATE",
+    "ORTHOSKILL_BENCH_REGULARIZER_LAMBDA",
+)
 
 
 def lora_key(name: str) -> str:
@@ -79,7 +83,9 @@ def olora_state(previous: dict[str, torch.Tensor], checkpoint: Path) -> dict[str
     return state
 
 
-def ewc_state(previous: dict[str, torch.Tensor], policy: torch.nn.Module, batches, seed: int = 0) -> dict[str, torch.Tensor]:
+def ewc_state(
+    previous: dict[str, torch.Tensor], policy: torch.nn.Module, batches, seed: int = 0
+) -> dict[str, torch.Tensor]:
     """EWC after a stage: add this skill's diagonal empirical Fisher (squared loss gradients of the LoRA
     parameters, averaged over ``batches``, already preprocessed) and move the anchor to the current values."""
     from lerobot_orthoskill.gradients import accumulate_gradients
@@ -93,8 +99,17 @@ def ewc_state(previous: dict[str, torch.Tensor], policy: torch.nn.Module, batche
 
     with torch.random.fork_rng():
         # train mode, as the stage's own training steps ran
-        fisher = accumulate_gradients(policy, params, batches, loss, eval_mode=False, squared=True,
-                                      desc="EWC Fisher", progress=False, reduce=False)  # fmt: skip
+        fisher = accumulate_gradients(
+            policy,
+            params,
+            batches,
+            loss,
+            eval_mode=False,
+            squared=True,
+            desc="EWC Fisher",
+            progress=False,
+            reduce=False,
+        )
     state = {}
     for key, p in params.items():
         past = previous.get(f"fisher/{key}")

@@ -38,6 +38,7 @@ def _write_json(path: Path, payload: Any) -> None:
 
 def base_features(cfg: BenchConfig):
     from lerobot.configs import FeatureType, PolicyFeature
+
     from lerobot_orthoskill_envs.env import state_dim
 
     image = PolicyFeature(FeatureType.VISUAL, (3, cfg.image_size, cfg.image_size))
@@ -56,14 +57,24 @@ def prepare_base(cfg: BenchConfig, data: BenchData) -> Path:
     folder = cfg.workdir / "base" / config_hash(base_key(cfg))
     init = folder / "init"
     if not (init / "config.json").exists():
-        policy = build_tiny_xvla(folder, seed=cfg.seed, input_features=base_features(cfg), action_dim=15,
-                                 chunk_size=cfg.chunk_size, n_action_steps=cfg.n_action_steps, max_state_dim=64)  # fmt: skip
+        policy = build_tiny_xvla(
+            folder,
+            seed=cfg.seed,
+            input_features=base_features(cfg),
+            action_dim=15,
+            chunk_size=cfg.chunk_size,
+            n_action_steps=cfg.n_action_steps,
+            max_state_dim=64,
+        )
         partial = init.with_name(".init.partial")
         # X-VLA's LeRobot defaults normalize nothing (IDENTITY): the bundled robot's fixed normalization is
         # added to the pipelines instead of per-dataset statistics, which lerobot-train would swap at every stage
         write_xvla_base(policy, partial, embodiment_normalization=True)
         partial.rename(init)
-    args = [f"--policy.path={init}", *common_args(cfg, data.warmup, folder / "warmup" / "run", cfg.warmup_steps, cfg.warmup_lr)]
+    args = [
+        f"--policy.path={init}",
+        *common_args(cfg, data.warmup, folder / "warmup" / "run", cfg.warmup_steps, cfg.warmup_lr),
+    ]
     record = train_stage(folder / "warmup", args, cfg.threads)
     return Path(record["checkpoint"])
 
@@ -73,8 +84,14 @@ def eval_key(cfg: BenchConfig) -> dict[str, Any]:
     return {"v": 3, "rollouts": cfg.eval_rollouts, "seed": cfg.eval_seed, "frames": cfg.heldout_frames}
 
 
-def evaluate_checkpoint(cfg: BenchConfig, checkpoint: Path, skills: list[str], data: BenchData, cache: Path,
-                        oracle_experts: dict[str, int] | None = None) -> dict[str, Any]:  # fmt: skip
+def evaluate_checkpoint(
+    cfg: BenchConfig,
+    checkpoint: Path,
+    skills: list[str],
+    data: BenchData,
+    cache: Path,
+    oracle_experts: dict[str, int] | None = None,
+) -> dict[str, Any]:
     """Sim success and held-out action error of ``checkpoint`` on each of ``skills`` (and, with
     ``oracle_experts``, sim success with the router replaced by the given expert per skill)."""
     from .evaluate import heldout_action_error, sim_success
@@ -86,16 +103,21 @@ def evaluate_checkpoint(cfg: BenchConfig, checkpoint: Path, skills: list[str], d
     common = {"image_size": cfg.image_size, "obs_type": cfg.obs_type, "device": cfg.device, "spread": cfg.spread}
     for skill in skills:
         if skill not in result["sim"]:
-            result["sim"][skill] = sim_success(checkpoint, skill, rollouts=cfg.eval_rollouts, start_seed=cfg.eval_seed, **common)
+            result["sim"][skill] = sim_success(
+                checkpoint, skill, rollouts=cfg.eval_rollouts, start_seed=cfg.eval_seed, **common
+            )
             _write_json(cache, result)
         if skill not in result["heldout_fvu"]:
             repo_id, root = data.heldout(skill)
-            result["heldout_fvu"][skill] = heldout_action_error(checkpoint, root, repo_id, task=skill, frames=cfg.heldout_frames, **common)
+            result["heldout_fvu"][skill] = heldout_action_error(
+                checkpoint, root, repo_id, task=skill, frames=cfg.heldout_frames, **common
+            )
             _write_json(cache, result)
     for skill, expert in (oracle_experts or {}).items():
         if skill not in result["oracle"]:
-            result["oracle"][skill] = sim_success(checkpoint, skill, rollouts=cfg.eval_rollouts, start_seed=cfg.eval_seed,
-                                                  oracle_expert=expert, **common)  # fmt: skip
+            result["oracle"][skill] = sim_success(
+                checkpoint, skill, rollouts=cfg.eval_rollouts, start_seed=cfg.eval_seed, oracle_expert=expert, **common
+            )
             _write_json(cache, result)
     return result
 
@@ -109,8 +131,9 @@ def _worker_start(threads: int) -> None:
     Pipeline.preload()
 
 
-def update_regularizer(cfg: BenchConfig, data: BenchData, kind: str, past: Path | None, checkpoint: Path, skill: str,
-                       out: Path) -> None:  # fmt: skip
+def update_regularizer(
+    cfg: BenchConfig, data: BenchData, kind: str, past: Path | None, checkpoint: Path, skill: str, out: Path
+) -> None:
     """Write the EWC / O-LoRA state after a stage (the next stage's penalty reads it)."""
     previous = regularizers.read_state(past)
     if kind == "olora":
@@ -165,8 +188,11 @@ class Pipeline:
             extra_env = None
             if method.regularizer:
                 past = folder / f"{i}_{ordering[i - 1]}" / regularizers.STATE_FILE if i else None
-                extra_env = {regularizers.ENV_KIND: method.regularizer, regularizers.ENV_STATE: str(past or ""),
-                             regularizers.ENV_LAMBDA: str(method.reg_lambda)}  # fmt: skip
+                extra_env = {
+                    regularizers.ENV_KIND: method.regularizer,
+                    regularizers.ENV_STATE: str(past or ""),
+                    regularizers.ENV_LAMBDA: str(method.reg_lambda),
+                }
             shared = i == 0 and method.family == "peft" and method.peft_type == "LORA"
             if shared:
                 record, evaluation = self.lora_from_base(skill)
@@ -175,15 +201,32 @@ class Pipeline:
                 record = train_stage(stage, args, self.threads_per_job(), extra_env)
             checkpoint = Path(record["checkpoint"])
             if method.regularizer and not (stage / regularizers.STATE_FILE).exists():
-                self.in_worker(update_regularizer, cfg, data, method.regularizer, past, checkpoint, skill,
-                               stage / regularizers.STATE_FILE)  # fmt: skip
+                self.in_worker(
+                    update_regularizer,
+                    cfg,
+                    data,
+                    method.regularizer,
+                    past,
+                    checkpoint,
+                    skill,
+                    stage / regularizers.STATE_FILE,
+                )
             oracle = None
             if method.decoder == "moe" and i == len(ordering) - 1:  # router vs oracle, after the last skill
                 oracle = {s: k for k, s in enumerate(ordering)}
             if not shared:
-                evaluation = self.in_worker(evaluate_checkpoint, cfg, checkpoint, ordering[: i + 1], data, stage / "eval.json", oracle)
-            stages.append({"skill": skill, "checkpoint": str(checkpoint), "train_seconds": record["seconds"],
-                           "eval": evaluation, "orthoskill": _orthoskill_info(checkpoint)})  # fmt: skip
+                evaluation = self.in_worker(
+                    evaluate_checkpoint, cfg, checkpoint, ordering[: i + 1], data, stage / "eval.json", oracle
+                )
+            stages.append(
+                {
+                    "skill": skill,
+                    "checkpoint": str(checkpoint),
+                    "train_seconds": record["seconds"],
+                    "eval": evaluation,
+                    "orthoskill": _orthoskill_info(checkpoint),
+                }
+            )
             self._tick(f"{method.name} {skill}")
             previous = checkpoint
             if method.fresh_adapter_per_skill:
@@ -202,7 +245,9 @@ class Pipeline:
             args = common_args(cfg, self.data.train(skill), folder / "run", cfg.stage_steps)
             args += stage_args(cfg, METHODS["seqlora"], skill, None, self.base, self.targets)
             record = train_stage(folder, args, self.threads_per_job())
-            evaluation = self.in_worker(evaluate_checkpoint, cfg, Path(record["checkpoint"]), [skill], self.data, folder / "eval.json")
+            evaluation = self.in_worker(
+                evaluate_checkpoint, cfg, Path(record["checkpoint"]), [skill], self.data, folder / "eval.json"
+            )
         return record, evaluation
 
     def single_skill(self, skill: str) -> dict[str, Any]:
@@ -214,9 +259,12 @@ class Pipeline:
     @staticmethod
     def merge_single_skills(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
         """The single-skill runs as one evaluation row (each skill's cell from its own checkpoint)."""
-        return {"method": "single", "checkpoint": {s: r["checkpoint"] for s, r in runs.items()},
-                "train_seconds": sum(r["train_seconds"] for r in runs.values()),
-                "eval": {kind: {s: r["eval"][kind][s] for s, r in runs.items()} for kind in ("sim", "heldout_fvu")}}  # fmt: skip
+        return {
+            "method": "single",
+            "checkpoint": {s: r["checkpoint"] for s, r in runs.items()},
+            "train_seconds": sum(r["train_seconds"] for r in runs.values()),
+            "eval": {kind: {s: r["eval"][kind][s] for s, r in runs.items()} for kind in ("sim", "heldout_fvu")},
+        }
 
     def single(self, method: Method) -> dict[str, Any]:
         """The joint upper bound (one run on all skills) or the warm base (no run): one evaluation row."""
@@ -241,9 +289,10 @@ class Pipeline:
         import lerobot.envs.factory
         import lerobot.policies.factory
         import lerobot.scripts.lerobot_eval  # noqa: F401
+        import peft  # noqa: F401
+
         import lerobot_policy_orthoskill.cli
         import lerobot_policy_orthoskill.modeling_orthoskill  # noqa: F401
-        import peft  # noqa: F401
 
         from . import evaluate  # noqa: F401
 
@@ -270,9 +319,15 @@ class Pipeline:
         results: dict[str, Any] = {"continual": {}, "single": {}}
         # LeRobot's config loading flips a process-wide draccus setting (not thread-safe), so model loading and
         # evaluation never run in two threads of one process: they go to spawned workers, one task at a time each
-        workers = ProcessPoolExecutor(max(1, cfg.jobs), mp_context=get_context("spawn"), initializer=_worker_start,
-                                      initargs=(cfg.threads,))  # fmt: skip
-        with workers as self.workers, tqdm(total=total, desc="orthoskill-bench stages", **({} if self.progress else {"disable": True})) as self.bar:
+        workers = ProcessPoolExecutor(
+            max(1, cfg.jobs), mp_context=get_context("spawn"), initializer=_worker_start, initargs=(cfg.threads,)
+        )
+        with (
+            workers as self.workers,
+            tqdm(
+                total=total, desc="orthoskill-bench stages", **({} if self.progress else {"disable": True})
+            ) as self.bar,
+        ):
             with ThreadPoolExecutor(max_workers=max(1, cfg.jobs)) as pool:
                 futures = {pool.submit(self.chain, m, i, o): (m, i) for m, i, o in jobs}
                 futures.update({pool.submit(self.single, m): (m, None) for m in singles})
@@ -327,7 +382,9 @@ def _orthoskill_info(checkpoint: Path) -> dict[str, Any] | None:
 
     summary = checkpoint_summary(checkpoint)
     return {
-        "skills": [{k: r[k] for k in ("name", "index", "added_dims_by_role", "sor_by_role")} for r in summary["skills"]],
+        "skills": [
+            {k: r[k] for k in ("name", "index", "added_dims_by_role", "sor_by_role")} for r in summary["skills"]
+        ],
         "floats_per_skill_at_inference": summary["floats_per_skill_at_inference"],
         "base_parameters": summary["parameters"]["base"],
         "subspace_basis_floats": summary["subspace_basis_floats"],

@@ -38,9 +38,9 @@ def adapted_layer_regex(base: Path) -> str:
     """The layers orthoskill adapts on this base (VLM + ActionHead, both dims ≥ hidden), as one regex for
     ``--peft.target_modules``, so the LoRA baselines adapt exactly the same layers."""
     from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
-    from lerobot_policy_orthoskill.role_maps import resolve_roles
 
     from lerobot_orthoskill.roles import discover_layers
+    from lerobot_policy_orthoskill.role_maps import resolve_roles
 
     policy = XVLAPolicy.from_pretrained(base)
     role_map, min_dim = resolve_roles("xvla", policy)
@@ -48,29 +48,47 @@ def adapted_layer_regex(base: Path) -> str:
     return "^(" + "|".join(n.replace(".", r"\.") for n in names) + ")$"
 
 
-def common_args(cfg: BenchConfig, dataset: tuple[str, Path], output_dir: Path, steps: int, lr: float | None = None) -> list[str]:
+def common_args(
+    cfg: BenchConfig, dataset: tuple[str, Path], output_dir: Path, steps: int, lr: float | None = None
+) -> list[str]:
     repo_id, root = dataset
     lr = cfg.lr if lr is None else lr
     return [
-        f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--output_dir={output_dir}", f"--steps={steps}",
-        f"--batch_size={cfg.batch_size}", f"--seed={cfg.seed}", f"--num_workers={cfg.num_workers}",
-        f"--save_freq={steps}", f"--log_freq={max(1, steps // 5)}", "--wandb.enable=false",
-        f"--policy.device={cfg.device}", "--policy.push_to_hub=false",
-        f"--policy.optimizer_lr={lr}", f"--policy.scheduler_warmup_steps={max(1, steps // 10)}",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        f"--output_dir={output_dir}",
+        f"--steps={steps}",
+        f"--batch_size={cfg.batch_size}",
+        f"--seed={cfg.seed}",
+        f"--num_workers={cfg.num_workers}",
+        f"--save_freq={steps}",
+        f"--log_freq={max(1, steps // 5)}",
+        "--wandb.enable=false",
+        f"--policy.device={cfg.device}",
+        "--policy.push_to_hub=false",
+        f"--policy.optimizer_lr={lr}",
+        f"--policy.scheduler_warmup_steps={max(1, steps // 10)}",
         f"--policy.scheduler_decay_steps={steps}",
-    ]  # fmt: skip
+    ]
 
 
-def stage_args(cfg: BenchConfig, method: Method, skill: str, previous: Path | None, base: Path, targets: str) -> list[str]:
+def stage_args(
+    cfg: BenchConfig, method: Method, skill: str, previous: Path | None, base: Path, targets: str
+) -> list[str]:
     """The method's own arguments for one stage (``previous``: the last stage's checkpoint, or None)."""
     if method.family == "orthoskill":
         if previous is None:
             return [
-                "--policy.type=orthoskill", f"--policy.base_path={base}", f"--policy.skill={skill}",
-                f"--policy.lora_rank={cfg.lora_rank}", f"--policy.n_basis={cfg.n_basis}",
-                f"--policy.eps_vlm={method.eps_vlm}", f"--policy.eps_head={method.eps_head}",
-                f"--policy.decoder={method.decoder}", f"--policy.grad_max_batches={cfg.grad_max_batches}",
-            ]  # fmt: skip
+                "--policy.type=orthoskill",
+                f"--policy.base_path={base}",
+                f"--policy.skill={skill}",
+                f"--policy.lora_rank={cfg.lora_rank}",
+                f"--policy.n_basis={cfg.n_basis}",
+                f"--policy.eps_vlm={method.eps_vlm}",
+                f"--policy.eps_head={method.eps_head}",
+                f"--policy.decoder={method.decoder}",
+                f"--policy.grad_max_batches={cfg.grad_max_batches}",
+            ]
         return [f"--policy.path={previous}", f"--policy.skill={skill}"]
     peft = [f"--peft.method_type={method.peft_type}", f"--peft.target_modules={targets}"]
     if method.peft_type == "LORA":
@@ -78,7 +96,9 @@ def stage_args(cfg: BenchConfig, method: Method, skill: str, previous: Path | No
     return [f"--policy.path={previous or base}", *peft]
 
 
-def run_lerobot_train(args: list[str], log: Path, threads: int | None = None, extra_env: dict[str, str] | None = None) -> str:
+def run_lerobot_train(
+    args: list[str], log: Path, threads: int | None = None, extra_env: dict[str, str] | None = None
+) -> str:
     """Run one lerobot-train stage; returns the entry module that ran it."""
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "WANDB_MODE": "disabled", **(extra_env or {})}
     if threads is not None:
@@ -95,7 +115,9 @@ def run_lerobot_train(args: list[str], log: Path, threads: int | None = None, ex
     return command[-1]
 
 
-def train_stage(folder: Path, args: list[str], threads: int | None = None, extra_env: dict[str, str] | None = None) -> dict:
+def train_stage(
+    folder: Path, args: list[str], threads: int | None = None, extra_env: dict[str, str] | None = None
+) -> dict:
     """Run one stage into ``folder`` unless it already finished; returns its ``stage.json``."""
     marker = folder / "stage.json"
     if marker.exists():
@@ -104,8 +126,13 @@ def train_stage(folder: Path, args: list[str], threads: int | None = None, extra
     folder.mkdir(parents=True)
     started = time.perf_counter()
     entry = run_lerobot_train(args, folder / "train.log", threads, extra_env)
-    record = {"entry": entry, "args": args, "env": extra_env or {}, "seconds": time.perf_counter() - started,
-              "checkpoint": str(last_checkpoint(folder / "run"))}  # fmt: skip
+    record = {
+        "entry": entry,
+        "args": args,
+        "env": extra_env or {},
+        "seconds": time.perf_counter() - started,
+        "checkpoint": str(last_checkpoint(folder / "run")),
+    }
     tmp = marker.with_suffix(".tmp")
     tmp.write_text(json.dumps(record, indent=2))
     tmp.replace(marker)

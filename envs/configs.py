@@ -44,9 +44,16 @@ class OrthoSkillEnv(EnvConfig):
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim(self.control_mode),)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim(self.obs_type),)),
-            **{f"pixels/{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)) for c in CAMERAS},
+            **{
+                f"pixels/{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
+                for c in CAMERAS
+            },
         }
-        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, **{f"pixels/{c}": f"{OBS_IMAGES}.{c}" for c in CAMERAS}}
+        self.features_map = {
+            ACTION: ACTION,
+            "agent_pos": OBS_STATE,
+            **{f"pixels/{c}": f"{OBS_IMAGES}.{c}" for c in CAMERAS},
+        }
         if self.obs_type == "pixels_agent_pos_env_state":
             self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(ENV_STATE_DIM,))
             self.features_map["environment_state"] = OBS_ENV_STATE
@@ -61,8 +68,13 @@ class OrthoSkillEnv(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        kwargs = {"obs_type": self.obs_type, "image_size": self.image_size, "render_mode": self.render_mode,
-                  "control_mode": self.control_mode, "spread": self.spread}  # fmt: skip
+        kwargs = {
+            "obs_type": self.obs_type,
+            "image_size": self.image_size,
+            "render_mode": self.render_mode,
+            "control_mode": self.control_mode,
+            "spread": self.spread,
+        }
         if self.episode_length is not None:
             kwargs["max_episode_steps"] = self.episode_length
         return kwargs

@@ -28,7 +28,7 @@ from gymnasium import spaces
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
 from .robot import ACTION_HIGH, ACTION_LOW, ArmHand, rotation_from_6d
-from .spec import CAMERAS, CONTROL_MODES, ENV_STATE_DIM, OBS_TYPES, state_dim  # noqa: F401 (CAMERAS re-exported)
+from .spec import CAMERAS, CONTROL_MODES, ENV_STATE_DIM, OBS_TYPES, state_dim
 from .tasks import make_task
 
 
@@ -56,7 +56,7 @@ class XArmHandEnv(MujocoEnv):
         self.image_size = image_size
         image = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
         observation = {
-            "pixels": spaces.Dict({name: image for name in CAMERAS}),
+            "pixels": spaces.Dict(dict.fromkeys(CAMERAS, image)),
             "agent_pos": spaces.Box(-np.inf, np.inf, (state_dim(obs_type),), np.float32),
         }
         if obs_type == "pixels_agent_pos_env_state":
@@ -151,7 +151,7 @@ def _require_gl() -> None:
         context = mujoco.GLContext(16, 16)
         context.make_current()
         context.free()
-    except Exception as err:  # noqa: BLE001 - any GL failure gets the same advice
+    except Exception as err:
         raise RuntimeError(
             f"MuJoCo cannot create an offscreen OpenGL context (MUJOCO_GL={backend!r}): {err}. On a headless "
             "machine set MUJOCO_GL=egl (needs libEGL, e.g. Mesa) before importing mujoco"

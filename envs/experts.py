@@ -114,7 +114,10 @@ class WaypointExpert:
 
 class ReachExpert(WaypointExpert):
     def plan(self):
-        return [Waypoint(self.env.task.target(self.env.model), DOWN, 0.0, 15), Waypoint(self.env.task.target(self.env.model), DOWN, 0.0, 5)]
+        return [
+            Waypoint(self.env.task.target(self.env.model), DOWN, 0.0, 15),
+            Waypoint(self.env.task.target(self.env.model), DOWN, 0.0, 5),
+        ]
 
 
 class TouchExpert(WaypointExpert):
@@ -126,7 +129,11 @@ class TouchExpert(WaypointExpert):
         fingers_over = block - rotation[:, 1] * row  # put the finger row over the block centre
         above = np.array([fingers_over[0], fingers_over[1], top + reach + 0.08])
         touch = np.array([fingers_over[0], fingers_over[1], top + reach - 0.01])
-        return [Waypoint(above, rotation, 0.0, 14), Waypoint(touch, rotation, 0.0, 10), Waypoint(touch, rotation, 0.0, 4)]
+        return [
+            Waypoint(above, rotation, 0.0, 14),
+            Waypoint(touch, rotation, 0.0, 10),
+            Waypoint(touch, rotation, 0.0, 4),
+        ]
 
 
 class PressExpert(WaypointExpert):
@@ -142,8 +149,12 @@ class PressExpert(WaypointExpert):
             over = center - rotation[:, 1] * row
             hover = np.array([over[0], over[1], top + reach + 0.06])
             press = np.array([over[0], over[1], top + reach - 0.04])
-            plan += [Waypoint(hover, rotation, 0.0, 12), Waypoint(press, rotation, 0.0, 8), Waypoint(press, rotation, 0.0, 5),
-                     Waypoint(hover, rotation, 0.0, 6)]  # fmt: skip
+            plan += [
+                Waypoint(hover, rotation, 0.0, 12),
+                Waypoint(press, rotation, 0.0, 8),
+                Waypoint(press, rotation, 0.0, 5),
+                Waypoint(hover, rotation, 0.0, 6),
+            ]
         return plan
 
 
@@ -165,7 +176,10 @@ class PushExpert(WaypointExpert):
             rotation = yawed(np.arctan2(direction[1], direction[0]) - np.pi / 2)
         self._rotation, self._offset, self._height = rotation, rotation[:, 1] * row, 0.012 + reach
         start = np.array([*(tripod - direction * (self.object_radius + 0.04)), self._height]) - self._offset
-        return [Waypoint(start + np.array([0, 0, 0.1]), rotation, self.hand, 14), Waypoint(start, rotation, self.hand, 8)]
+        return [
+            Waypoint(start + np.array([0, 0, 0.1]), rotation, self.hand, 14),
+            Waypoint(start, rotation, self.hand, 8),
+        ]
 
     def _positions(self):
         data = self.env.data
@@ -205,9 +219,13 @@ class PickExpert(WaypointExpert):
         grasp = center + np.array([0.0, 0.0, self.grasp_height])
         before = grasp - rotation[:, 2] * 0.08  # back off along the tool axis
         shut = self.closed
-        return [Waypoint(before + [0, 0, 0.05], rotation, 0.0, 12), Waypoint(before, rotation, 0.0, 6),
-                Waypoint(grasp, rotation, 0.0, 8), Waypoint(grasp, rotation, shut, 8),
-                Waypoint(grasp + [0, 0, 0.15], rotation, shut, 12)]  # fmt: skip
+        return [
+            Waypoint(before + [0, 0, 0.05], rotation, 0.0, 12),
+            Waypoint(before, rotation, 0.0, 6),
+            Waypoint(grasp, rotation, 0.0, 8),
+            Waypoint(grasp, rotation, shut, 8),
+            Waypoint(grasp + [0, 0, 0.15], rotation, shut, 12),
+        ]
 
     def feedback(self, step):
         if self._carry is None:  # after the lift: aim the apple, wherever it sits in the hand, at the plate
@@ -221,8 +239,12 @@ class PickExpert(WaypointExpert):
             put = carry - np.array([0.0, 0.0, apple[2] - (plate_top + radius + self.drop_height)])
             rot, shut = self.rotation, self.closed
             lifted = Waypoint(tcp, rot, shut, 0)
-            route = [Waypoint(carry, rot, shut, self.carry_steps), Waypoint(put, rot, shut, self.lower_steps),
-                     Waypoint(put, rot, 0.0, self.release_steps), Waypoint(put + [0, 0, 0.1], rot, 0.0, self.retreat_steps)]  # fmt: skip
+            route = [
+                Waypoint(carry, rot, shut, self.carry_steps),
+                Waypoint(put, rot, shut, self.lower_steps),
+                Waypoint(put, rot, 0.0, self.release_steps),
+                Waypoint(put + [0, 0, 0.1], rot, 0.0, self.retreat_steps),
+            ]
             self._carry = []
             for waypoint in route:
                 self._carry += self.segment(lifted, waypoint)
@@ -283,8 +305,11 @@ class FlipExpert(PickExpert):
             put = tcp - np.array([0.0, 0.0, data.body("cup").xpos[2] - (half + self.clearance)])
             current = Waypoint(tcp, rot, shut, 0)
             self._stand = []
-            for waypoint in (Waypoint(put, rot, shut, 12), Waypoint(put, rot, 0.0, 6),
-                             Waypoint(put - rot[:, 2] * 0.05 + [0, 0, 0.05], rot, 0.0, 8)):  # fmt: skip
+            for waypoint in (
+                Waypoint(put, rot, shut, 12),
+                Waypoint(put, rot, 0.0, 6),
+                Waypoint(put - rot[:, 2] * 0.05 + [0, 0, 0.05], rot, 0.0, 8),
+            ):
                 self._stand += self.segment(current, waypoint)
                 current = waypoint
         return self._stand[min(step - len(self._carry), len(self._stand) - 1)]

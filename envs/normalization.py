@@ -75,8 +75,10 @@ def embodiment_stats(state_dim: int, action_dim: int = ACTION_DIM) -> dict[str, 
         raise ValueError(f"no embodiment normalization for a {action_dim}-dim action (the env's are 15 and 13)")
 
     def stack(parts):
-        return {"mean": np.concatenate([c for c, _ in parts]).astype(np.float32),
-                "std": np.concatenate([s for _, s in parts]).astype(np.float32)}  # fmt: skip
+        return {
+            "mean": np.concatenate([c for c, _ in parts]).astype(np.float32),
+            "std": np.concatenate([s for _, s in parts]).astype(np.float32),
+        }
 
     return {"observation.state": stack(proprio), "action": stack(action)}
 
@@ -98,10 +100,14 @@ if ProcessorStepRegistry is not None:
     def embodiment_steps(state_dim: int, action_dim: int = ACTION_DIM) -> tuple[Any, Any]:
         """(normalizer, unnormalizer) for ``observation.state`` and ``action``."""
         stats = embodiment_stats(state_dim, action_dim)
-        features = {"observation.state": PolicyFeature(FeatureType.STATE, (state_dim,)),
-                    "action": PolicyFeature(FeatureType.ACTION, (action_dim,))}  # fmt: skip
+        features = {
+            "observation.state": PolicyFeature(FeatureType.STATE, (state_dim,)),
+            "action": PolicyFeature(FeatureType.ACTION, (action_dim,)),
+        }
         normalizer = EmbodimentNormalizerStep(features=features, norm_map=_MEAN_STD, stats=stats)
-        unnormalizer = EmbodimentUnnormalizerStep(features={"action": features["action"]}, norm_map=_MEAN_STD, stats=stats)
+        unnormalizer = EmbodimentUnnormalizerStep(
+            features={"action": features["action"]}, norm_map=_MEAN_STD, stats=stats
+        )
         return normalizer, unnormalizer
 
     def add_embodiment_normalization(preprocessor, postprocessor, state_dim: int, action_dim: int = ACTION_DIM):
@@ -111,7 +117,9 @@ if ProcessorStepRegistry is not None:
         pre_names = [type(s).__name__ for s in preprocessor.steps]
         post_names = [type(s).__name__ for s in postprocessor.steps]
         if "NormalizerProcessorStep" not in pre_names or "UnnormalizerProcessorStep" not in post_names:
-            raise ValueError("the pipelines need LeRobot's normalizer/unnormalizer steps to place the embodiment's next to")
+            raise ValueError(
+                "the pipelines need LeRobot's normalizer/unnormalizer steps to place the embodiment's next to"
+            )
         if type(normalizer).__name__ in pre_names:
             raise ValueError("the preprocessor already normalizes with the embodiment's statistics")
         preprocessor.steps.insert(pre_names.index("NormalizerProcessorStep") + 1, normalizer)

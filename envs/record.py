@@ -38,7 +38,11 @@ from .tasks import ENV_STATE_DIM, SKILLS, TASKS, WARMUP_TASKS
 
 def dataset_features(image_size: int, obs_type: str = "pixels_agent_pos_env_state") -> dict:
     features = {
-        f"observation.images.{camera}": {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+        f"observation.images.{camera}": {
+            "dtype": "image",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channels"],
+        }
         for camera in CAMERAS
     }
     features["observation.state"] = {"dtype": "float32", "shape": (state_dim(obs_type),), "names": None}
@@ -82,13 +86,22 @@ def record_dataset(
     shutil.rmtree(partial, ignore_errors=True)
     max_attempts = max_attempts or 3 * episodes_per_task
     dataset = LeRobotDataset.create(
-        repo_id, fps=10, features=dataset_features(image_size, obs_type), root=partial, robot_type="xarm7_inspire_hand",
-        use_videos=False, image_writer_threads=4,
-    )  # fmt: skip
+        repo_id,
+        fps=10,
+        features=dataset_features(image_size, obs_type),
+        root=partial,
+        robot_type="xarm7_inspire_hand",
+        use_videos=False,
+        image_writer_threads=4,
+    )
     try:
-        bar = tqdm(total=episodes_per_task * len(tasks), desc=f"recording {repo_id}", **({} if progress else {"disable": True}))
+        bar = tqdm(
+            total=episodes_per_task * len(tasks), desc=f"recording {repo_id}", **({} if progress else {"disable": True})
+        )
         for task in tasks:
-            env = gym.make(lerobot_orthoskill_envs.gym_id(task), image_size=image_size, obs_type=obs_type, spread=spread)
+            env = gym.make(
+                lerobot_orthoskill_envs.gym_id(task), image_size=image_size, obs_type=obs_type, spread=spread
+            )
             kept = 0
             for attempt in range(max_attempts):
                 if kept == episodes_per_task:
@@ -125,7 +138,9 @@ def _record_episode(env, dataset, seed: int, action_noise: float = 0.0) -> bool:
             {
                 **{f"observation.images.{c}": observation["pixels"][c] for c in CAMERAS},
                 "observation.state": observation["agent_pos"],
-                "observation.environment_state": observation.get("environment_state", observation["agent_pos"][-ENV_STATE_DIM:]),
+                "observation.environment_state": observation.get(
+                    "environment_state", observation["agent_pos"][-ENV_STATE_DIM:]
+                ),
                 "action": action.astype(np.float32),
                 "task": instruction,
             }
@@ -144,27 +159,50 @@ def _record_episode(env, dataset, seed: int, action_noise: float = 0.0) -> bool:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="orthoskill-record", description=__doc__.split("\n\n")[0])
     parser.add_argument("--root", type=Path, required=True, help="folder to write the datasets under")
-    parser.add_argument("--tasks", nargs="*", default=list(SKILLS),
-                        help=f"skills, one dataset each (choices {sorted(TASKS)})")  # fmt: skip
+    parser.add_argument(
+        "--tasks", nargs="*", default=list(SKILLS), help=f"skills, one dataset each (choices {sorted(TASKS)})"
+    )
     parser.add_argument("--warmup", action="store_true", help=f"also write orthoskill/warmup from {list(WARMUP_TASKS)}")
     parser.add_argument("--episodes", type=int, default=20, help="successful episodes per task")
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-attempts", type=int, default=None)
-    parser.add_argument("--obs-type", default="pixels_agent_pos_env_state", choices=["pixels_agent_pos_env_state", "pixels_agent_pos_objects"],
-                        help="pixels_agent_pos_objects: observation.state = proprio + object poses (38), as the env's obs type of that name")  # fmt: skip
-    parser.add_argument("--action-noise", type=float, default=0.0,
-                        help="DART: Gaussian noise (m) added to the executed tcp position, labels stay the expert's (skills only)")
-    parser.add_argument("--spread", type=float, default=1.0,
-                        help="share of each skill's initial-state ranges used, about their centres (warm-up tasks: full)")  # fmt: skip
+    parser.add_argument(
+        "--obs-type",
+        default="pixels_agent_pos_env_state",
+        choices=["pixels_agent_pos_env_state", "pixels_agent_pos_objects"],
+        help="pixels_agent_pos_objects: observation.state = proprio + object poses (38), as the env's obs type of that name",
+    )
+    parser.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="DART: Gaussian noise (m) added to the executed tcp position, labels stay the expert's (skills only)",
+    )
+    parser.add_argument(
+        "--spread",
+        type=float,
+        default=1.0,
+        help="share of each skill's initial-state ranges used, about their centres (warm-up tasks: full)",
+    )
     args = parser.parse_args(argv)
     jobs = [(f"orthoskill/{t}", args.root / t, [t], args.spread, args.action_noise) for t in args.tasks]
     if args.warmup:
         jobs.append(("orthoskill/warmup", args.root / "warmup", list(WARMUP_TASKS), 1.0, 0.0))
     for repo_id, root, tasks, spread, action_noise in jobs:
         try:
-            dataset = record_dataset(root, repo_id, tasks, args.episodes, args.image_size, args.seed, args.max_attempts,
-                                     obs_type=args.obs_type, spread=spread, action_noise=action_noise)  # fmt: skip
+            dataset = record_dataset(
+                root,
+                repo_id,
+                tasks,
+                args.episodes,
+                args.image_size,
+                args.seed,
+                args.max_attempts,
+                obs_type=args.obs_type,
+                spread=spread,
+                action_noise=action_noise,
+            )
         except (ValueError, FileExistsError, RuntimeError) as err:
             print(f"orthoskill-record: error: {err}", file=sys.stderr)
             return 2

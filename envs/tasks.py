@@ -86,9 +86,11 @@ def _separated_xy(task, rng, low, high, min_distance, count=2, tries=20_000):
         if count < 2 or np.linalg.norm(points[0] - points[1]) >= min_distance:
             return points
     # near (or past) the spread whose box can no longer hold the separation the draws almost never fit
-    raise ValueError(f"spread {task.spread} is too narrow for {task.name!r}: its objects must be {min_distance} m "
-                     f"apart, which needs spread >= {min_distance / diagonal:.2f} (and more for quick draws); "
-                     f"pass a larger spread")  # fmt: skip
+    raise ValueError(
+        f"spread {task.spread} is too narrow for {task.name!r}: its objects must be {min_distance} m "
+        f"apart, which needs spread >= {min_distance / diagonal:.2f} (and more for quick draws); "
+        f"pass a larger spread"
+    )
 
 
 # ---------------------------------------------------------------------- warm-up
@@ -127,9 +129,7 @@ class Touch(Task):
     def success(self, model, data):
         block = model.geom("block").id
         tips = {model.geom(f"{f}_tip").id for f in ("index", "middle", "ring", "pinky")}
-        return any(
-            {c.geom1, c.geom2} & tips and block in (c.geom1, c.geom2) for c in data.contact[: data.ncon]
-        )
+        return any({c.geom1, c.geom2} & tips and block in (c.geom1, c.geom2) for c in data.contact[: data.ncon])
 
 
 # ---------------------------------------------------------------------- skills
@@ -155,7 +155,9 @@ class Press(Task):
         return float(-data.joint(button).qpos[0])
 
     def update(self, model, data, closure):
-        if closure.max() > self.max_closure and (self.depth(data, "button_a") > 0.002 or self.depth(data, "button_b") > 0.002):
+        if closure.max() > self.max_closure and (
+            self.depth(data, "button_a") > 0.002 or self.depth(data, "button_b") > 0.002
+        ):
             self._progress["closed"] = True
         if self.depth(data, "button_a") > self.pressed_depth:
             self._progress["a"] = True

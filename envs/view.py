@@ -28,7 +28,9 @@ def dataset_frames(root: Path, repo_id: str, episode: int) -> Iterator[dict]:
     for index in range(len(dataset)):
         item = dataset[index]
         yield {
-            "images": {c: (item[f"observation.images.{c}"].permute(1, 2, 0).numpy() * 255).astype(np.uint8) for c in CAMERAS},
+            "images": {
+                c: (item[f"observation.images.{c}"].permute(1, 2, 0).numpy() * 255).astype(np.uint8) for c in CAMERAS
+            },
             "state": item["observation.state"].numpy(),
             "action": item["action"].numpy(),
             "task": item["task"],
@@ -47,7 +49,12 @@ def rollout_frames(task: str, seed: int, image_size: int) -> Iterator[dict]:
     expert.reset()
     for step in range(env.unwrapped.task.max_steps):
         action = expert.act(step)
-        yield {"images": observation["pixels"], "state": observation["agent_pos"], "action": action, "task": env.unwrapped.task.instruction}
+        yield {
+            "images": observation["pixels"],
+            "state": observation["agent_pos"],
+            "action": action,
+            "task": env.unwrapped.task.instruction,
+        }
         observation, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             break

@@ -55,9 +55,13 @@ def main():
         adapter.merge_adapters()
         record = adapter.end_skill(adapter.learn_skill_gradients("post", data, loss_fn, progress=False))
         with torch.no_grad():
-            errors = {k: sum(loss_fn(b).item() for b in skills[k]) / len(skills[k]) for k in list(skills)[: record.index + 1]}
-        print(f"after {name}: errors {({k: round(v, 4) for k, v in errors.items()})}, "
-              f"m_k {record.added_dims_by_role}, SOR {({k: round(v, 3) for k, v in record.sor_by_role.items()})}")
+            errors = {
+                k: sum(loss_fn(b).item() for b in skills[k]) / len(skills[k]) for k in list(skills)[: record.index + 1]
+            }
+        print(
+            f"after {name}: errors { ({k: round(v, 4) for k, v in errors.items()}) }, "
+            f"m_k {record.added_dims_by_role}, SOR { ({k: round(v, 3) for k, v in record.sor_by_role.items()}) }"
+        )
 
 
 if __name__ == "__main__":

@@ -23,10 +23,23 @@ from pathlib import Path
 
 from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
 
-FAST = ["--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0", "--batch_size=4",
-        "--steps=40", "--save_freq=20", "--log_freq=20"]  # fmt: skip
-TINY = ["--policy.lora_rank=4", "--policy.n_basis=4", "--policy.grad_max_batches=8", "--policy.optimizer_lr=1e-3",
-        "--policy.scheduler_warmup_steps=0"]  # fmt: skip
+FAST = [
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--wandb.enable=false",
+    "--num_workers=0",
+    "--batch_size=4",
+    "--steps=40",
+    "--save_freq=20",
+    "--log_freq=20",
+]
+TINY = [
+    "--policy.lora_rank=4",
+    "--policy.n_basis=4",
+    "--policy.grad_max_batches=8",
+    "--policy.optimizer_lr=1e-3",
+    "--policy.scheduler_warmup_steps=0",
+]
 
 
 def run(*args: str) -> None:
@@ -48,11 +61,31 @@ def main() -> None:
             write_skill_dataset(work / "data" / skill, skill)
     train = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
     data = {s: [f"--dataset.repo_id=orthoskill/{s}", f"--dataset.root={work / 'data' / s}"] for s in ("flip", "pick")}
-    run(*train, "--policy.type=orthoskill", f"--policy.base_path={base}", "--policy.skill=flip", *TINY, *data["flip"],
-        f"--output_dir={work / 'out' / 'flip'}", *FAST)  # fmt: skip
-    run(*train, f"--policy.path={work / 'out/flip/checkpoints/last/pretrained_model'}", "--policy.skill=pick", *data["pick"],
-        f"--output_dir={work / 'out' / 'pick'}", *FAST)  # fmt: skip
-    run(sys.executable, "-m", "lerobot_policy_orthoskill.cli", "info", str(work / "out/pick/checkpoints/last/pretrained_model"))
+    run(
+        *train,
+        "--policy.type=orthoskill",
+        f"--policy.base_path={base}",
+        "--policy.skill=flip",
+        *TINY,
+        *data["flip"],
+        f"--output_dir={work / 'out' / 'flip'}",
+        *FAST,
+    )
+    run(
+        *train,
+        f"--policy.path={work / 'out/flip/checkpoints/last/pretrained_model'}",
+        "--policy.skill=pick",
+        *data["pick"],
+        f"--output_dir={work / 'out' / 'pick'}",
+        *FAST,
+    )
+    run(
+        sys.executable,
+        "-m",
+        "lerobot_policy_orthoskill.cli",
+        "info",
+        str(work / "out/pick/checkpoints/last/pretrained_model"),
+    )
 
 
 if __name__ == "__main__":

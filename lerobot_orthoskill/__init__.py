@@ -30,14 +30,13 @@ from .subspace import (
 __version__ = "0.1.0"
 
 __all__ = [
-    "FeatureMoments",
-    "ROUTING_FEATURES",
-    "ROUTING_RULES",
-    "affine_scores",
     "DECODER_EXPERT_KEY",
     "DEFAULT_THRESHOLDS",
+    "ROUTING_FEATURES",
+    "ROUTING_RULES",
     "BudgetConfig",
     "FeatureAwareMoEDecoder",
+    "FeatureMoments",
     "GrowthReport",
     "LayerSpec",
     "OrthoSkillAdapter",
@@ -49,6 +48,7 @@ __all__ = [
     "SkillSubspace",
     "SubspaceCapacityWarning",
     "accumulate_gradients",
+    "affine_scores",
     "area_under_curve",
     "continual_metrics",
     "discover_layers",

@@ -137,8 +137,10 @@ class FeatureAwareMoEDecoder(nn.Module):
         self.feature_source = feature_source
         self.routing_dim = in_features if routing_dim is None else int(routing_dim)
         if feature_source == "decoder" and self.routing_dim != in_features:
-            raise ValueError(f"routing_dim {self.routing_dim} differs from the decoder's input width {in_features}: "
-                             "features of another width need feature_source='external'")  # fmt: skip
+            raise ValueError(
+                f"routing_dim {self.routing_dim} differs from the decoder's input width {in_features}: "
+                "features of another width need feature_source='external'"
+            )
         self.experts = nn.ParameterList()
         self.register_buffer("routing_bases", torch.zeros(0, in_features, self.n_basis), persistent=True)
         self.register_buffer("has_routing_basis", torch.zeros(0, dtype=torch.bool), persistent=True)
@@ -149,7 +151,9 @@ class FeatureAwareMoEDecoder(nn.Module):
         self.affine_rank = min(self.routing_dim, self.n_basis if affine_rank is None else int(affine_rank))
         if self.affine_rank <= 0:
             raise ValueError(f"affine_rank must be positive, got {affine_rank}")
-        self.register_buffer("routing_affine_bases", torch.zeros(0, self.routing_dim, self.affine_rank), persistent=True)
+        self.register_buffer(
+            "routing_affine_bases", torch.zeros(0, self.routing_dim, self.affine_rank), persistent=True
+        )
         self.register_buffer("has_routing_stats", torch.zeros(0, dtype=torch.bool), persistent=True)
         self.rule = rule
         self.active_expert: int | None = None
@@ -323,7 +327,9 @@ class FeatureAwareMoEDecoder(nn.Module):
             scores = affine_scores_from_terms(self._routing_features(features), terms)
             scores = scores.masked_fill(~(self.has_routing_basis & self.has_routing_stats), float("-inf"))
             return RoutingDecision(scores.argmax(dim=-1), scores, forced=False)
-        flat = self.routing_bases.to(torch.float32).permute(1, 0, 2).reshape(self.in_features, num_experts * self.n_basis)
+        flat = (
+            self.routing_bases.to(torch.float32).permute(1, 0, 2).reshape(self.in_features, num_experts * self.n_basis)
+        )
         projections = features.reshape(batch, -1, self.in_features).to(torch.float32) @ flat
         energies = projections.view(batch, -1, num_experts, self.n_basis).square().sum(dim=(1, 3))
         energies = energies.masked_fill(~self.has_routing_basis, float("-inf"))
@@ -349,8 +355,12 @@ class FeatureAwareMoEDecoder(nn.Module):
     def _affine_cache(self, bound: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """The affine rule's precomputed terms for the bound experts, cached like :meth:`_routing_matrix` (the
         statistics are checked once per change, not at every call)."""
-        key = (self.routing_means._version, self.routing_affine_bases._version, self.has_routing_stats._version,
-               self.has_routing_basis._version)  # fmt: skip
+        key = (
+            self.routing_means._version,
+            self.routing_affine_bases._version,
+            self.has_routing_stats._version,
+            self.has_routing_basis._version,
+        )
         cached = getattr(self, "_affine_terms", None)
         if cached is None or cached[0] != key or cached[1] is not bound:
             missing = bound[~self.has_routing_stats[bound]]
@@ -400,7 +410,7 @@ class FeatureAwareMoEDecoder(nn.Module):
             x = features.reshape(features.shape[0], -1, self.in_features)
             return output + (x @ weights.transpose(1, 2)).reshape(output.shape)
         # One expert for the whole batch (always at batch 1, and in training): one plain matmul, no gather.
-        if experts.numel() == 1 or decision.forced and self._oracle is None or bool((experts == experts[0]).all()):
+        if experts.numel() == 1 or (decision.forced and self._oracle is None) or bool((experts == experts[0]).all()):
             return output + nn.functional.linear(features, self.experts[int(experts[0])].to(features.dtype))
         # A mixed batch: one matmul per expert present, on its rows (no stacked copy of the whole bank).
         delta = torch.zeros_like(output)

@@ -103,7 +103,9 @@ def accumulate_gradients(
         with only_these_require_grad(model, params.values()), torch.enable_grad():
             handles = [p.register_post_accumulate_grad_hook(fold) for p in params.values()]
             iterator = iter(batches)
-            for _ in tqdm(range(limit) if limit is not None else iter(int, 1), desc=desc, disable=not progress, leave=False):
+            for _ in tqdm(
+                range(limit) if limit is not None else iter(int, 1), desc=desc, disable=not progress, leave=False
+            ):
                 # named ranges, so a torch.profiler trace of a stage shows where the passes spend their time
                 with record_function("orthoskill.gradient_pass.load_batch"):
                     try:

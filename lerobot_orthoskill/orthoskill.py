@@ -30,8 +30,8 @@ from torch.profiler import record_function
 from .decoder import FeatureAwareMoEDecoder
 from .gradients import accumulate_gradients
 from .lora import OrthogonalLoraLinear, orthogonal_lora_init
-from .routing import FeatureMoments
 from .roles import BudgetConfig, LayerSpec, Role, RoleMap, discover_layers, layers_by_role
+from .routing import FeatureMoments
 from .subspace import SkillSubspace, input_space_gradient, subspace_occupancy_ratio
 from .surgery import get_submodule, replace_submodule
 
@@ -149,9 +149,13 @@ class OrthoSkillAdapter:
         decoder = get_submodule(model, decoder_name)
         if not isinstance(decoder, FeatureAwareMoEDecoder):
             decoder = FeatureAwareMoEDecoder(
-                decoder, n_basis=n_basis, rule=routing_rule, affine_rank=routing_rank,
-                feature_source="external" if routing_features == "frozen" else "decoder", routing_dim=routing_dim,
-            )  # fmt: skip
+                decoder,
+                n_basis=n_basis,
+                rule=routing_rule,
+                affine_rank=routing_rank,
+                feature_source="external" if routing_features == "frozen" else "decoder",
+                routing_dim=routing_dim,
+            )
             replace_submodule(model, decoder_name, decoder)
         self.decoder: FeatureAwareMoEDecoder = decoder
         self._probe_listeners: list[Callable[[Tensor], None]] = []
@@ -207,7 +211,9 @@ class OrthoSkillAdapter:
                     "data; check the dataset (non-finite actions/states) and the base's normalization stats"
                 )
             basis = self.subspaces[layer.name].basis.to(gradient.device)
-            inits[layer.name] = orthogonal_lora_init(input_space_gradient(gradient), basis, self.rank, self.lora_init_svd)
+            inits[layer.name] = orthogonal_lora_init(
+                input_space_gradient(gradient), basis, self.rank, self.lora_init_svd
+            )
         return inits
 
     def begin_skill(
@@ -238,7 +244,9 @@ class OrthoSkillAdapter:
             base = get_submodule(self.model, layer.name)
             down = lora_inits[layer.name]
             if tuple(down.shape) != (layer.in_features, self.rank):
-                raise ValueError(f"A of {layer.name} must be ({layer.in_features}, {self.rank}), got {tuple(down.shape)}")
+                raise ValueError(
+                    f"A of {layer.name} must be ({layer.in_features}, {self.rank}), got {tuple(down.shape)}"
+                )
             replace_submodule(self.model, layer.name, OrthogonalLoraLinear(base, down, self.lora_alpha))
         self._attach_probe()
 
@@ -286,7 +294,9 @@ class OrthoSkillAdapter:
         targets = {}
         for layer in self.layers:
             module = get_submodule(self.model, layer.name)
-            targets[layer.name] = module.get_base_layer().weight if isinstance(module, OrthogonalLoraLinear) else module.weight
+            targets[layer.name] = (
+                module.get_base_layer().weight if isinstance(module, OrthogonalLoraLinear) else module.weight
+            )
         if self.decoder.active_expert is not None:
             targets[DECODER_EXPERT_KEY] = self.decoder.experts[self.decoder.active_expert]
         return targets
@@ -353,7 +363,9 @@ class OrthoSkillAdapter:
         if record.index is not None:
             self.decoder.set_routing_basis(record.index, consolidation.routing_basis)
             if consolidation.routing_mean is not None:
-                self.decoder.set_routing_stats(record.index, consolidation.routing_mean, consolidation.routing_affine_basis)
+                self.decoder.set_routing_stats(
+                    record.index, consolidation.routing_mean, consolidation.routing_affine_basis
+                )
             self.decoder.experts[record.index].requires_grad_(False)
         self.decoder.active_expert = None
         self.skills.append(record)
@@ -403,7 +415,9 @@ class OrthoSkillAdapter:
             self._probe_listeners.append(moments.add)
             release = lambda: self._probe_listeners.remove(moments.add)  # noqa: E731
         try:
-            gradients = accumulate_gradients(self.model, params, batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs)
+            gradients = accumulate_gradients(
+                self.model, params, batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs
+            )
         finally:
             release()
         mean, basis = moments.affine_subspace(self.decoder.affine_rank)
@@ -431,8 +445,10 @@ class OrthoSkillAdapter:
     def _on_probe_input(self, module: nn.Module, args: tuple) -> None:
         features = args[0] if args else None
         if not isinstance(features, Tensor):
-            raise TypeError(f"the routing probe {self.routing_probe} got no tensor as its first input; pick another "
-                            "layer with routing_probe")  # fmt: skip
+            raise TypeError(
+                f"the routing probe {self.routing_probe} got no tensor as its first input; pick another "
+                "layer with routing_probe"
+            )
         features = features.detach()
         self.decoder.set_routing_context(features)
         for listener in self._probe_listeners:

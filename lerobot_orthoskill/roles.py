@@ -124,7 +124,11 @@ def discover_layers(
     (a typo in a role map would otherwise silently adapt nothing).
     """
     budget = budget or BudgetConfig()
-    min_dims = {role: int(min_dim) for role in Role} if isinstance(min_dim, int) else {Role(k): int(v) for k, v in min_dim.items()}
+    min_dims = (
+        {role: int(min_dim) for role in Role}
+        if isinstance(min_dim, int)
+        else {Role(k): int(v) for k, v in min_dim.items()}
+    )
     if set(min_dims) != set(Role) or min(min_dims.values()) <= 0:
         raise ValueError(f"min_dim (the hidden size for eligibility) must be positive for every role, got {min_dim}")
     modules = dict(model.named_modules())

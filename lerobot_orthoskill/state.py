@@ -96,7 +96,12 @@ def fingerprint(adapter: OrthoSkillAdapter) -> dict[str, Any]:
     """What a state file must match to be loaded into ``adapter``."""
     found = {
         "layers": [[spec.name, spec.role.value, spec.in_features, spec.out_features] for spec in adapter.layers],
-        "decoder": [adapter.decoder_name, adapter.decoder.in_features, adapter.decoder.out_features, adapter.decoder.n_basis],
+        "decoder": [
+            adapter.decoder_name,
+            adapter.decoder.in_features,
+            adapter.decoder.out_features,
+            adapter.decoder.n_basis,
+        ],
         "rank": adapter.rank,
     }
     if not adapter.decoder_experts:  # only when set, so format-1 files written before the option still match
@@ -148,10 +153,16 @@ class AdapterState:
                 tensors[f"consolidated/{name}"] = grown.basis.detach().to("cpu", torch.float32).contiguous()
                 grown_dims[name] = list(grown.skill_dims)
             if consolidation.routing_basis is not None:
-                tensors["consolidated/routing_basis"] = consolidation.routing_basis.detach().to("cpu", torch.float32).contiguous()
+                tensors["consolidated/routing_basis"] = (
+                    consolidation.routing_basis.detach().to("cpu", torch.float32).contiguous()
+                )
             if consolidation.routing_mean is not None:
-                tensors["consolidated/routing_mean"] = consolidation.routing_mean.detach().to("cpu", torch.float32).contiguous()
-                tensors["consolidated/routing_affine_basis"] = consolidation.routing_affine_basis.detach().to("cpu", torch.float32).contiguous()
+                tensors["consolidated/routing_mean"] = (
+                    consolidation.routing_mean.detach().to("cpu", torch.float32).contiguous()
+                )
+                tensors["consolidated/routing_affine_basis"] = (
+                    consolidation.routing_affine_basis.detach().to("cpu", torch.float32).contiguous()
+                )
             stage = {
                 "skill": adapter.current_skill,
                 "expert_index": adapter.decoder.active_expert,
@@ -194,11 +205,15 @@ class AdapterState:
         try:
             meta = json.loads(json_file.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise OrthoSkillStateError(f"{json_file} is corrupted (not valid JSON: {err}); re-download or re-save the checkpoint") from err
+            raise OrthoSkillStateError(
+                f"{json_file} is corrupted (not valid JSON: {err}); re-download or re-save the checkpoint"
+            ) from err
         try:
             tensors = load_safetensors(tensor_file.read_bytes())
         except (SafetensorError, ValueError, OSError) as err:
-            raise OrthoSkillStateError(f"{tensor_file} is corrupted ({err}); re-download or re-save the checkpoint") from err
+            raise OrthoSkillStateError(
+                f"{tensor_file} is corrupted ({err}); re-download or re-save the checkpoint"
+            ) from err
         if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
             version = meta.get("format_version") if isinstance(meta, dict) else None
             raise OrthoSkillStateError(
@@ -239,12 +254,15 @@ class AdapterState:
         only_saved = sorted(k[0] for k in saved_layers.keys() - our_layers.keys())
         only_ours = sorted(k[0] for k in our_layers.keys() - saved_layers.keys())
         if only_saved or only_ours:
-            problems.append(f"adapted layers differ (only in the checkpoint: {only_saved[:3]}, only in this model: {only_ours[:3]})")
+            problems.append(
+                f"adapted layers differ (only in the checkpoint: {only_saved[:3]}, only in this model: {only_ours[:3]})"
+            )
         changed = [k[0] for k in saved_layers.keys() & our_layers.keys() if saved_layers[k] != our_layers[k]]
         if changed:
             problems.append(f"layer shapes or roles differ, e.g. {changed[:3]}")
         raise OrthoSkillStateError(
-            "the OrthoSkill state was written for another model: " + "; ".join(problems or ["fingerprints differ"])
+            "the OrthoSkill state was written for another model: "
+            + "; ".join(problems or ["fingerprints differ"])
             + ". Load the checkpoint with its own config (do not override base_config, lora_rank, role_map or "
             "min_adapted_dim)"
         )
@@ -271,7 +289,9 @@ class AdapterState:
         device = adapter.decoder.routing_bases.device
         for spec in adapter.layers:
             basis = self._tensor(f"subspace/{spec.name}", (spec.in_features, None))
-            adapter.subspaces[spec.name] = SkillSubspace(spec.in_features, basis.to(device), list(self.meta["skill_dims"][spec.name]))
+            adapter.subspaces[spec.name] = SkillSubspace(
+                spec.in_features, basis.to(device), list(self.meta["skill_dims"][spec.name])
+            )
         adapter.skills = [_record_from_dict(r) for r in self.meta["skills"]]
         stage = self.stage
         if stage is None:
@@ -288,13 +308,24 @@ class AdapterState:
             )
             for spec in adapter.layers
         }
-        routing = None if expert is None else self._tensor("consolidated/routing_basis", tuple(adapter.decoder.routing_bases.shape[1:]))
+        routing = (
+            None
+            if expert is None
+            else self._tensor("consolidated/routing_basis", tuple(adapter.decoder.routing_bases.shape[1:]))
+        )
         mean = affine = None
         if expert is not None and "consolidated/routing_mean" in self.tensors:  # (absent in states written before it)
             mean = self._tensor("consolidated/routing_mean", (adapter.decoder.routing_dim,))
-            affine = self._tensor("consolidated/routing_affine_basis", tuple(adapter.decoder.routing_affine_bases.shape[1:]))
-        consolidation = Consolidation(subspaces=grown, routing_basis=routing, record=_record_from_dict(stage["record"]),
-                                      routing_mean=mean, routing_affine_basis=affine)  # fmt: skip
+            affine = self._tensor(
+                "consolidated/routing_affine_basis", tuple(adapter.decoder.routing_affine_bases.shape[1:])
+            )
+        consolidation = Consolidation(
+            subspaces=grown,
+            routing_basis=routing,
+            record=_record_from_dict(stage["record"]),
+            routing_mean=mean,
+            routing_affine_basis=affine,
+        )
         adapter.merge_adapters()
         return adapter.apply_consolidation(consolidation)
 
@@ -303,7 +334,9 @@ class AdapterState:
             raise OrthoSkillStateError(f"{STATE_TENSORS} is corrupted: it lacks {key!r}")
         tensor = self.tensors[key]
         if tensor.ndim != len(shape) or any(want is not None and got != want for got, want in zip(tensor.shape, shape)):
-            raise OrthoSkillStateError(f"{STATE_TENSORS} is corrupted: {key!r} has shape {tuple(tensor.shape)}, expected {shape}")
+            raise OrthoSkillStateError(
+                f"{STATE_TENSORS} is corrupted: {key!r} has shape {tuple(tensor.shape)}, expected {shape}"
+            )
         if not torch.isfinite(tensor).all():
             raise OrthoSkillStateError(f"{STATE_TENSORS} is corrupted: {key!r} has non-finite entries")
         return tensor

@@ -12,7 +12,8 @@ __all__ = ["OrthoSkillConfig"]
 
 # The bundled MuJoCo envs ship in the same distribution: registering their LeRobot env type here makes
 # `lerobot-eval --env.type=orthoskill` parse (LeRobot imports this package before parsing its CLI).
-from lerobot_orthoskill_envs import configs as _env_configs  # noqa: E402,F401
+from lerobot_orthoskill_envs import configs as _env_configs  # noqa: F401
+
 # ...and their robot's fixed state/action normalization steps, which the benchmark's bases save in their
 # pipelines: LeRobot resolves saved processor steps by registry name when it loads a checkpoint.
-from lerobot_orthoskill_envs import normalization as _embodiment_normalization  # noqa: E402,F401
+from lerobot_orthoskill_envs import normalization as _embodiment_normalization  # noqa: F401

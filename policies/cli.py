@@ -38,7 +38,9 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     """Everything ``orthoskill info`` prints, as a dict."""
     checkpoint = Path(checkpoint)
     if not (checkpoint / MODEL_FILE).is_file():
-        raise FileNotFoundError(f"{checkpoint} has no {MODEL_FILE}: pass a pretrained_model folder (e.g. out/flip/checkpoints/last/pretrained_model)")
+        raise FileNotFoundError(
+            f"{checkpoint} has no {MODEL_FILE}: pass a pretrained_model folder (e.g. out/flip/checkpoints/last/pretrained_model)"
+        )
     saved = AdapterState.read(checkpoint / STATE_JSON, checkpoint / STATE_TENSORS)
     meta = saved.meta
     decoder_name, d_in, d_out, n_basis = meta["fingerprint"]["decoder"]
@@ -58,7 +60,12 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     bases = sum(_numel(t.shape) for k, t in saved.tensors.items() if k.startswith("subspace/"))
     skills = [dict(r, status="learned") for r in meta["skills"]]
     if saved.stage:
-        skills.append(dict(saved.stage["record"], status="learned in this checkpoint's run (merged on load; LoRA kept for --resume=true)"))
+        skills.append(
+            dict(
+                saved.stage["record"],
+                status="learned in this checkpoint's run (merged on load; LoRA kept for --resume=true)",
+            )
+        )
     # the affine router's statistics per skill: a mean and routing_rank directions of its routing features (the
     # probe layer's input, or the decoder's: absent before that rule)
     affine = next((shape for key, shape in shapes.items() if key.endswith("routing_affine_bases")), None)
@@ -72,9 +79,16 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
         "checkpoint": str(checkpoint),
         "skills": skills,
         "open_stage": saved.stage["skill"] if saved.stage else None,
-        "expert_bank": {"decoder": decoder_name, "experts": meta["num_experts"], "d_in": d_in, "d_out": d_out, "n_basis": n_basis,
-                        "routing_rank": routing_rank, "routing_features": "decoder input" if probe is None else f"input of {probe[0]}",
-                        "d_route": d_route},
+        "expert_bank": {
+            "decoder": decoder_name,
+            "experts": meta["num_experts"],
+            "d_in": d_in,
+            "d_out": d_out,
+            "n_basis": n_basis,
+            "routing_rank": routing_rank,
+            "routing_features": "decoder input" if probe is None else f"input of {probe[0]}",
+            "d_route": d_route,
+        },
         "adapted_layers": len(meta["fingerprint"]["layers"]),
         "parameters": counts,
         "floats_per_skill_at_inference": per_skill,
@@ -93,8 +107,10 @@ def _print_info(summary: dict) -> None:
         dims = ", ".join(f"{role} {m}" for role, m in record["added_dims_by_role"].items())
         sor = ", ".join(f"{role} {v:.3f}" for role, v in record["sor_by_role"].items())
         print(f"  [{record['index']}] {record['name']:<16} {record['status']}")
-        print(f"      dataset {data.get('repo_id')} (revision {data.get('revision')}), steps {record.get('metadata', {}).get('steps')}")
-        print(f"      m_k: {dims}   SOR after: {sor}   paper-basis rank {record["routing_rank"]}")
+        print(
+            f"      dataset {data.get('repo_id')} (revision {data.get('revision')}), steps {record.get('metadata', {}).get('steps')}"
+        )
+        print(f"      m_k: {dims}   SOR after: {sor}   paper-basis rank {record['routing_rank']}")
         timing = record.get("metadata", {}).get("timing_s")
         if timing:
             spent = sum(v for k, v in timing.items() if k != "training_loop")
@@ -106,8 +122,10 @@ def _print_info(summary: dict) -> None:
             )
         if record.get("saturated_layers"):
             print(f"      saturated layers: {len(record['saturated_layers'])}")
-    print(f"expert bank: {bank['experts']} experts on {bank['decoder']} ({bank['d_in']} → {bank['d_out']}), n_basis {bank['n_basis']}, "
-          f"affine routing rank {bank['routing_rank']} on the {bank['routing_features']} (width {bank['d_route']})")
+    print(
+        f"expert bank: {bank['experts']} experts on {bank['decoder']} ({bank['d_in']} → {bank['d_out']}), n_basis {bank['n_basis']}, "
+        f"affine routing rank {bank['routing_rank']} on the {bank['routing_features']} (width {bank['d_route']})"
+    )
     print(f"adapted layers: {summary['adapted_layers']}")
     print(
         f"parameters: base {params['base']:,}; experts {params['experts']:,}; routing bases {params['routing']:,}"
@@ -117,7 +135,9 @@ def _print_info(summary: dict) -> None:
         f"inference footprint: +{summary['floats_per_skill_at_inference']:,} floats per skill "
         f"(d_h·(d_a + n_basis) + d_route·(1 + routing rank)); total {summary['inference_overhead_vs_base']:.4%} of the base"
     )
-    print(f"subspace bases (training-time state, not needed for inference): {summary['subspace_basis_floats']:,} floats")
+    print(
+        f"subspace bases (training-time state, not needed for inference): {summary['subspace_basis_floats']:,} floats"
+    )
 
 
 def export_checkpoint(checkpoint: str | Path, out_dir: str | Path) -> Path:

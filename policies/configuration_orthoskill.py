@@ -148,9 +148,13 @@ class OrthoSkillConfig(PreTrainedConfig):
         if self.decoder not in ("moe", "frozen"):
             raise ValueError(f"--policy.decoder must be 'moe' or 'frozen', got {self.decoder!r}")
         if self.lora_init_svd not in ("auto", "exact", "randomized"):
-            raise ValueError(f"--policy.lora_init_svd must be 'auto', 'exact' or 'randomized', got {self.lora_init_svd!r}")
+            raise ValueError(
+                f"--policy.lora_init_svd must be 'auto', 'exact' or 'randomized', got {self.lora_init_svd!r}"
+            )
         if self.routing == "router":  # the old name (checkpoints written before the affine rule): the paper's rule
-            logger.info("--policy.routing='router' is the paper's rule (the name before 'affine' existed): using 'paper'")
+            logger.info(
+                "--policy.routing='router' is the paper's rule (the name before 'affine' existed): using 'paper'"
+            )
             self.routing = "paper"
         if self.routing_rank <= 0:
             raise ValueError(f"--policy.routing_rank must be positive, got {self.routing_rank}")
@@ -174,7 +178,9 @@ class OrthoSkillConfig(PreTrainedConfig):
             self._base = _override(self._base, self.base_overrides)
         if self._base is not None:
             if isinstance(self._base, OrthoSkillConfig):
-                raise ValueError("the base of an orthoskill policy must be a plain flow-matching policy, not orthoskill")
+                raise ValueError(
+                    "the base of an orthoskill policy must be a plain flow-matching policy, not orthoskill"
+                )
             self._base.device = self.device
             # One I/O contract: whichever side knows the features tells the other.
             if not self.input_features and self._base.input_features:

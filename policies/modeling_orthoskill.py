@@ -43,9 +43,9 @@ import safetensors.torch
 import torch
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.types import FeatureType
-from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot.policies.factory import get_policy_class
 from lerobot.policies.pretrained import PreTrainedPolicy, T
+from lerobot.utils.feature_utils import dataset_to_policy_features
 from torch import Tensor
 
 from lerobot_orthoskill import OrthoSkillAdapter, SubspaceCapacityWarning, distributed
@@ -84,7 +84,9 @@ class _Stage:
         self.timing[key] = self.timing.get(key, 0.0) + seconds
 
     def timing_report(self) -> dict[str, float]:
-        training = 0.0 if self.first_step_at is None or self.last_step_at is None else self.last_step_at - self.first_step_at
+        training = (
+            0.0 if self.first_step_at is None or self.last_step_at is None else self.last_step_at - self.first_step_at
+        )
         return {**self.timing, "training_loop": training}
 
 
@@ -158,8 +160,13 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         continued when ``resume`` (default: ``lerobot-train --resume=true``), otherwise it is closed
         and ``config.skill`` starts. Without it (inference) the checkpoint's open skill is closed.
         """
-        hub = {"force_download": force_download, "token": token, "cache_dir": cache_dir,
-               "local_files_only": local_files_only, "revision": revision}  # fmt: skip
+        hub = {
+            "force_download": force_download,
+            "token": token,
+            "cache_dir": cache_dir,
+            "local_files_only": local_files_only,
+            "revision": revision,
+        }
         if config is None:
             config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
         if not isinstance(config, OrthoSkillConfig):
@@ -205,7 +212,9 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                 file_save_id = (handle.metadata() or {}).get(_SAVE_ID_KEY)
             state_dict = safetensors.torch.load_file(model_file)
         except (safetensors.SafetensorError, OSError) as err:
-            raise OrthoSkillStateError(f"{model_file} is corrupted ({err}); re-download or re-save the checkpoint") from err
+            raise OrthoSkillStateError(
+                f"{model_file} is corrupted ({err}); re-download or re-save the checkpoint"
+            ) from err
         if save_id is not None and file_save_id != save_id:
             raise OrthoSkillStateError(
                 f"{model_file} and {STATE_JSON} come from different saves (save id {file_save_id} vs {save_id}): the "
@@ -247,7 +256,9 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             self.config._save_pretrained(staging)
             os.replace(staging / "config.json", files.path("config.json"))
             safetensors.torch.save_file(
-                {k: v.contiguous() for k, v in tensors.items()}, files.path(MODEL_FILE), metadata={"format": "pt", _SAVE_ID_KEY: save_id}
+                {k: v.contiguous() for k, v in tensors.items()},
+                files.path(MODEL_FILE),
+                metadata={"format": "pt", _SAVE_ID_KEY: save_id},
             )
             state.write(files)
 
@@ -312,7 +323,9 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                 record.metadata["retired"] = True
                 if record.index is not None:
                     self.adapter.decoder.has_routing_basis[record.index] = False
-                logger.warning("skill %r is learned again; the old one is kept as %r, out of routing", skill, record.name)
+                logger.warning(
+                    "skill %r is learned again; the old one is kept as %r, out of routing", skill, record.name
+                )
 
     def _gradient_pass(self, phase: str, data: StageData, *, shard: bool) -> dict[str, Tensor]:
         devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
@@ -393,10 +406,13 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                 if key not in features:
                     problems.append(f"{key} {tuple(saved.shape)} is missing from the dataset")
                 elif tuple(features[key].shape) != tuple(saved.shape):
-                    problems.append(f"{key} is {tuple(features[key].shape)} in the dataset but {tuple(saved.shape)} in the checkpoint")
+                    problems.append(
+                        f"{key} is {tuple(features[key].shape)} in the dataset but {tuple(saved.shape)} in the checkpoint"
+                    )
         if problems:
             raise ValueError(
-                f"dataset {meta.repo_id!r} does not fit this policy: " + "; ".join(problems)
+                f"dataset {meta.repo_id!r} does not fit this policy: "
+                + "; ".join(problems)
                 + ". Every skill of one orthoskill policy must share the robot's action and state spaces; record the "
                 "dataset with the same features (or use --rename_map for differently named keys)"
             )
@@ -455,9 +471,17 @@ def _match_routing_features(config: OrthoSkillConfig, saved: AdapterState, sourc
     input; its config.json reads as the new default)."""
     probe = saved.meta["fingerprint"].get("routing_probe")
     features, name = ("decoder", None) if probe is None else ("frozen", probe[0])
-    if (config.routing_features, config.routing_probe if probe is None else config.routing_probe or name) != (features, name):
-        logger.info("%s: its routing statistics are of %s: routing_features=%s, routing_probe=%s", source,
-                    "the decoder's input" if probe is None else f"the input of {name}", features, name)  # fmt: skip
+    if (config.routing_features, config.routing_probe if probe is None else config.routing_probe or name) != (
+        features,
+        name,
+    ):
+        logger.info(
+            "%s: its routing statistics are of %s: routing_features=%s, routing_probe=%s",
+            source,
+            "the decoder's input" if probe is None else f"the input of {name}",
+            features,
+            name,
+        )
     config.routing_features, config.routing_probe = features, name
 
 

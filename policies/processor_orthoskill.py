@@ -43,14 +43,19 @@ def make_training_preprocessor(config: OrthoSkillConfig, dataset_stats: dict[str
     ``lerobot-train`` does outside ``--resume``."""
     base = config.require_base()
     if _has_saved_pipelines(config.pretrained_path):
-        normalizer: dict[str, Any] = {"features": {**base.input_features, **base.output_features},
-                                      "norm_map": base.normalization_mapping}  # fmt: skip
+        normalizer: dict[str, Any] = {
+            "features": {**base.input_features, **base.output_features},
+            "norm_map": base.normalization_mapping,
+        }
         if dataset_stats is not None:
             normalizer["stats"] = dataset_stats
         preprocessor, _ = make_pre_post_processors(
             config,
             pretrained_path=str(config.pretrained_path),
-            preprocessor_overrides={"device_processor": {"device": base.device or "cpu"}, "normalizer_processor": normalizer},
+            preprocessor_overrides={
+                "device_processor": {"device": base.device or "cpu"},
+                "normalizer_processor": normalizer,
+            },
         )
         return preprocessor
     return make_orthoskill_pre_post_processors(config, dataset_stats=dataset_stats)[0]
@@ -64,15 +69,20 @@ def make_orthoskill_pre_post_processors(
     base = config.require_base()
     folder = saved_base_pipelines(config)
     if folder is not None:
-        normalizer: dict[str, Any] = {"features": {**base.input_features, **base.output_features},
-                                      "norm_map": base.normalization_mapping}  # fmt: skip
+        normalizer: dict[str, Any] = {
+            "features": {**base.input_features, **base.output_features},
+            "norm_map": base.normalization_mapping,
+        }
         unnormalizer: dict[str, Any] = {"features": dict(base.output_features), "norm_map": base.normalization_mapping}
         if dataset_stats is not None:
             normalizer["stats"] = unnormalizer["stats"] = dataset_stats
         return make_pre_post_processors(
             base,
             pretrained_path=str(folder),
-            preprocessor_overrides={"device_processor": {"device": base.device or "cpu"}, "normalizer_processor": normalizer},
+            preprocessor_overrides={
+                "device_processor": {"device": base.device or "cpu"},
+                "normalizer_processor": normalizer,
+            },
             postprocessor_overrides={"unnormalizer_processor": unnormalizer},
         )
     kwargs: dict[str, Any] = {"dataset_stats": dataset_stats}

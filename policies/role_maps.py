@@ -54,7 +54,10 @@ def _xvla_hidden(policy: nn.Module) -> dict[Role, int]:
 
 def _smolvla_hidden(policy: nn.Module) -> dict[Role, int]:
     vlm_with_expert = policy.model.vlm_with_expert
-    return {Role.VLM: vlm_with_expert.config.text_config.hidden_size, Role.ACTION_HEAD: vlm_with_expert.expert_hidden_size}
+    return {
+        Role.VLM: vlm_with_expert.config.text_config.hidden_size,
+        Role.ACTION_HEAD: vlm_with_expert.expert_hidden_size,
+    }
 
 
 def _pi_hidden(policy: nn.Module) -> dict[Role, int]:
@@ -64,7 +67,12 @@ def _pi_hidden(policy: nn.Module) -> dict[Role, int]:
 
 BUILTIN_ROLES: dict[str, BaseRoles] = {
     "xvla": BaseRoles(
-        RoleMap(vlm=("model.vlm",), action_head=("model.transformer",), decoder="model.transformer.action_decoder", name="xvla"),
+        RoleMap(
+            vlm=("model.vlm",),
+            action_head=("model.transformer",),
+            decoder="model.transformer.action_decoder",
+            name="xvla",
+        ),
         _xvla_hidden,
     ),
     "smolvla": BaseRoles(
@@ -119,8 +127,8 @@ BUILTIN_ROLES: dict[str, BaseRoles] = {
 ROLE_MAP_HELP = (
     "write a role map for it: OrthoSkillConfig.role_map = {'vlm': [<module prefixes or globs>], "
     "'action_head': [...], 'decoder': '<module path of the final velocity decoder>', 'exclude': [...]} "
-    "(on the command line: --policy.role_map='{\"vlm\": [\"model.vlm\"], \"action_head\": [\"model.head\"], "
-    "\"decoder\": \"model.head.out\"}') and set --policy.min_adapted_dim to the base's hidden size; "
+    '(on the command line: --policy.role_map=\'{"vlm": ["model.vlm"], "action_head": ["model.head"], '
+    '"decoder": "model.head.out"}\') and set --policy.min_adapted_dim to the base\'s hidden size; '
     "print the module names with `for n, m in policy.named_modules(): print(n, type(m).__name__)`"
 )
 
@@ -144,7 +152,13 @@ def role_map_from_dict(spec: Mapping[str, object], name: str = "custom") -> Role
         decoder = decoder[0]
     if not isinstance(decoder, str) or not decoder:
         raise ValueError(f"role map needs 'decoder': the module path of the velocity decoder; {ROLE_MAP_HELP}")
-    return RoleMap(vlm=patterns("vlm"), action_head=patterns("action_head"), decoder=decoder, exclude=patterns("exclude"), name=name)
+    return RoleMap(
+        vlm=patterns("vlm"),
+        action_head=patterns("action_head"),
+        decoder=decoder,
+        exclude=patterns("exclude"),
+        name=name,
+    )
 
 
 def resolve_roles(

@@ -28,7 +28,9 @@ class _HideSimPackages(importlib.abc.MetaPathFinder):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("workdir", type=Path)
-    parser.add_argument("--block", action="store_true", help="hide the sim packages instead of requiring a venv without them")
+    parser.add_argument(
+        "--block", action="store_true", help="hide the sim packages instead of requiring a venv without them"
+    )
     args = parser.parse_args()
     if args.block:
         sys.meta_path.insert(0, _HideSimPackages())
@@ -46,11 +48,26 @@ def main() -> None:
     from lerobot.scripts import lerobot_train
 
     out = work / "out"
-    sys.argv = ["lerobot-train", "--policy.type=orthoskill", f"--policy.base_path={work / 'base'}", "--policy.skill=flip",
-                "--policy.device=cpu", "--policy.push_to_hub=false", "--policy.lora_rank=2", "--policy.n_basis=2",
-                "--policy.grad_max_batches=2", "--dataset.repo_id=orthoskill/flip", f"--dataset.root={work / 'data' / 'flip'}",
-                f"--output_dir={out}", "--steps=3", "--save_freq=3", "--batch_size=2", "--num_workers=0",
-                "--log_freq=100", "--wandb.enable=false"]  # fmt: skip
+    sys.argv = [
+        "lerobot-train",
+        "--policy.type=orthoskill",
+        f"--policy.base_path={work / 'base'}",
+        "--policy.skill=flip",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--policy.lora_rank=2",
+        "--policy.n_basis=2",
+        "--policy.grad_max_batches=2",
+        "--dataset.repo_id=orthoskill/flip",
+        f"--dataset.root={work / 'data' / 'flip'}",
+        f"--output_dir={out}",
+        "--steps=3",
+        "--save_freq=3",
+        "--batch_size=2",
+        "--num_workers=0",
+        "--log_freq=100",
+        "--wandb.enable=false",
+    ]
     lerobot_train.main()
 
     from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy

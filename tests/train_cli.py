@@ -12,15 +12,29 @@ from pathlib import Path
 from safetensors.torch import load_file
 
 LEROBOT_TRAIN = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
-COMMON = ["--policy.device=cpu", "--policy.push_to_hub=false", "--num_workers=0", "--wandb.enable=false", "--batch_size=4", "--log_freq=100"]
+COMMON = [
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--num_workers=0",
+    "--wandb.enable=false",
+    "--batch_size=4",
+    "--log_freq=100",
+]
 # Small, fast and decisive: enough lr that a few dozen steps visibly move the weights.
-ORTHOSKILL = ["--policy.lora_rank=4", "--policy.n_basis=4", "--policy.grad_max_batches=6", "--policy.optimizer_lr=1e-3",
-              "--policy.scheduler_warmup_steps=0"]  # fmt: skip
+ORTHOSKILL = [
+    "--policy.lora_rank=4",
+    "--policy.n_basis=4",
+    "--policy.grad_max_batches=6",
+    "--policy.optimizer_lr=1e-3",
+    "--policy.scheduler_warmup_steps=0",
+]
 
 
 def run_train(*args: str, check: bool = True, cwd: Path | None = None) -> subprocess.CompletedProcess:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    result = subprocess.run([*LEROBOT_TRAIN, *COMMON, *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=600)
+    result = subprocess.run(
+        [*LEROBOT_TRAIN, *COMMON, *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=600
+    )
     if check and result.returncode != 0:
         raise AssertionError(f"lerobot-train failed ({result.returncode}):\n{result.stderr[-6000:]}")
     return result

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import torch
+
 from orthoskill_bench.common import write_json
 
 
@@ -45,8 +46,16 @@ def stage_commands(workdir: Path, out: Path, steps: int | None) -> tuple[dict[st
             *common_args(cfg, data.train(skill), out / name, steps),
             *stage_args(cfg, METHODS[name], skill, None, base, targets),
         ]
-    stage = {"skill": skill, "steps": steps, "default_steps": cfg.stage_steps, "batch_size": cfg.batch_size, "grad_max_batches": cfg.grad_max_batches,
-             "grad_batch_size": 8, "base": str(base), "dataset": str(data.train(skill)[1])}  # fmt: skip
+    stage = {
+        "skill": skill,
+        "steps": steps,
+        "default_steps": cfg.stage_steps,
+        "batch_size": cfg.batch_size,
+        "grad_max_batches": cfg.grad_max_batches,
+        "grad_batch_size": 8,
+        "base": str(base),
+        "dataset": str(data.train(skill)[1]),
+    }
     return commands, stage
 
 
@@ -67,14 +76,21 @@ def skill_timing(checkpoint: Path) -> dict:
 def profile_passes(stage: dict, top: int) -> dict:
     """torch.profiler over the pre- and post-skill passes of the same stage, in this process."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from torch.profiler import ProfilerActivity, profile
+
     from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
     from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-    from torch.profiler import ProfilerActivity, profile
 
     root = Path(stage["dataset"])
     meta = LeRobotDatasetMetadata(f"orthoskill/{stage['skill']}_train", root=root)
-    config = OrthoSkillConfig(base_path=stage["base"], skill=stage["skill"], lora_rank=8, n_basis=3,
-                              grad_max_batches=stage["grad_max_batches"], device="cpu")  # fmt: skip
+    config = OrthoSkillConfig(
+        base_path=stage["base"],
+        skill=stage["skill"],
+        lora_rank=8,
+        n_basis=3,
+        grad_max_batches=stage["grad_max_batches"],
+        device="cpu",
+    )
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         policy = OrthoSkillPolicy(config, dataset_meta=meta)  # the pre-skill pass + A's SVDs
         policy._version += 1  # as after a training step: the save-time consolidation runs its pass
@@ -86,7 +102,12 @@ def profile_passes(stage: dict, top: int) -> dict:
     return {
         "named_ranges_s": ranges,
         "top_ops_by_self_cpu": [
-            {"op": e.key, "self_cpu_s": e.self_cpu_time_total / 1e6, "share": e.self_cpu_time_total / total, "calls": e.count}
+            {
+                "op": e.key,
+                "self_cpu_s": e.self_cpu_time_total / 1e6,
+                "share": e.self_cpu_time_total / total,
+                "calls": e.count,
+            }
             for e in ops[:top]
         ],
     }
@@ -114,36 +135,59 @@ def main(argv: list[str] | None = None) -> None:
                 row = {"steps": stage["steps"]}
                 for name, command in commands.items():
                     out = Path(tmp) / f"{name}{stage['steps']}_{repeat}"
-                    command = [a if not a.startswith("--output_dir=") else f"--output_dir={out / 'run'}" for a in command]
+                    command = [
+                        a if not a.startswith("--output_dir=") else f"--output_dir={out / 'run'}" for a in command
+                    ]
                     row[f"{name}_stage_s"] = run_stage(command, out / "run")
                 metadata = skill_timing(last_checkpoint(Path(tmp) / f"orthoskill{stage['steps']}_{repeat}" / "run"))
                 timing = metadata["timing_s"]
                 bookkeeping = sum(v for k, v in timing.items() if k != "training_loop")
-                row.update({"timing_s": timing, "post_skill_passes": metadata["post_skill_passes"],
-                            "bookkeeping_s": bookkeeping, "fraction_of_training_loop": bookkeeping / timing["training_loop"],
-                            "fraction_of_stage_wall": bookkeeping / row["orthoskill_stage_s"],
-                            "stage_wall_ratio_vs_plain_lora": row["orthoskill_stage_s"] / row["seqlora_stage_s"]})  # fmt: skip
+                row.update(
+                    {
+                        "timing_s": timing,
+                        "post_skill_passes": metadata["post_skill_passes"],
+                        "bookkeeping_s": bookkeeping,
+                        "fraction_of_training_loop": bookkeeping / timing["training_loop"],
+                        "fraction_of_stage_wall": bookkeeping / row["orthoskill_stage_s"],
+                        "stage_wall_ratio_vs_plain_lora": row["orthoskill_stage_s"] / row["seqlora_stage_s"],
+                    }
+                )
                 rows.append(row)
-                print(f"{stage['steps']} steps, repeat {repeat}: bookkeeping {bookkeeping:.2f} s = "
-                      f"{row['fraction_of_training_loop']:.1%} of the {timing['training_loop']:.1f} s training loop; stage "
-                      f"{row['orthoskill_stage_s']:.1f} s vs plain LoRA {row['seqlora_stage_s']:.1f} s; "
-                      + ", ".join(f"{k} {v:.2f} s" for k, v in timing.items()))  # fmt: skip
+                print(
+                    f"{stage['steps']} steps, repeat {repeat}: bookkeeping {bookkeeping:.2f} s = "
+                    f"{row['fraction_of_training_loop']:.1%} of the {timing['training_loop']:.1f} s training loop; stage "
+                    f"{row['orthoskill_stage_s']:.1f} s vs plain LoRA {row['seqlora_stage_s']:.1f} s; "
+                    + ", ".join(f"{k} {v:.2f} s" for k, v in timing.items())
+                )
             runs += rows
             summaries[str(stage["steps"])] = {
                 key: statistics.median(r[key] for r in rows)
-                for key in ("bookkeeping_s", "fraction_of_training_loop", "fraction_of_stage_wall", "stage_wall_ratio_vs_plain_lora")
+                for key in (
+                    "bookkeeping_s",
+                    "fraction_of_training_loop",
+                    "fraction_of_stage_wall",
+                    "stage_wall_ratio_vs_plain_lora",
+                )
             }
         profile = profile_passes(stage, args.top)
     for steps, summary in summaries.items():
-        print(f"{steps} steps, median: bookkeeping {summary['bookkeeping_s']:.2f} s = "
-              f"{summary['fraction_of_training_loop']:.1%} of the training loop, {summary['fraction_of_stage_wall']:.1%} of "
-              f"the stage's wall time; stage wall / plain LoRA stage {summary['stage_wall_ratio_vs_plain_lora']:.3f}")  # fmt: skip
+        print(
+            f"{steps} steps, median: bookkeeping {summary['bookkeeping_s']:.2f} s = "
+            f"{summary['fraction_of_training_loop']:.1%} of the training loop, {summary['fraction_of_stage_wall']:.1%} of "
+            f"the stage's wall time; stage wall / plain LoRA stage {summary['stage_wall_ratio_vs_plain_lora']:.3f}"
+        )
     print("profile of the passes (named ranges, s):", {k: round(v, 3) for k, v in profile["named_ranges_s"].items()})
     for op in profile["top_ops_by_self_cpu"]:
         print(f"  {op['op']:<55} {op['self_cpu_s']:.3f} s ({op['share']:.1%}, {op['calls']} calls)")
-    payload = {"machine": platform.machine(), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-               "stage": {k: v for k, v in stage.items() if k not in ("base", "dataset", "steps")}, "by_steps": summaries,
-               "runs": runs, "profile": profile}  # fmt: skip
+    payload = {
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "stage": {k: v for k, v in stage.items() if k not in ("base", "dataset", "steps")},
+        "by_steps": summaries,
+        "runs": runs,
+        "profile": profile,
+    }
     write_json(args.out, payload)
 
 

@@ -19,8 +19,9 @@ import platform
 import tempfile
 from pathlib import Path
 
-from orthoskill_bench.common import SIZES, build_xvla, start_stage, write_json
 from safetensors import safe_open
+
+from orthoskill_bench.common import SIZES, build_xvla, start_stage, write_json
 
 SKILLS = ("flip", "pick", "push")
 
@@ -40,6 +41,7 @@ def tensor_floats(path: Path, prefix: str = "") -> int:
 
 def measure(size: str, workdir: Path, n_basis: int) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
     from lerobot_policy_orthoskill.cli import export_checkpoint
     from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset, write_xvla_base
 
@@ -50,7 +52,9 @@ def measure(size: str, workdir: Path, n_basis: int) -> dict:
     for k, skill in enumerate(SKILLS, start=1):
         write_skill_dataset(workdir / skill, skill, episodes=2, frames=12)
         meta = LeRobotDatasetMetadata(f"orthoskill/{skill}", root=workdir / skill)
-        policy = start_stage(skill, meta, base, previous, lora_rank=4, n_basis=n_basis, grad_max_batches=2, device="cpu")
+        policy = start_stage(
+            skill, meta, base, previous, lora_rank=4, n_basis=n_basis, grad_max_batches=2, device="cpu"
+        )
         decoder = policy.adapter.decoder
         d_h, d_a, rank, d_r = decoder.in_features, decoder.out_features, decoder.affine_rank, decoder.routing_dim
         trained = workdir / f"stage{k}"
@@ -60,19 +64,31 @@ def measure(size: str, workdir: Path, n_basis: int) -> dict:
                 (trained / file.name).write_bytes(file.read_bytes())
         closed = export_checkpoint(trained, workdir / f"closed{k}")
         model = closed / "model.safetensors"
-        rows.append({
-            "skills": k, "d_h": d_h, "d_a": d_a, "n_basis": n_basis, "routing_rank": rank, "d_route": d_r,
-            "formula_floats_per_skill": d_h * (d_a + n_basis) + d_r * (1 + rank),
-            "added_floats": tensor_floats(model) - base_floats, "added_bytes": model.stat().st_size - base_bytes,
-            "expert_floats": sum(tensor_floats(model, p) for p in ("base.model.transformer.action_decoder.experts.",)),
-            "subspace_basis_floats": tensor_floats(closed / "orthoskill_state.safetensors", "subspace/"),
-            "state_file_bytes": (closed / "orthoskill_state.safetensors").stat().st_size,
-        })  # fmt: skip
+        rows.append(
+            {
+                "skills": k,
+                "d_h": d_h,
+                "d_a": d_a,
+                "n_basis": n_basis,
+                "routing_rank": rank,
+                "d_route": d_r,
+                "formula_floats_per_skill": d_h * (d_a + n_basis) + d_r * (1 + rank),
+                "added_floats": tensor_floats(model) - base_floats,
+                "added_bytes": model.stat().st_size - base_bytes,
+                "expert_floats": sum(
+                    tensor_floats(model, p) for p in ("base.model.transformer.action_decoder.experts.",)
+                ),
+                "subspace_basis_floats": tensor_floats(closed / "orthoskill_state.safetensors", "subspace/"),
+                "state_file_bytes": (closed / "orthoskill_state.safetensors").stat().st_size,
+            }
+        )
         previous = trained
     for before, after in zip([None, *rows[:-1]], rows, strict=True):
         after["added_floats_this_skill"] = after["added_floats"] - (before["added_floats"] if before else 0)
         after["added_bytes_this_skill"] = after["added_bytes"] - (before["added_bytes"] if before else 0)
-        after["basis_floats_this_skill"] = after["subspace_basis_floats"] - (before["subspace_basis_floats"] if before else 0)
+        after["basis_floats_this_skill"] = after["subspace_basis_floats"] - (
+            before["subspace_basis_floats"] if before else 0
+        )
     return {"size": size, "base_floats": base_floats, "base_bytes": base_bytes, "rows": rows}
 
 
@@ -89,12 +105,14 @@ def main(argv: list[str] | None = None) -> None:
     for result in results:
         for row in result["rows"]:
             extra = row["added_floats_this_skill"] - row["formula_floats_per_skill"]
-            print(f"{result['size']:>5} skill {row['skills']}: +{row['added_floats_this_skill']:,} floats "
-                  f"(formula d_h·(d_a + n_basis) + d_r·(1 + r) = {row['d_h']}·({row['d_a']} + {row['n_basis']}) + "
-                  f"{row['d_route']}·(1 + {row['routing_rank']}) = "
-                  f"{row["formula_floats_per_skill"]:,}; +{extra}: the two routing flags, bools), +{row['added_bytes_this_skill']:,} bytes; "
-                  f"total {row['added_floats'] / result['base_floats']:.3%} of the base; subspace bases "
-                  f"+{row['basis_floats_this_skill']:,} floats (training-time state)")  # fmt: skip
+            print(
+                f"{result['size']:>5} skill {row['skills']}: +{row['added_floats_this_skill']:,} floats "
+                f"(formula d_h·(d_a + n_basis) + d_r·(1 + r) = {row['d_h']}·({row['d_a']} + {row['n_basis']}) + "
+                f"{row['d_route']}·(1 + {row['routing_rank']}) = "
+                f"{row['formula_floats_per_skill']:,}; +{extra}: the two routing flags, bools), +{row['added_bytes_this_skill']:,} bytes; "
+                f"total {row['added_floats'] / result['base_floats']:.3%} of the base; subspace bases "
+                f"+{row['basis_floats_this_skill']:,} floats (training-time state)"
+            )
     write_json(args.out, {"machine": platform.machine(), "results": results})
 
 

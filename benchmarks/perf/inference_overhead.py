@@ -21,7 +21,9 @@ import time
 from pathlib import Path
 
 import torch
+
 from orthoskill_bench.common import SIZES, build_xvla, interleaved_timings, paired_ratio, write_json
+
 
 def build(size: str, workdir: Path):
     return build_xvla(size, workdir)
@@ -124,17 +126,27 @@ def measure(size: str, skills: list[int], reps: int, batch_size: int, workdir: P
         times = interleaved_timings(calls, reps=reps, warmup=3, progress=f"{size} K={k}")
         base_ms, wrapped_ms = (1e3 * statistics.median(times[n]) for n in ("base", "wrapped"))
         decoder_us = decoder_call_overhead_us(base, wrapped, batch)
-        rows.append({
-            "size": size, "skills": k, "batch_size": batch_size, "reps": reps, "device": device,
-            "base_ms": base_ms, "wrapped_ms": wrapped_ms, "latency_ratio": paired_ratio(times["wrapped"], times["base"]),
-            "latency_ratio_of_minimums": min(times["wrapped"]) / min(times["base"]),
-            "decoder_calls_per_chunk": decoder_us["calls"], "decoder_base_us": decoder_us["base"],
-            "decoder_wrapped_us": decoder_us["wrapped"],
-            "base_bytes": held_bytes(base), "wrapped_bytes": held_bytes(wrapped),
-            "bytes_ratio": held_bytes(wrapped) / held_bytes(base),
-            "base_parameters": sum(p.numel() for p in base.parameters()),
-            "cuda_peak_ratio": peaks["wrapped"] / peaks["base"] if peaks["base"] else None,
-        })  # fmt: skip
+        rows.append(
+            {
+                "size": size,
+                "skills": k,
+                "batch_size": batch_size,
+                "reps": reps,
+                "device": device,
+                "base_ms": base_ms,
+                "wrapped_ms": wrapped_ms,
+                "latency_ratio": paired_ratio(times["wrapped"], times["base"]),
+                "latency_ratio_of_minimums": min(times["wrapped"]) / min(times["base"]),
+                "decoder_calls_per_chunk": decoder_us["calls"],
+                "decoder_base_us": decoder_us["base"],
+                "decoder_wrapped_us": decoder_us["wrapped"],
+                "base_bytes": held_bytes(base),
+                "wrapped_bytes": held_bytes(wrapped),
+                "bytes_ratio": held_bytes(wrapped) / held_bytes(base),
+                "base_parameters": sum(p.numel() for p in base.parameters()),
+                "cuda_peak_ratio": peaks["wrapped"] / peaks["base"] if peaks["base"] else None,
+            }
+        )
     return rows
 
 

@@ -25,15 +25,15 @@ from pathlib import Path
 from orthoskill_bench.common import SIZES, build_xvla, write_json
 
 
-
 def worker(base: Path, data: Path, out: Path, batches: int, repeats: int) -> None:
     import torch
     import torch.distributed as dist
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from safetensors.torch import save_file
+
     from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
     from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
     from lerobot_policy_orthoskill.stage import StageData
-    from safetensors.torch import save_file
 
     dist.init_process_group("gloo")
     rank, world = dist.get_rank(), dist.get_world_size()
@@ -52,16 +52,37 @@ def worker(base: Path, data: Path, out: Path, batches: int, repeats: int) -> Non
         seconds.append(time.perf_counter() - started)
     if rank == 0:
         frames = sum(len(b) for b in stage.batch_indices())
-        out.write_text(json.dumps({"world_size": world, "threads": torch.get_num_threads(), "frames": frames,
-                                   "seconds": seconds, "frames_per_s": frames / min(seconds)}))  # fmt: skip
+        out.write_text(
+            json.dumps(
+                {
+                    "world_size": world,
+                    "threads": torch.get_num_threads(),
+                    "frames": frames,
+                    "seconds": seconds,
+                    "frames_per_s": frames / min(seconds),
+                }
+            )
+        )
         save_file({k: v.contiguous() for k, v in gradients.items()}, str(out.with_suffix(".safetensors")))
     dist.destroy_process_group()
 
 
 def launch(processes: int, threads: int, base: Path, data: Path, out: Path, batches: int, repeats: int) -> dict:
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1"}
-    command = [sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={processes}", "--standalone",
-               __file__, "--worker", str(base), str(data), str(out), str(batches), str(repeats)]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        f"--nproc_per_node={processes}",
+        "--standalone",
+        __file__,
+        "--worker",
+        str(base),
+        str(data),
+        str(out),
+        str(batches),
+        str(repeats),
+    ]
     result = subprocess.run(command, capture_output=True, text=True, env=env, check=False)
     if result.returncode != 0:
         raise RuntimeError(f"{processes}-process run failed:\n{result.stderr[-4000:]}")
@@ -79,8 +100,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/scaling.json"))
     args = parser.parse_args(argv)
     import torch
-    from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset, write_xvla_base
     from safetensors.torch import load_file
+
+    from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset, write_xvla_base
 
     layouts = [(1, 2), (1, 1), (2, 1)]  # (processes, threads per process)
     results = []
@@ -96,18 +118,33 @@ def main(argv: list[str] | None = None) -> None:
                 row = launch(processes, threads, base, data, out, args.batches, args.repeats)
                 row.update({"size": size, "processes": processes, "threads_per_process": threads})
                 rows.append(row)
-                print(f"{size:>5}: {processes} process(es) × {threads} thread(s): {row['frames_per_s']:.1f} frames/s "
-                      f"(best of {args.repeats}: {min(row['seconds']):.2f} s for {row['frames']} frames)")  # fmt: skip
+                print(
+                    f"{size:>5}: {processes} process(es) × {threads} thread(s): {row['frames_per_s']:.1f} frames/s "
+                    f"(best of {args.repeats}: {min(row['seconds']):.2f} s for {row['frames']} frames)"
+                )
             single = load_file(root / f"{size}_1x2.safetensors")
             double = load_file(root / f"{size}_2x1.safetensors")
-            error = max(((single[k] - double[k]).abs().max() / single[k].abs().max().clamp_min(1e-12)).item() for k in single)
+            error = max(
+                ((single[k] - double[k]).abs().max() / single[k].abs().max().clamp_min(1e-12)).item() for k in single
+            )
             by = {(r["processes"], r["threads_per_process"]): r["frames_per_s"] for r in rows}
-            results.append({"size": size, "rows": rows, "max_relative_gradient_difference_2_vs_1": error,
-                            "speedup_2x1_vs_1x2": by[(2, 1)] / by[(1, 2)],
-                            "speedup_2x1_vs_1x1": by[(2, 1)] / by[(1, 1)]})  # fmt: skip
-            print(f"{size:>5}: 2×1 vs 1×2 speed-up {results[-1]['speedup_2x1_vs_1x2']:.2f}, vs 1×1 "
-                  f"{results[-1]['speedup_2x1_vs_1x1']:.2f}; gradients agree to {error:.1e} (relative)")  # fmt: skip
-    write_json(args.out, {"machine": platform.machine(), "cpu_count": os.cpu_count(), "torch": torch.__version__, "results": results})
+            results.append(
+                {
+                    "size": size,
+                    "rows": rows,
+                    "max_relative_gradient_difference_2_vs_1": error,
+                    "speedup_2x1_vs_1x2": by[(2, 1)] / by[(1, 2)],
+                    "speedup_2x1_vs_1x1": by[(2, 1)] / by[(1, 1)],
+                }
+            )
+            print(
+                f"{size:>5}: 2×1 vs 1×2 speed-up {results[-1]['speedup_2x1_vs_1x2']:.2f}, vs 1×1 "
+                f"{results[-1]['speedup_2x1_vs_1x1']:.2f}; gradients agree to {error:.1e} (relative)"
+            )
+    write_json(
+        args.out,
+        {"machine": platform.machine(), "cpu_count": os.cpu_count(), "torch": torch.__version__, "results": results},
+    )
 
 
 if __name__ == "__main__":

@@ -21,28 +21,45 @@ import time
 from pathlib import Path
 
 import torch
+
 from orthoskill_bench.common import write_json
 
 FLORENCE_LARGE = {
-    "vision_config": {"embed_dim": [256, 512, 1024, 2048], "depths": [1, 1, 9, 1], "num_heads": [8, 16, 32, 64],
-                      "num_groups": [8, 16, 32, 64], "projection_dim": 1024, "max_position_embeddings": 50,
-                      "max_temporal_embeddings": 100},
-    "text_config": {"d_model": 1024, "encoder_layers": 12, "decoder_layers": 12, "encoder_attention_heads": 16,
-                    "decoder_attention_heads": 16, "encoder_ffn_dim": 4096, "decoder_ffn_dim": 4096, "vocab_size": 51289},
-}  # fmt: skip
+    "vision_config": {
+        "embed_dim": [256, 512, 1024, 2048],
+        "depths": [1, 1, 9, 1],
+        "num_heads": [8, 16, 32, 64],
+        "num_groups": [8, 16, 32, 64],
+        "projection_dim": 1024,
+        "max_position_embeddings": 50,
+        "max_temporal_embeddings": 100,
+    },
+    "text_config": {
+        "d_model": 1024,
+        "encoder_layers": 12,
+        "decoder_layers": 12,
+        "encoder_attention_heads": 16,
+        "decoder_attention_heads": 16,
+        "encoder_ffn_dim": 4096,
+        "decoder_ffn_dim": 4096,
+        "vocab_size": 51289,
+    },
+}
 
 
 def adapted_layer_shapes() -> tuple[collections.Counter, int]:
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.policies.xvla.configuration_xvla import XVLAConfig
     from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
-    from lerobot_policy_orthoskill.role_maps import resolve_roles
 
     from lerobot_orthoskill.roles import discover_layers
+    from lerobot_policy_orthoskill.role_maps import resolve_roles
 
     config = XVLAConfig(florence_config=FLORENCE_LARGE, hidden_size=1024, depth=24, num_heads=16, device="cpu")
-    config.input_features = {"observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 224, 224)),
-                             "observation.state": PolicyFeature(FeatureType.STATE, (8,))}  # fmt: skip
+    config.input_features = {
+        "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 224, 224)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
+    }
     config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
     with torch.device("meta"):
         policy = XVLAPolicy(config)
@@ -54,7 +71,11 @@ def adapted_layer_shapes() -> tuple[collections.Counter, int]:
 
 def gradient(d_in: int, d_out: int, generator: torch.Generator) -> torch.Tensor:
     k = 32
-    strong = torch.randn(d_in, k, generator=generator) @ torch.diag(torch.logspace(2, 0, k)) @ torch.randn(k, d_out, generator=generator)
+    strong = (
+        torch.randn(d_in, k, generator=generator)
+        @ torch.diag(torch.logspace(2, 0, k))
+        @ torch.randn(k, d_out, generator=generator)
+    )
     return strong + 0.01 * torch.randn(d_in, d_out, generator=generator)
 
 
@@ -77,7 +98,9 @@ def main(argv: list[str] | None = None) -> None:
     from lerobot_orthoskill.subspace import SkillSubspace
 
     shapes, parameters = adapted_layer_shapes()
-    print(f"X-VLA shaped like the 0.9 B base: {parameters / 1e9:.2f} B parameters, {sum(shapes.values())} adapted layers")
+    print(
+        f"X-VLA shaped like the 0.9 B base: {parameters / 1e9:.2f} B parameters, {sum(shapes.values())} adapted layers"
+    )
     generator = torch.Generator().manual_seed(0)
     rows, totals = [], collections.Counter()
     for (d_in, d_out), count in sorted(shapes.items()):
@@ -88,22 +111,35 @@ def main(argv: list[str] | None = None) -> None:
         agreement = torch.linalg.svdvals(exact_a.T @ auto_a).min().item()
         subspace = SkillSubspace(d_in, basis.clone(), [basis.shape[1]])
         row = {
-            "d_in": d_in, "d_out": d_out, "layers": count,
+            "d_in": d_in,
+            "d_out": d_out,
+            "layers": count,
             "a_exact_s": best_of(lambda: orthogonal_lora_init(grad, basis, args.rank, svd="exact"), args.repeats),
             "a_auto_s": best_of(lambda: orthogonal_lora_init(grad, basis, args.rank, svd="auto"), args.repeats),
             "growth_exact_s": best_of(lambda: subspace.copy().grow(grad, 0.99), args.repeats),
             "a_subspace_agreement": agreement,
-        }  # fmt: skip
+        }
         rows.append(row)
         for key in ("a_exact_s", "a_auto_s", "growth_exact_s"):
             totals[key] += count * row[key]
-        print(f"{d_in:>5} × {d_out:<5} ×{count:>3} layers: A exact {row['a_exact_s'] * 1e3:7.1f} ms, auto "
-              f"{row['a_auto_s'] * 1e3:7.1f} ms (subspace agreement {agreement:.4f}); growth {row['growth_exact_s'] * 1e3:7.1f} ms")  # fmt: skip
-    print(f"total over the adapted layers: A exact {totals['a_exact_s']:.1f} s, auto {totals['a_auto_s']:.1f} s "
-          f"({totals['a_exact_s'] / totals['a_auto_s']:.1f}× faster); subspace growth {totals['growth_exact_s']:.1f} s "
-          f"(CPU, {torch.get_num_threads()} threads)")  # fmt: skip
-    payload = {"machine": platform.machine(), "cpu_count": os.cpu_count(), "threads": torch.get_num_threads(),
-               "base_parameters": parameters, "rank": args.rank, "rows": rows, "totals_s": dict(totals)}  # fmt: skip
+        print(
+            f"{d_in:>5} × {d_out:<5} ×{count:>3} layers: A exact {row['a_exact_s'] * 1e3:7.1f} ms, auto "
+            f"{row['a_auto_s'] * 1e3:7.1f} ms (subspace agreement {agreement:.4f}); growth {row['growth_exact_s'] * 1e3:7.1f} ms"
+        )
+    print(
+        f"total over the adapted layers: A exact {totals['a_exact_s']:.1f} s, auto {totals['a_auto_s']:.1f} s "
+        f"({totals['a_exact_s'] / totals['a_auto_s']:.1f}× faster); subspace growth {totals['growth_exact_s']:.1f} s "
+        f"(CPU, {torch.get_num_threads()} threads)"
+    )
+    payload = {
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "threads": torch.get_num_threads(),
+        "base_parameters": parameters,
+        "rank": args.rank,
+        "rows": rows,
+        "totals_s": dict(totals),
+    }
     write_json(args.out, payload)
 
 

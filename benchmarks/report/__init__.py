@@ -5,5 +5,13 @@ from .markdown import write_report
 from .plots import plot_all, record_rollouts
 from .summary import honesty_notes, separated_pairs, summarize, summary_train_minutes, wilson_interval
 
-__all__ = ["honesty_notes", "plot_all", "record_rollouts", "separated_pairs", "summarize", "summary_train_minutes",
-           "wilson_interval", "write_report"]
+__all__ = [
+    "honesty_notes",
+    "plot_all",
+    "record_rollouts",
+    "separated_pairs",
+    "summarize",
+    "summary_train_minutes",
+    "wilson_interval",
+    "write_report",
+]

@@ -25,12 +25,16 @@ def _ci(pooled: dict[str, Any]) -> str:
     return f"[{100 * low:.1f}, {100 * high:.1f}] ({pooled['successes']}/{pooled['rollouts']})"
 
 
-def _matrix_table(matrix: list[list[float]], order: list[str], fmt: str, ci: list[list[list[float]]] | None = None) -> list[str]:
+def _matrix_table(
+    matrix: list[list[float]], order: list[str], fmt: str, ci: list[list[list[float]]] | None = None
+) -> list[str]:
     lines = ["| after stage | " + " | ".join(order) + " |", "|---" * (len(order) + 1) + "|"]
     for i, row in enumerate(matrix):
         cells = [fmt.format(v) if not math.isnan(v) else "—" for v in row]
         if ci is not None:  # the cell's 95 % Wilson interval
-            cells = [c if j >= len(ci[i]) else f"{c} [{ci[i][j][0]:.0%}, {ci[i][j][1]:.0%}]" for j, c in enumerate(cells)]
+            cells = [
+                c if j >= len(ci[i]) else f"{c} [{ci[i][j][0]:.0%}, {ci[i][j][1]:.0%}]" for j, c in enumerate(cells)
+            ]
         lines.append(f"| {i + 1}: {order[i]} | " + " | ".join(cells) + " |")
     return lines
 
@@ -48,7 +52,11 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
         f"are reused); lerobot-train time of all stages {extras.get('train_minutes', float('nan')):.1f} min.",
         "",
         f"Observation: both cameras at {cfg.image_size}×{cfg.image_size} + "
-        + ("proprio with the object poses appended (`pixels_agent_pos_objects`)" if cfg.obs_type == "pixels_agent_pos_objects" else "proprio (`pixels_agent_pos`)")
+        + (
+            "proprio with the object poses appended (`pixels_agent_pos_objects`)"
+            if cfg.obs_type == "pixels_agent_pos_objects"
+            else "proprio (`pixels_agent_pos`)"
+        )
         + f". Base: a {extras.get('base_parameters', '?'):,}-parameter LeRobot X-VLA warmed up {cfg.warmup_steps} steps on the warm-up tasks. "
         f"Per skill: {cfg.episodes} training demos, {cfg.heldout_episodes} held-out demos, {cfg.stage_steps} lerobot-train steps "
         f"(batch {cfg.batch_size}, lr {cfg.lr}, LoRA rank {cfg.lora_rank}); {cfg.eval_rollouts} sim rollouts per skill and stage "
@@ -63,60 +71,101 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
     for name, entry in methods.items():
         if "metrics" in entry:
             m, r = entry["metrics"], entry["retention"]
-            lines.append(f"| {entry['label']} | {_pm(m['fwt'])} | {_pm(m['nbt'])} | {_pm(m['auc'])} | {_pm(m['final_sr'], True)} | "
-                         f"{_ci(entry['final_sr_ci'])} | {r['final_fvu']['mean']:.3f} | {r['mean_increase']['mean']:+.3f} |")  # fmt: skip
+            lines.append(
+                f"| {entry['label']} | {_pm(m['fwt'])} | {_pm(m['nbt'])} | {_pm(m['auc'])} | {_pm(m['final_sr'], True)} | "
+                f"{_ci(entry['final_sr_ci'])} | {r['final_fvu']['mean']:.3f} | {r['mean_increase']['mean']:+.3f} |"
+            )
     for name, entry in methods.items():
         if "final_sr" in entry:
-            lines.append(f"| {entry['label']} | — | — | — | {100 * entry['final_sr']:.2f} | {_ci(entry['final_sr_ci'])} | "
-                         f"{entry['final_fvu']:.3f} | — |")  # fmt: skip
-    lines += ["", "FWT, NBT, AUC and Final SR are the paper's definitions (`lerobot_orthoskill.metrics`) on the sim success "
-              "matrix. The interval is the 95 % Wilson interval of the last stage's rollouts taken together (scipy's "
-              "`binomtest(...).proportion_ci`). The last two columns come from the offline retention matrix: the held-out "
-              "action error as the fraction of the expert actions' variance left unexplained (FVU; 0 exact, 1 = predicting "
-              "their mean) — its last row's mean, and the mean rise of each earlier skill's error from right after learning "
-              "it to the end.", ""]
+            lines.append(
+                f"| {entry['label']} | — | — | — | {100 * entry['final_sr']:.2f} | {_ci(entry['final_sr_ci'])} | "
+                f"{entry['final_fvu']:.3f} | — |"
+            )
+    lines += [
+        "",
+        "FWT, NBT, AUC and Final SR are the paper's definitions (`lerobot_orthoskill.metrics`) on the sim success "
+        "matrix. The interval is the 95 % Wilson interval of the last stage's rollouts taken together (scipy's "
+        "`binomtest(...).proportion_ci`). The last two columns come from the offline retention matrix: the held-out "
+        "action error as the fraction of the expert actions' variance left unexplained (FVU; 0 exact, 1 = predicting "
+        "their mean) — its last row's mean, and the mean rise of each earlier skill's error from right after learning "
+        "it to the end.",
+        "",
+    ]
     pairs = separated_pairs(methods)
-    lines += ["**Differences outside the intervals** (Final SR, 95 % Wilson intervals that do not overlap): "
-              + ("; ".join(f"{methods[a]['label']} > {methods[b]['label']}" for a, b in pairs) if pairs else "none")
-              + ". Every other pair of methods is not separated at this number of rollouts.", ""]
+    lines += [
+        "**Differences outside the intervals** (Final SR, 95 % Wilson intervals that do not overlap): "
+        + ("; ".join(f"{methods[a]['label']} > {methods[b]['label']}" for a, b in pairs) if pairs else "none")
+        + ". Every other pair of methods is not separated at this number of rollouts.",
+        "",
+    ]
     cells = [(t, d, n) for (t, d), n in ABLATION_CELLS.items() if n in methods and "metrics" in methods[n]]
     if cells:
-        lines += ["## Ablation: threshold × decoder", "", "| threshold | decoder | FWT ↑ | NBT ↓ | AUC ↑ | Final SR (%) ↑ | final held-out FVU ↓ |", "|---|---|---|---|---|---|---|"]
+        lines += [
+            "## Ablation: threshold × decoder",
+            "",
+            "| threshold | decoder | FWT ↑ | NBT ↓ | AUC ↑ | Final SR (%) ↑ | final held-out FVU ↓ |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for threshold, decoder, name in cells:
             m, r = methods[name]["metrics"], methods[name]["retention"]
-            lines.append(f"| {threshold} | {decoder} | {_pm(m['fwt'])} | {_pm(m['nbt'])} | {_pm(m['auc'])} | {_pm(m['final_sr'], True)} | {r['final_fvu']['mean']:.3f} |")
+            lines.append(
+                f"| {threshold} | {decoder} | {_pm(m['fwt'])} | {_pm(m['nbt'])} | {_pm(m['auc'])} | {_pm(m['final_sr'], True)} | {r['final_fvu']['mean']:.3f} |"
+            )
         lines.append("")
     sor_rows = [(n, e) for n, e in methods.items() if e.get("sor_curves") and e["sor_curves"][0]]
     if sor_rows:
-        lines += ["## Thresholds and subspace occupancy (after the last skill, first ordering)", "",
-                  "| method | ε_VLM | ε_Head | Final SR (%) | final SOR VLM (%) | final SOR ActionHead (%) |", "|---|---|---|---|---|---|"]  # fmt: skip
+        lines += [
+            "## Thresholds and subspace occupancy (after the last skill, first ordering)",
+            "",
+            "| method | ε_VLM | ε_Head | Final SR (%) | final SOR VLM (%) | final SOR ActionHead (%) |",
+            "|---|---|---|---|---|---|",
+        ]
         for name, entry in sor_rows:
             method, curves = METHODS[name], entry["sor_curves"][0]
-            lines.append(f"| {entry['label']} | {method.eps_vlm} | {method.eps_head} | {100 * entry['metrics']['final_sr']['mean']:.2f} | "
-                         f"{100 * curves.get('vlm', [NAN])[-1]:.2f} | {100 * curves.get('action_head', [NAN])[-1]:.2f} |")  # fmt: skip
+            lines.append(
+                f"| {entry['label']} | {method.eps_vlm} | {method.eps_head} | {100 * entry['metrics']['final_sr']['mean']:.2f} | "
+                f"{100 * curves.get('vlm', [NAN])[-1]:.2f} | {100 * curves.get('action_head', [NAN])[-1]:.2f} |"
+            )
         lines.append("")
     lines += ["## Success and retention matrices (first ordering)", ""]
     for name, entry in methods.items():
         if "success_matrices" in entry:
             order = entry["orderings"][0]
-            lines += [f"**{entry['label']}** — sim success", "", *_matrix_table(entry["success_matrices"][0], order, "{:.0%}", entry["cell_ci95"][0]), ""]
-            lines += ["held-out action FVU (lower is better)", "", *_matrix_table(entry["retention_matrices"][0], order, "{:.3f}"), ""]
+            lines += [
+                f"**{entry['label']}** — sim success",
+                "",
+                *_matrix_table(entry["success_matrices"][0], order, "{:.0%}", entry["cell_ci95"][0]),
+                "",
+            ]
+            lines += [
+                "held-out action FVU (lower is better)",
+                "",
+                *_matrix_table(entry["retention_matrices"][0], order, "{:.3f}"),
+                "",
+            ]
     for name, entry in methods.items():
         if "per_skill_sr" in entry:
             ci = entry["per_skill_ci95"]
-            lines.append(f"**{entry['label']}**: sim success "
-                         + ", ".join(f"{s} {v:.0%} [{ci[s][0]:.0%}, {ci[s][1]:.0%}]" for s, v in entry["per_skill_sr"].items())
-                         + "; held-out FVU " + ", ".join(f"{s} {v:.3f}" for s, v in entry["per_skill_fvu"].items()) + ".")  # fmt: skip
+            lines.append(
+                f"**{entry['label']}**: sim success "
+                + ", ".join(f"{s} {v:.0%} [{ci[s][0]:.0%}, {ci[s][1]:.0%}]" for s, v in entry["per_skill_sr"].items())
+                + "; held-out FVU "
+                + ", ".join(f"{s} {v:.3f}" for s, v in entry["per_skill_fvu"].items())
+                + "."
+            )
     lines.append("")
     routed = [(n, e) for n, e in methods.items() if "routing_confusion" in e]
     if routed:
         lines += ["## Router", ""]
         for name, entry in routed:
             order = entry["orderings"][0]
-            lines += [f"**{entry['label']}**: share of decoder calls (all denoising steps) of each skill's episodes sent to each "
-                      f"expert after the last skill; mean diagonal {entry['routing_accuracy']:.1%}. "
-                      f"Router Final SR {100 * entry['metrics']['final_sr']['mean']:.2f} % vs oracle routing "
-                      f"{100 * entry['oracle_final_sr']['mean']:.2f} %.", ""]  # fmt: skip
+            lines += [
+                f"**{entry['label']}**: share of decoder calls (all denoising steps) of each skill's episodes sent to each "
+                f"expert after the last skill; mean diagonal {entry['routing_accuracy']:.1%}. "
+                f"Router Final SR {100 * entry['metrics']['final_sr']['mean']:.2f} % vs oracle routing "
+                f"{100 * entry['oracle_final_sr']['mean']:.2f} %.",
+                "",
+            ]
             lines += ["| skill \\ expert | " + " | ".join(order) + " |", "|---" * (len(order) + 1) + "|"]
             for skill, row in zip(order, entry["routing_confusion"][0], strict=True):
                 lines.append(f"| {skill} | " + " | ".join(f"{v:.1%}" for v in row) + " |")
@@ -125,24 +174,35 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
     if foot or "latency" in extras:
         lines += ["## Footprint and latency", ""]
         for name, entry in foot:
-            lines.append(f"- {entry['label']}: {entry['floats_per_skill']:,} floats added per skill at inference "
-                         f"({entry['floats_per_skill'] / entry['base_parameters']:.2%} of the {entry['base_parameters']:,}-parameter base); "
-                         f"subspace bases (training-time state, not needed at inference): {entry['subspace_basis_floats']:,} floats.")  # fmt: skip
+            lines.append(
+                f"- {entry['label']}: {entry['floats_per_skill']:,} floats added per skill at inference "
+                f"({entry['floats_per_skill'] / entry['base_parameters']:.2%} of the {entry['base_parameters']:,}-parameter base); "
+                f"subspace bases (training-time state, not needed at inference): {entry['subspace_basis_floats']:,} floats."
+            )
         if "latency" in extras:
             lat = extras["latency"]
-            lines.append(f"- `predict_action_chunk`, orthoskill checkpoint ({extras.get('latency_skills')} experts) vs its base, "
-                         f"median of {lat['reps']} interleaved calls, batch 1: {lat['wrapped_ms']:.1f} ms vs {lat['base_ms']:.1f} ms "
-                         f"(median per-pair ratio {lat['ratio']:.3f}; `benchmarks/perf/inference_overhead.py` measures it at K = 0–16).")  # fmt: skip
+            lines.append(
+                f"- `predict_action_chunk`, orthoskill checkpoint ({extras.get('latency_skills')} experts) vs its base, "
+                f"median of {lat['reps']} interleaved calls, batch 1: {lat['wrapped_ms']:.1f} ms vs {lat['base_ms']:.1f} ms "
+                f"(median per-pair ratio {lat['ratio']:.3f}; `benchmarks/perf/inference_overhead.py` measures it at K = 0–16)."
+            )
         lines.append("")
     if plots:
         lines += ["## Plots", "", *[f"![{p}]({p})" for p in plots], ""]
     if extras.get("rerun"):
-        lines += [f"Sample rollouts with the routed expert: `{extras['rerun']}` (open with `rerun {extras['rerun']}`).", ""]
+        lines += [
+            f"Sample rollouts with the routed expert: `{extras['rerun']}` (open with `rerun {extras['rerun']}`).",
+            "",
+        ]
     lines += ["## Reading this report", "", *extras.get("notes", []), ""]
     report = out / "report.md"
     tmp = report.with_suffix(".md.tmp")
     tmp.write_text("\n".join(lines))
     tmp.replace(report)
     results = out / "results.json"
-    results.write_text(json.dumps({"config": cfg.to_dict(), "summary": summary, "extras": extras, "raw": result}, indent=2, default=float))
+    results.write_text(
+        json.dumps(
+            {"config": cfg.to_dict(), "summary": summary, "extras": extras, "raw": result}, indent=2, default=float
+        )
+    )
     return report

@@ -23,18 +23,36 @@ def plot_all(summary: dict[str, Any], out: Path) -> list[str]:
     if not continual:
         return written
     order = next(iter(continual.values()))["orderings"][0]
-    for kind, key, cmap, fmt in (("success", "success_matrices", "viridis", "{:.0%}"), ("retention", "retention_matrices", "magma_r", "{:.2f}")):
+    for kind, key, cmap, fmt in (
+        ("success", "success_matrices", "viridis", "{:.0%}"),
+        ("retention", "retention_matrices", "magma_r", "{:.2f}"),
+    ):
         fig, axes = plt.subplots(1, len(continual), figsize=(3.2 * len(continual), 3.2), squeeze=False)
         for ax, (name, entry) in zip(axes[0], continual.items(), strict=True):
             matrix = np.asarray(entry[key][0], dtype=float)
-            ax.imshow(np.ma.masked_invalid(matrix), cmap=cmap, vmin=0 if kind == "success" else None, vmax=1 if kind == "success" else None)
+            ax.imshow(
+                np.ma.masked_invalid(matrix),
+                cmap=cmap,
+                vmin=0 if kind == "success" else None,
+                vmax=1 if kind == "success" else None,
+            )
             for (i, j), v in np.ndenumerate(matrix):
                 if not math.isnan(v):
-                    ax.text(j, i, fmt.format(v), ha="center", va="center", fontsize=7, color="w" if kind == "success" else "k")
+                    ax.text(
+                        j,
+                        i,
+                        fmt.format(v),
+                        ha="center",
+                        va="center",
+                        fontsize=7,
+                        color="w" if kind == "success" else "k",
+                    )
             ax.set_title(entry["label"], fontsize=8)
             ax.set_xticks(range(len(order)), order, fontsize=7)
             ax.set_yticks(range(len(order)), [f"after {s}" for s in order], fontsize=7)
-        fig.suptitle("sim success R[i][j]" if kind == "success" else "held-out action FVU (lower is better)", fontsize=9)
+        fig.suptitle(
+            "sim success R[i][j]" if kind == "success" else "held-out action FVU (lower is better)", fontsize=9
+        )
         fig.tight_layout()
         path = out / f"{kind}_matrices.png"
         fig.savefig(path, dpi=120)
@@ -59,8 +77,13 @@ def plot_all(summary: dict[str, Any], out: Path) -> list[str]:
         fig, ax = plt.subplots(figsize=(5, 3.4))
         for name, curves in sor.items():
             for role, values in curves.items():
-                ax.plot(range(1, len(values) + 1), values, marker="o", linestyle="-" if role == "vlm" else "--",
-                        label=f"{continual[name]['label']} · {role}")  # fmt: skip
+                ax.plot(
+                    range(1, len(values) + 1),
+                    values,
+                    marker="o",
+                    linestyle="-" if role == "vlm" else "--",
+                    label=f"{continual[name]['label']} · {role}",
+                )
         ax.set(xlabel="stage", ylabel="SOR", ylim=(0, 1))
         ax.legend(fontsize=6)
         fig.tight_layout()
@@ -129,4 +152,3 @@ def record_rollouts(checkpoint: Path, skills: list[str], cfg: BenchConfig, path:
         vec.close()
     recording.flush()
     return frames
-

@@ -108,8 +108,20 @@ def summarize(result: dict[str, Any]) -> dict[str, Any]:
             "sor_curves": [sor_curves(c) for c in chains],
             "train_seconds": sum(s["train_seconds"] for c in chains for s in c["stages"]),
             "final_sr_ci": _pooled([c["stages"][-1]["eval"]["sim"][s] for c in chains for s in c["ordering"]]),
-            "cell_ci95": [[[list(wilson_interval(sum(st["eval"]["sim"][s]["successes"]), len(st["eval"]["sim"][s]["successes"])))
-                            for s in c["ordering"][: i + 1]] for i, st in enumerate(c["stages"])] for c in chains],
+            "cell_ci95": [
+                [
+                    [
+                        list(
+                            wilson_interval(
+                                sum(st["eval"]["sim"][s]["successes"]), len(st["eval"]["sim"][s]["successes"])
+                            )
+                        )
+                        for s in c["ordering"][: i + 1]
+                    ]
+                    for i, st in enumerate(c["stages"])
+                ]
+                for c in chains
+            ],
         }
         conf = [confusion(c) for c in chains]
         if all(c is not None for c in conf):
@@ -129,7 +141,9 @@ def summarize(result: dict[str, Any]) -> dict[str, Any]:
             "label": METHODS[name].label,
             "final_sr": float(np.mean([ev["sim"][s]["success_rate"] for s in ev["sim"]])),
             "per_skill_sr": {s: ev["sim"][s]["success_rate"] for s in ev["sim"]},
-            "per_skill_ci95": {s: list(wilson_interval(sum(c["successes"]), len(c["successes"]))) for s, c in ev["sim"].items()},
+            "per_skill_ci95": {
+                s: list(wilson_interval(sum(c["successes"]), len(c["successes"]))) for s, c in ev["sim"].items()
+            },
             "final_sr_ci": _pooled(list(ev["sim"].values())),
             "final_fvu": float(np.mean(list(ev["heldout_fvu"].values()))),
             "per_skill_fvu": dict(ev["heldout_fvu"]),
@@ -151,7 +165,6 @@ def _forgetting(mse: np.ndarray) -> float:
     return float(np.mean([mse[-1, j] - mse[j, j] for j in range(k - 1)]))
 
 
-
 def honesty_notes(summary: dict) -> list[str]:
     """Plain statements the numbers support, computed (not typed) from the summary."""
     methods, notes = summary["methods"], []
@@ -167,8 +180,10 @@ def honesty_notes(summary: dict) -> list[str]:
                 "measure what each method keeps and forgets."
             )
         else:
-            notes.append(f"- The joint multi-task upper bound reaches ≥ 80 % sim success on every skill "
-                         f"(lowest: {weakest} {joint['per_skill_sr'][weakest]:.0%}).")  # fmt: skip
+            notes.append(
+                f"- The joint multi-task upper bound reaches ≥ 80 % sim success on every skill "
+                f"(lowest: {weakest} {joint['per_skill_sr'][weakest]:.0%})."
+            )
     ours = methods.get("orthoskill")
     if ours is not None and "metrics" in ours:
         for name, other in methods.items():
@@ -178,17 +193,26 @@ def honesty_notes(summary: dict) -> list[str]:
             mse = other["retention"]["final_fvu"]["mean"] - ours["retention"]["final_fvu"]["mean"]
             rise = other["retention"]["mean_increase"]["mean"] - ours["retention"]["mean_increase"]["mean"]
             # means of equal counts can differ in the last float bit: below 1e-9 is a tie
-            verdict = lambda d, what: f"{'ties' if abs(d) < 1e-9 else 'beats' if d > 0 else 'does worse than'} it on {what}"
+            verdict = lambda d, what: (
+                f"{'ties' if abs(d) < 1e-9 else 'beats' if d > 0 else 'does worse than'} it on {what}"
+            )
             (lo_a, hi_a), (lo_b, hi_b) = ours["final_sr_ci"]["ci95"], other["final_sr_ci"]["ci95"]
             separated = "outside" if lo_a > hi_b or lo_b > hi_a else "within"
-            notes.append(f"- OrthoSkill vs {other['label']}: {verdict(sr, 'Final SR')} ({sr * 100:+.1f} points, "
-                         f"{separated} the 95 % intervals), "
-                         f"{verdict(mse, 'final held-out FVU')} ({-mse:+.4g}), {verdict(rise, 'forgetting of old skills (FVU rise)')} ({-rise:+.4g}).")  # fmt: skip
+            notes.append(
+                f"- OrthoSkill vs {other['label']}: {verdict(sr, 'Final SR')} ({sr * 100:+.1f} points, "
+                f"{separated} the 95 % intervals), "
+                f"{verdict(mse, 'final held-out FVU')} ({-mse:+.4g}), {verdict(rise, 'forgetting of old skills (FVU rise)')} ({-rise:+.4g})."
+            )
     return notes
 
 
 def summary_train_minutes(result: dict) -> float:
     """lerobot-train time of every distinct run (a shared stage counts once)."""
-    runs = {str(s["checkpoint"]): s["train_seconds"] for chains in result["continual"].values() for c in chains for s in c["stages"]}
+    runs = {
+        str(s["checkpoint"]): s["train_seconds"]
+        for chains in result["continual"].values()
+        for c in chains
+        for s in c["stages"]
+    }
     runs.update({str(s["checkpoint"]): s["train_seconds"] for s in result["single"].values()})
     return sum(runs.values()) / 60

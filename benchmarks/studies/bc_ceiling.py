@@ -42,16 +42,36 @@ EPISODES, SPREAD, EVAL_SEED, ROLLOUTS = 50, 0.5, 100_000, 20
 EXPERIMENTS: dict[str, dict[str, Any]] = {}
 for _skill in SKILLS:
     for _steps, _batch in ((600, 16), (3000, 16), (3000, 64), (10000, 64)):
-        EXPERIMENTS[f"budget_{_skill}_{_steps}x{_batch}"] = {"skill": _skill, "steps": _steps, "batch": _batch, "noise": 0.0, "warm": False}
+        EXPERIMENTS[f"budget_{_skill}_{_steps}x{_batch}"] = {
+            "skill": _skill,
+            "steps": _steps,
+            "batch": _batch,
+            "noise": 0.0,
+            "warm": False,
+        }
 for _skill in ("pick", "flip"):
     for _noise in (0.005, 0.01):  # 2 cm per step breaks most expert episodes (pick: 32 of 200 kept)
-        EXPERIMENTS[f"dart{_noise}_{_skill}_3000x64"] = {"skill": _skill, "steps": 3000, "batch": 64, "noise": _noise, "warm": False}
+        EXPERIMENTS[f"dart{_noise}_{_skill}_3000x64"] = {
+            "skill": _skill,
+            "steps": 3000,
+            "batch": 64,
+            "noise": _noise,
+            "warm": False,
+        }
     for _steps, _batch in ((600, 16), (3000, 64)):
-        EXPERIMENTS[f"warm_{_skill}_{_steps}x{_batch}"] = {"skill": _skill, "steps": _steps, "batch": _batch, "noise": 0.0, "warm": True}
+        EXPERIMENTS[f"warm_{_skill}_{_steps}x{_batch}"] = {
+            "skill": _skill,
+            "steps": _steps,
+            "batch": _batch,
+            "noise": 0.0,
+            "warm": True,
+        }
 WARM_STEPS, WARM_BATCH = 10000, 64
 
 
-def record(task: str, episodes: int, noise: float, spread: float, workdir: Path, seed: int = 0) -> dict[str, np.ndarray]:
+def record(
+    task: str, episodes: int, noise: float, spread: float, workdir: Path, seed: int = 0
+) -> dict[str, np.ndarray]:
     """``episodes`` successful expert episodes of ``task`` as arrays (state, action label, episode index), cached.
 
     With ``noise`` > 0 the env executes the expert's action with N(0, noise²) added to its position (metres) and the
@@ -64,7 +84,9 @@ def record(task: str, episodes: int, noise: float, spread: float, workdir: Path,
     import lerobot_orthoskill_envs
     from lerobot_orthoskill_envs.experts import make_expert, noisy_execution
 
-    env = gym.make(lerobot_orthoskill_envs.gym_id(task), image_size=16, obs_type="pixels_agent_pos_objects", spread=spread)
+    env = gym.make(
+        lerobot_orthoskill_envs.gym_id(task), image_size=16, obs_type="pixels_agent_pos_objects", spread=spread
+    )
     rng = np.random.default_rng(seed + 12345)
     states, actions, index, kept, attempt = [], [], [], 0, seed
     while kept < episodes:
@@ -89,7 +111,11 @@ def record(task: str, episodes: int, noise: float, spread: float, workdir: Path,
             index += [kept] * len(episode_states)
             kept += 1
     env.close()
-    arrays = {"state": np.array(states, np.float32), "action": np.array(actions, np.float32), "episode": np.array(index)}
+    arrays = {
+        "state": np.array(states, np.float32),
+        "action": np.array(actions, np.float32),
+        "episode": np.array(index),
+    }
     workdir.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".partial.npz")
     np.savez(tmp, **arrays)
@@ -118,12 +144,19 @@ def make_mlp(hidden: int = 256):
     import torch
 
     return torch.nn.Sequential(
-        torch.nn.Linear(STATE_DIM, hidden), torch.nn.GELU(), torch.nn.Linear(hidden, hidden), torch.nn.GELU(),
-        torch.nn.Linear(hidden, hidden), torch.nn.GELU(), torch.nn.Linear(hidden, CHUNK * ACTION_DIM),
-    )  # fmt: skip
+        torch.nn.Linear(STATE_DIM, hidden),
+        torch.nn.GELU(),
+        torch.nn.Linear(hidden, hidden),
+        torch.nn.GELU(),
+        torch.nn.Linear(hidden, hidden),
+        torch.nn.GELU(),
+        torch.nn.Linear(hidden, CHUNK * ACTION_DIM),
+    )
 
 
-def train(net, data: dict[str, np.ndarray], norm: Normalizer, steps: int, batch: int, lr: float = 1e-3, seed: int = 0) -> float:
+def train(
+    net, data: dict[str, np.ndarray], norm: Normalizer, steps: int, batch: int, lr: float = 1e-3, seed: int = 0
+) -> float:
     import torch
 
     torch.manual_seed(seed)
@@ -148,7 +181,9 @@ def evaluate(net, norm: Normalizer, task: str, rollouts: int = ROLLOUTS) -> int:
 
     import lerobot_orthoskill_envs
 
-    env = gym.make(lerobot_orthoskill_envs.gym_id(task), image_size=16, obs_type="pixels_agent_pos_objects", spread=SPREAD)
+    env = gym.make(
+        lerobot_orthoskill_envs.gym_id(task), image_size=16, obs_type="pixels_agent_pos_objects", spread=SPREAD
+    )
     wins = 0
     for i in range(rollouts):
         observation, _ = env.reset(seed=EVAL_SEED + i)
@@ -173,8 +208,11 @@ def warm_start(workdir: Path):
     import torch
 
     data = [record(t, EPISODES, 0.0, 1.0, workdir) for t in WARMUP]
-    merged = {"state": np.concatenate([d["state"] for d in data]), "action": np.concatenate([d["action"] for d in data]),
-              "episode": np.concatenate([d["episode"] + 1000 * i for i, d in enumerate(data)])}  # fmt: skip
+    merged = {
+        "state": np.concatenate([d["state"] for d in data]),
+        "action": np.concatenate([d["action"] for d in data]),
+        "episode": np.concatenate([d["episode"] + 1000 * i for i, d in enumerate(data)]),
+    }
     norm = Normalizer(merged["state"], merged["action"])
     net = make_mlp()
     path = workdir / f"warm_{WARM_STEPS}x{WARM_BATCH}.pt"  # scratch cache of this script, never shipped
@@ -204,11 +242,25 @@ def run(name: str, workdir: Path, seeds: int) -> dict[str, Any]:
         started = time.perf_counter()
         loss = train(net, data, norm, spec["steps"], spec["batch"], seed=seed)
         seconds = time.perf_counter() - started
-        runs.append({"seed": seed, "successes": evaluate(net, norm, spec["skill"]), "final_loss": loss, "train_seconds": seconds})
+        runs.append(
+            {
+                "seed": seed,
+                "successes": evaluate(net, norm, spec["skill"]),
+                "final_loss": loss,
+                "train_seconds": seconds,
+            }
+        )
     wins = sum(r["successes"] for r in runs)
     low, high = binomtest(wins, ROLLOUTS * seeds).proportion_ci(0.95, method="wilson")
-    result = {**spec, "samples": spec["steps"] * spec["batch"], "frames": int(len(data["state"])), "runs": runs,
-              "success_rate": wins / (ROLLOUTS * seeds), "ci95": [low, high], "rollouts_per_run": ROLLOUTS}  # fmt: skip
+    result = {
+        **spec,
+        "samples": spec["steps"] * spec["batch"],
+        "frames": len(data["state"]),
+        "runs": runs,
+        "success_rate": wins / (ROLLOUTS * seeds),
+        "ci95": [low, high],
+        "rollouts_per_run": ROLLOUTS,
+    }
     print(f"{name}: {[r['successes'] for r in runs]} of {ROLLOUTS} each", flush=True)
     return result
 

@@ -37,22 +37,57 @@ ALL_SKILLS = ("flip", "pick", "push", "press")
 EXPERIMENTS: dict[str, dict[str, Any]] = {}
 
 
-def _add(name: str, skill: str, mode: str = "full", init: str = "warm", steps: int = 3000, eval_every: int = 1000,
-         bench: dict | None = None, policy: dict | None = None) -> None:  # fmt: skip
-    EXPERIMENTS[name] = {"skill": skill, "mode": mode, "init": init, "steps": steps, "eval_every": eval_every,
-                         "bench": bench or {}, "policy": policy or {}}  # fmt: skip
+def _add(
+    name: str,
+    skill: str,
+    mode: str = "full",
+    init: str = "warm",
+    steps: int = 3000,
+    eval_every: int = 1000,
+    bench: dict | None = None,
+    policy: dict | None = None,
+) -> None:
+    EXPERIMENTS[name] = {
+        "skill": skill,
+        "mode": mode,
+        "init": init,
+        "steps": steps,
+        "eval_every": eval_every,
+        "bench": bench or {},
+        "policy": policy or {},
+    }
 
 
 # Every setting the runs depend on is pinned here (not taken from a preset, which may change). One axis at a time
 # around a reference: 50 demos, batch 16, lr 1e-3, 32×32 images, chunk 10 / 5 executed, LoRA rank 8, full
 # initial-state ranges, and a weak warm base (reach + touch, 16 demos each, 500 steps).
-PINNED = {"episodes": 50, "heldout_episodes": 3, "batch_size": 16, "image_size": 32, "chunk_size": 10,
-          "n_action_steps": 5, "lora_rank": 8, "warmup_lr": 1e-3, "obs_type": "pixels_agent_pos_objects",
-          "action_noise": 0.0}  # fmt: skip
-WEAK_BASE = {**PINNED, "lr": 1e-3, "spread": 1.0, "warmup_tasks": ["reach", "touch"], "warmup_episodes": 16,
-             "warmup_steps": 500}  # fmt: skip
+PINNED = {
+    "episodes": 50,
+    "heldout_episodes": 3,
+    "batch_size": 16,
+    "image_size": 32,
+    "chunk_size": 10,
+    "n_action_steps": 5,
+    "lora_rank": 8,
+    "warmup_lr": 1e-3,
+    "obs_type": "pixels_agent_pos_objects",
+    "action_noise": 0.0,
+}
+WEAK_BASE = {
+    **PINNED,
+    "lr": 1e-3,
+    "spread": 1.0,
+    "warmup_tasks": ["reach", "touch"],
+    "warmup_episodes": 16,
+    "warmup_steps": 500,
+}
 # the strong warm base: every warm-up task (reach, touch, lift, tap), 50 demos each, 3000 steps
-STRONG_BASE = {**WEAK_BASE, "warmup_tasks": ["reach", "touch", "lift", "tap"], "warmup_episodes": 50, "warmup_steps": 3000}
+STRONG_BASE = {
+    **WEAK_BASE,
+    "warmup_tasks": ["reach", "touch", "lift", "tap"],
+    "warmup_episodes": 50,
+    "warmup_steps": 3000,
+}
 NARROW = {**STRONG_BASE, "lr": 3e-3, "spread": 0.5}  # half-width initial-state ranges
 
 for _skill in ALL_SKILLS:
@@ -69,29 +104,64 @@ _add("pick_full_strongbase", "pick", bench=STRONG_BASE)
 _add("pick_lora_strongbase", "pick", mode="lora", bench=STRONG_BASE)
 # the default's stage recipe: one short LoRA stage (its own cosine schedule) per skill from the strong warm base
 for _skill in ALL_SKILLS:
-    _add(f"{_skill}_lora600_strongbase_lr3e-3", _skill, mode="lora", steps=600, eval_every=600, bench={**STRONG_BASE, "lr": 3e-3})
+    _add(
+        f"{_skill}_lora600_strongbase_lr3e-3",
+        _skill,
+        mode="lora",
+        steps=600,
+        eval_every=600,
+        bench={**STRONG_BASE, "lr": 3e-3},
+    )
     _add(f"{_skill}_lora600_narrow", _skill, mode="lora", steps=600, eval_every=600, bench=NARROW)
     _add(f"{_skill}_lora1200_narrow", _skill, mode="lora", steps=1200, eval_every=400, bench=NARROW)
     _add(f"{_skill}_full1200_narrow", _skill, mode="full", steps=1200, eval_every=400, bench=NARROW)
-    _add(f"{_skill}_lora16_1200_narrow", _skill, mode="lora", steps=1200, eval_every=400, bench={**NARROW, "lora_rank": 16})
+    _add(
+        f"{_skill}_lora16_1200_narrow",
+        _skill,
+        mode="lora",
+        steps=1200,
+        eval_every=400,
+        bench={**NARROW, "lora_rank": 16},
+    )
 
 
 # second pass, on the default's half-width layouts (spread 0.5; narrower is infeasible for pick and press, whose two
 # objects must stay 20 / 15 cm apart): LoRA learning rate 1e-2 (X-VLA's optimizer gives the VLM 0.1× of it) and
 # rank 16, with checkpoints every 200 steps
 for _skill in ALL_SKILLS:
-    _add(f"{_skill}_lora600_narrow_lr1e-2", _skill, mode="lora", steps=600, eval_every=200, bench={**NARROW, "lr": 1e-2})
-    _add(f"{_skill}_lora16_600_narrow_lr1e-2", _skill, mode="lora", steps=600, eval_every=200,
-         bench={**NARROW, "lr": 1e-2, "lora_rank": 16})
+    _add(
+        f"{_skill}_lora600_narrow_lr1e-2", _skill, mode="lora", steps=600, eval_every=200, bench={**NARROW, "lr": 1e-2}
+    )
+    _add(
+        f"{_skill}_lora16_600_narrow_lr1e-2",
+        _skill,
+        mode="lora",
+        steps=600,
+        eval_every=200,
+        bench={**NARROW, "lr": 1e-2, "lora_rank": 16},
+    )
 
 # third pass: is the stage's number of optimizer steps the limit? The same LoRA stage run 5× longer (3000 steps),
 # to set beside bc_ceiling.py's state MLP at the same step counts
 for _skill in ("flip", "pick"):
-    _add(f"{_skill}_lora3000_narrow_lr1e-2", _skill, mode="lora", steps=3000, eval_every=1000, bench={**NARROW, "lr": 1e-2})
+    _add(
+        f"{_skill}_lora3000_narrow_lr1e-2",
+        _skill,
+        mode="lora",
+        steps=3000,
+        eval_every=1000,
+        bench={**NARROW, "lr": 1e-2},
+    )
 # noise-injected demos (DART): bc_ceiling.py's state MLP went from 32 % to 87 % on pick with 1 cm of noise
 for _skill in ALL_SKILLS:
-    _add(f"{_skill}_lora600_narrow_lr1e-2_dart0.01", _skill, mode="lora", steps=600, eval_every=200,
-         bench={**NARROW, "lr": 1e-2, "action_noise": 0.01})
+    _add(
+        f"{_skill}_lora600_narrow_lr1e-2_dart0.01",
+        _skill,
+        mode="lora",
+        steps=600,
+        eval_every=200,
+        bench={**NARROW, "lr": 1e-2, "action_noise": 0.01},
+    )
 
 
 def wilson(successes: int, n: int) -> tuple[float, float]:
@@ -137,6 +207,7 @@ def checkpoints(run: Path) -> list[tuple[int, Path]]:
 
 def run_experiment(name: str, workdir: Path, out: Path, rollouts: int, threads: int) -> dict[str, Any]:
     import torch
+
     from orthoskill_bench.data import prepare_data
     from orthoskill_bench.evaluate import sim_success
     from orthoskill_bench.run import prepare_base
@@ -155,8 +226,14 @@ def run_experiment(name: str, workdir: Path, out: Path, rollouts: int, threads: 
     result = json.loads(path.read_text()) if path.exists() else {}
     if result.get("args") != args:
         result = {"experiment": name, "spec": spec, "args": args, "curve": {}}
-    result.update({"train_seconds": record["seconds"], "threads": threads, "rollouts": rollouts,
-                   "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores"})  # fmt: skip
+    result.update(
+        {
+            "train_seconds": record["seconds"],
+            "threads": threads,
+            "rollouts": rollouts,
+            "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
+        }
+    )
     skills = list(ALL_SKILLS) if spec["skill"] == "joint" else [spec["skill"]]
     for step, checkpoint in checkpoints(folder / "run"):
         point = result["curve"].setdefault(str(step), {})
@@ -164,11 +241,24 @@ def run_experiment(name: str, workdir: Path, out: Path, rollouts: int, threads: 
             if skill in point and point[skill]["rollouts"] == rollouts:
                 continue
             started = time.perf_counter()
-            sim = sim_success(checkpoint, skill, image_size=cfg.image_size, obs_type=cfg.obs_type, rollouts=rollouts,
-                              start_seed=cfg.eval_seed, device=cfg.device, spread=cfg.spread)  # fmt: skip
+            sim = sim_success(
+                checkpoint,
+                skill,
+                image_size=cfg.image_size,
+                obs_type=cfg.obs_type,
+                rollouts=rollouts,
+                start_seed=cfg.eval_seed,
+                device=cfg.device,
+                spread=cfg.spread,
+            )
             wins = sum(sim["successes"])
-            point[skill] = {"success_rate": wins / rollouts, "successes": wins, "rollouts": rollouts,
-                            "ci95": wilson(wins, rollouts), "eval_seconds": time.perf_counter() - started}  # fmt: skip
+            point[skill] = {
+                "success_rate": wins / rollouts,
+                "successes": wins,
+                "rollouts": rollouts,
+                "ci95": wilson(wins, rollouts),
+                "eval_seconds": time.perf_counter() - started,
+            }
             print(f"{name} step {step} {skill}: {wins}/{rollouts}", flush=True)
             write_json(path, result)
     write_json(path, result)
@@ -179,6 +269,7 @@ def warm_base_check(workdir: Path, out: Path, rollouts: int, threads: int) -> di
     """The strong warm base (the default's) on its own warm-up tasks, full ranges: does the base know the
     motions it was warmed up on? Writes ``<out>/warm_base_tasks.json``."""
     import torch
+
     from orthoskill_bench.data import prepare_data
     from orthoskill_bench.evaluate import sim_success
     from orthoskill_bench.run import prepare_base
@@ -188,8 +279,15 @@ def warm_base_check(workdir: Path, out: Path, rollouts: int, threads: int) -> di
     base = prepare_base(cfg, prepare_data(cfg, part="warmup"))
     result = {"base": str(base), "rollouts": rollouts, "threads": threads, "tasks": {}}
     for task in cfg.warmup_tasks:
-        sim = sim_success(base, task, image_size=cfg.image_size, obs_type=cfg.obs_type, rollouts=rollouts,
-                          start_seed=cfg.eval_seed, device=cfg.device)  # fmt: skip
+        sim = sim_success(
+            base,
+            task,
+            image_size=cfg.image_size,
+            obs_type=cfg.obs_type,
+            rollouts=rollouts,
+            start_seed=cfg.eval_seed,
+            device=cfg.device,
+        )
         wins = sum(sim["successes"])
         result["tasks"][task] = {"successes": wins, "rollouts": rollouts, "ci95": wilson(wins, rollouts)}
         print(f"warm base on {task}: {wins}/{rollouts}", flush=True)
@@ -209,10 +307,15 @@ def report(out: Path) -> None:
         raise SystemExit(f"no experiment results under {out}: run some experiments first")
     panels = ["joint", *ALL_SKILLS]
     fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.6), sharey=True)
-    lines = ["# Learnability study", "", "Sim success (95 % Wilson interval) against lerobot-train steps; "
-             "command: `MUJOCO_GL=egl python -m orthoskill_bench.studies.learnability --experiments <name>`, then `--report`.", "",
-             "| experiment | skill | mode | init | settings | train s | " + " | ".join(ALL_SKILLS) + " |",
-             "|---|---|---|---|---|---|" + "---|" * len(ALL_SKILLS)]  # fmt: skip
+    lines = [
+        "# Learnability study",
+        "",
+        "Sim success (95 % Wilson interval) against lerobot-train steps; "
+        "command: `MUJOCO_GL=egl python -m orthoskill_bench.studies.learnability --experiments <name>`, then `--report`.",
+        "",
+        "| experiment | skill | mode | init | settings | train s | " + " | ".join(ALL_SKILLS) + " |",
+        "|---|---|---|---|---|---|" + "---|" * len(ALL_SKILLS),
+    ]
     for r in results:
         spec = r["spec"]
         steps = sorted(int(s) for s in r["curve"])
@@ -228,10 +331,14 @@ def report(out: Path) -> None:
         cells = []
         for skill in ALL_SKILLS:
             c = last.get(skill)
-            cells.append("—" if c is None else f"{c['successes']}/{c['rollouts']} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]")
+            cells.append(
+                "—" if c is None else f"{c['successes']}/{c['rollouts']} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
+            )
         settings = ", ".join(f"{k}={v}" for k, v in {**spec["bench"], **spec["policy"]}.items())
-        lines.append(f"| {r['experiment']} | {spec['skill']} | {spec['mode']} | {spec['init']} | {settings}, "
-                     f"{steps[-1] if steps else 0} steps | {r['train_seconds']:.0f} | " + " | ".join(cells) + " |")  # fmt: skip
+        lines.append(
+            f"| {r['experiment']} | {spec['skill']} | {spec['mode']} | {spec['init']} | {settings}, "
+            f"{steps[-1] if steps else 0} steps | {r['train_seconds']:.0f} | " + " | ".join(cells) + " |"
+        )
     for ax, panel in zip(axes, panels):
         ax.set_title(panel)
         ax.set_xlabel("lerobot-train steps")
@@ -250,7 +357,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--experiments", nargs="*", default=[], help=f"any of: {', '.join(EXPERIMENTS)}")
     parser.add_argument("--workdir", type=Path, default=Path("outputs/orthoskill-bench"))
-    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "results" / "learnability")
+    parser.add_argument(
+        "--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "results" / "learnability"
+    )
     parser.add_argument("--rollouts", type=int, default=20)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--warm-base", action="store_true", help="evaluate the warm base on its warm-up tasks")

@@ -46,7 +46,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=20)
     args = parser.parse_args()
     for spread in (float(s) for s in args.spreads.split(",")):
-        print(f"{args.skill} spread {spread}: {replay_successes(args.skill, spread, args.seeds)}/{args.seeds}", flush=True)
+        print(
+            f"{args.skill} spread {spread}: {replay_successes(args.skill, spread, args.seeds)}/{args.seeds}", flush=True
+        )
 
 
 if __name__ == "__main__":

@@ -115,7 +115,9 @@ def rule_names(n_basis: int, paper: bool = True) -> list[str]:
     return [*names, "centroid", *(f"affine_n{n}" for n in sorted({n_basis, 8, 16})), "fecam", "ridge"]
 
 
-def accuracy_table(test: dict[str, list[torch.Tensor]], stats: dict[str, Any], n_basis: int, paper: bool = True) -> dict[str, Any]:
+def accuracy_table(
+    test: dict[str, list[torch.Tensor]], stats: dict[str, Any], n_basis: int, paper: bool = True
+) -> dict[str, Any]:
     """Per rule and expert count: routing accuracy per skill, per decoder call and per chunk (``paper=False``: the
     features are not the decoder's, which the paper's gradient bases live in)."""
     skills = list(test)
@@ -130,9 +132,12 @@ def accuracy_table(test: dict[str, list[torch.Tensor]], stats: dict[str, Any], n
                 calls = [scores(rule, x, stats, experts) for x in test[skill]]  # one (B, K) per denoising step
                 per_call[skill] = float(np.mean([(c.argmax(-1) == index).float().mean().item() for c in calls]))
                 per_chunk[skill] = float((torch.stack(calls).sum(0).argmax(-1) == index).float().mean())
-            table[rule][str(experts)] = {"per_call": per_call, "per_chunk": per_chunk,
-                                         "mean_per_call": float(np.mean(list(per_call.values()))),
-                                         "mean_per_chunk": float(np.mean(list(per_chunk.values())))}  # fmt: skip
+            table[rule][str(experts)] = {
+                "per_call": per_call,
+                "per_chunk": per_chunk,
+                "mean_per_call": float(np.mean(list(per_call.values()))),
+                "mean_per_chunk": float(np.mean(list(per_chunk.values()))),
+            }
     return table
 
 
@@ -151,10 +156,14 @@ def synthetic(dim: int = 64, skills: int = 6, n_basis: int = 3, seed: int = 0) -
         return x
 
     train = {str(s): features(s, 128) for s in range(skills)}
-    bases = torch.stack([
-        routing_basis_from_gradient(torch.einsum("btd,bta->da", x, torch.randn(*x.shape[:2], 15, generator=g)) / len(x), n_basis)
-        for x in train.values()
-    ])  # fmt: skip
+    bases = torch.stack(
+        [
+            routing_basis_from_gradient(
+                torch.einsum("btd,bta->da", x, torch.randn(*x.shape[:2], 15, generator=g)) / len(x), n_basis
+            )
+            for x in train.values()
+        ]
+    )
     stats = fit_rules({k: v.reshape(-1, dim) for k, v in train.items()}, bases, n_basis)
     test = {str(s): [features(s, 64) for _ in range(4)] for s in range(skills)}
     return accuracy_table(test, stats, n_basis)
@@ -172,8 +181,16 @@ def extra_datasets(workdir: Path, cfg) -> dict[str, dict[str, tuple[str, Path]]]
             root = workdir / "routing" / "data" / f"{task}_{cfg.image_size}" / split
             repo_id = f"orthoskill/{task}_{split}"
             if not (root / "meta" / "info.json").exists():
-                record_dataset(root, repo_id, [task], episodes, image_size=cfg.image_size, seed=seed, progress=False,
-                               obs_type=cfg.obs_type)  # fmt: skip
+                record_dataset(
+                    root,
+                    repo_id,
+                    [task],
+                    episodes,
+                    image_size=cfg.image_size,
+                    seed=seed,
+                    progress=False,
+                    obs_type=cfg.obs_type,
+                )
             paths[split] = (repo_id, root)
         out[task] = paths
     return out
@@ -181,14 +198,22 @@ def extra_datasets(workdir: Path, cfg) -> dict[str, dict[str, tuple[str, Path]]]
 
 def mid_base(workdir: Path, cfg) -> Path:
     """The benchmark's X-VLA 8× wider (hidden 512, 4 blocks), random init, with the same I/O and normalization."""
-    from orthoskill_bench.run import base_features
     from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, tiny_florence_config, write_xvla_base
+    from orthoskill_bench.run import base_features
 
     folder = workdir / "routing" / "mid_base"
     if not (folder / "config.json").exists():
-        policy = build_tiny_xvla(workdir / "routing", seed=0, input_features=base_features(cfg), action_dim=15,
-                                 chunk_size=cfg.chunk_size, n_action_steps=cfg.n_action_steps, max_state_dim=64,
-                                 florence_config=tiny_florence_config(text_dim=256, vision_dim=64), **SIZES["mid"])  # fmt: skip
+        policy = build_tiny_xvla(
+            workdir / "routing",
+            seed=0,
+            input_features=base_features(cfg),
+            action_dim=15,
+            chunk_size=cfg.chunk_size,
+            n_action_steps=cfg.n_action_steps,
+            max_state_dim=64,
+            florence_config=tiny_florence_config(text_dim=256, vision_dim=64),
+            **SIZES["mid"],
+        )
         write_xvla_base(policy, folder, embodiment_normalization=True)
     return folder
 
@@ -199,7 +224,9 @@ def frames_batch(repo_id: str, root: Path, policy_config, frames: int) -> dict[s
     from torch.utils.data import default_collate
 
     meta = LeRobotDatasetMetadata(repo_id, root=root)
-    dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(policy_config, meta), video_backend="pyav")
+    dataset = LeRobotDataset(
+        repo_id, root=root, delta_timestamps=resolve_delta_timestamps(policy_config, meta), video_backend="pyav"
+    )
     index = np.linspace(0, len(dataset) - 1, min(frames, len(dataset))).round().astype(int)
     return default_collate([dataset[int(i)] for i in index])
 
@@ -229,8 +256,15 @@ def decoder_inputs(policy, batch: dict[str, Any], train: bool) -> tuple[list[tor
     return captured, probed
 
 
-def real(size: str, base: Path, datasets: dict[str, dict[str, tuple[str, Path]]], workdir: Path, n_basis: int,
-         train_frames: int, heldout_frames: int) -> dict[str, Any]:  # fmt: skip
+def real(
+    size: str,
+    base: Path,
+    datasets: dict[str, dict[str, tuple[str, Path]]],
+    workdir: Path,
+    n_basis: int,
+    train_frames: int,
+    heldout_frames: int,
+) -> dict[str, Any]:
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
@@ -246,7 +280,9 @@ def real(size: str, base: Path, datasets: dict[str, dict[str, tuple[str, Path]]]
         if not (folder / "config.json").exists():
             repo_id, root = paths["train"]
             meta = LeRobotDatasetMetadata(repo_id, root=root)
-            policy = start_stage(skill, meta, base, previous, lora_rank=8, n_basis=n_basis, grad_max_batches=16, device="cpu")
+            policy = start_stage(
+                skill, meta, base, previous, lora_rank=8, n_basis=n_basis, grad_max_batches=16, device="cpu"
+            )
             policy.save_pretrained(folder)
         previous = folder
     policy = OrthoSkillPolicy.from_pretrained(previous)
@@ -257,12 +293,16 @@ def real(size: str, base: Path, datasets: dict[str, dict[str, tuple[str, Path]]]
         features, frozen = decoder_inputs(policy, pre(frames_batch(*paths["train"], policy.config, train_frames)), True)
         train[skill] = torch.cat([x.reshape(-1, x.shape[-1]) for x in features])
         train_frozen[skill] = torch.cat([x.reshape(-1, x.shape[-1]) for x in frozen])
-        test[skill], test_frozen[skill] = decoder_inputs(policy, pre(frames_batch(*paths["heldout"], policy.config, heldout_frames)), False)
+        test[skill], test_frozen[skill] = decoder_inputs(
+            policy, pre(frames_batch(*paths["heldout"], policy.config, heldout_frames)), False
+        )
     decoder = policy.adapter.decoder
     stats = fit_rules(train, decoder.routing_bases.clone(), n_basis)
     table = accuracy_table(test, stats, n_basis)
     # the same rules on the frozen features (the probe layer's input, once per chunk)
-    table_frozen = accuracy_table(test_frozen, fit_rules(train_frozen, decoder.routing_bases.clone(), n_basis), n_basis, paper=False)
+    table_frozen = accuracy_table(
+        test_frozen, fit_rules(train_frozen, decoder.routing_bases.clone(), n_basis), n_basis, paper=False
+    )
     # the plugin's own affine statistics (from the post-skill pass), through the decoder as it routes
     plugin = {}
     for experts in CHECKPOINTS:
@@ -274,10 +314,18 @@ def real(size: str, base: Path, datasets: dict[str, dict[str, tuple[str, Path]]]
                 hits.append((s.argmax(-1) == index).float().mean().item())
             per_skill[skill] = float(np.mean(hits))
         plugin[str(experts)] = {"per_call": per_skill, "mean_per_call": float(np.mean(list(per_skill.values())))}
-    return {"size": size, "hidden": decoder.in_features, "n_basis": n_basis, "train_tokens": {k: int(len(v)) for k, v in train.items()},
-            "heldout_calls": {k: len(v) for k, v in test.items()}, "rules": table, "rules_frozen_features": table_frozen,
-            "routing_probe": policy.adapter.routing_probe, "plugin_affine": plugin,
-            "seconds": time.perf_counter() - started}  # fmt: skip
+    return {
+        "size": size,
+        "hidden": decoder.in_features,
+        "n_basis": n_basis,
+        "train_tokens": {k: len(v) for k, v in train.items()},
+        "heldout_calls": {k: len(v) for k, v in test.items()},
+        "rules": table,
+        "rules_frozen_features": table_frozen,
+        "routing_probe": policy.adapter.routing_probe,
+        "plugin_affine": plugin,
+        "seconds": time.perf_counter() - started,
+    }
 
 
 def main() -> None:
@@ -297,14 +345,20 @@ def main() -> None:
     cfg = BenchConfig(preset="quick", workdir=args.workdir)
     # the paper's bases at the default's n_basis catch the skills' own directions in the synthetic case; with one
     # direction per skill they are left with the shared one
-    result: dict[str, Any] = {"machine": f"{platform.machine()}, torch threads {args.threads}", "n_basis": cfg.n_basis,
-                              "synthetic": {str(n): synthetic(n_basis=n) for n in sorted({1, cfg.n_basis})}, "bases": {}}  # fmt: skip
+    result: dict[str, Any] = {
+        "machine": f"{platform.machine()}, torch threads {args.threads}",
+        "n_basis": cfg.n_basis,
+        "synthetic": {str(n): synthetic(n_basis=n) for n in sorted({1, cfg.n_basis})},
+        "bases": {},
+    }
     data = prepare_data(cfg)
     datasets = {s: {"train": data.train(s), "heldout": data.heldout(s)} for s in SKILLS}
     datasets.update(extra_datasets(args.workdir, cfg))
     for size in args.sizes:
         base = prepare_base(cfg, data) if size == "tiny" else mid_base(args.workdir, cfg)
-        result["bases"][size] = real(size, base, datasets, args.workdir, cfg.n_basis, args.train_frames, args.heldout_frames)
+        result["bases"][size] = real(
+            size, base, datasets, args.workdir, cfg.n_basis, args.train_frames, args.heldout_frames
+        )
         for table in ("rules", "rules_frozen_features"):
             summary = {rule: round(v["6"]["mean_per_call"], 3) for rule, v in result["bases"][size][table].items()}
             print(size, table, "mean accuracy per call with 6 experts:", summary, flush=True)

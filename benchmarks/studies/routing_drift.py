@@ -36,11 +36,16 @@ REPO = Path(__file__).resolve().parents[1]
 
 def stage_checkpoints(run: Path) -> dict[str, Path]:
     """``{skill: checkpoint}`` in training order, from ``<run>/<i>_<skill>/run/checkpoints/last/pretrained_model``."""
-    stages = sorted((p for p in run.iterdir() if p.is_dir() and p.name.split("_", 1)[0].isdigit()), key=lambda p: int(p.name.split("_")[0]))
+    stages = sorted(
+        (p for p in run.iterdir() if p.is_dir() and p.name.split("_", 1)[0].isdigit()),
+        key=lambda p: int(p.name.split("_")[0]),
+    )
     found = {p.name.split("_", 1)[1]: p / "run" / "checkpoints" / "last" / "pretrained_model" for p in stages}
     missing = [s for s, p in found.items() if not (p / "config.json").exists()]
     if not found or missing:
-        raise FileNotFoundError(f"{run} holds no finished orthoskill stages (missing: {missing or 'all'}); run orthoskill-bench first")
+        raise FileNotFoundError(
+            f"{run} holds no finished orthoskill stages (missing: {missing or 'all'}); run orthoskill-bench first"
+        )
     return found
 
 
@@ -69,8 +74,10 @@ class Recorder:
         probe_name = adapter.routing_probe or adapter.layers[0].name
         self._handles = [
             adapter.decoder.register_forward_hook(lambda m, a, o: self.decoder.append(a[0].detach().float().clone())),
-            get_submodule(adapter.model, probe_name).register_forward_pre_hook(lambda m, a: self.probe.append(a[0].detach().float().clone())),
-        ]  # fmt: skip
+            get_submodule(adapter.model, probe_name).register_forward_pre_hook(
+                lambda m, a: self.probe.append(a[0].detach().float().clone())
+            ),
+        ]
 
     def close(self) -> None:
         for handle in self._handles:
@@ -83,7 +90,9 @@ def frames(policy, pre, repo_id: str, root: Path, count: int, first_only: bool) 
     from torch.utils.data import default_collate
 
     meta = LeRobotDatasetMetadata(repo_id, root=root)
-    dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta), video_backend="pyav")
+    dataset = LeRobotDataset(
+        repo_id, root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta), video_backend="pyav"
+    )
     if first_only:
         index = np.nonzero(np.asarray(dataset.hf_dataset["frame_index"]) == 0)[0][:count]
     else:
@@ -132,11 +141,17 @@ def rollout_features(checkpoint: Path, task: str, expert: int, cfg, episodes: in
     finally:
         recorder.close()
         close_envs(envs)
-    return {"decoder": recorder.decoder, "probe": recorder.probe, "starts": starts,
-            "success": float(np.mean([e["success"] for e in info["per_episode"]]))}  # fmt: skip
+    return {
+        "decoder": recorder.decoder,
+        "probe": recorder.probe,
+        "starts": starts,
+        "success": float(np.mean([e["success"] for e in info["per_episode"]])),
+    }
 
 
-def routed(calls: list[torch.Tensor], starts: list[int], first_calls: int, expert: int, means, bases) -> dict[str, float]:
+def routed(
+    calls: list[torch.Tensor], starts: list[int], first_calls: int, expert: int, means, bases
+) -> dict[str, float]:
     """Affine-rule accuracy over ``calls``, split into each episode batch's first chunk (``first_calls``) and the rest."""
     from lerobot_orthoskill.routing import affine_scores
 
@@ -183,11 +198,20 @@ def main() -> None:
                     moments.add(features)
                     stats[source].append(moments.affine_subspace(min(args.rank, features.shape[-1])))
             drift[skill][label] = {
-                later: {source: relative_drift(ref, now) for source, ref, now in
-                        zip(("decoder", "probe"), reference, training_features(policies[later][0], batch, k))}
+                later: {
+                    source: relative_drift(ref, now)
+                    for source, ref, now in zip(
+                        ("decoder", "probe"), reference, training_features(policies[later][0], batch, k)
+                    )
+                }
                 for later in skills[k + 1 :]
-            }  # fmt: skip
-        print(skill, "drift (all frames, decoder input):", {s: round(v["decoder"], 3) for s, v in drift[skill]["all_frames"].items()}, flush=True)
+            }
+        print(
+            skill,
+            "drift (all frames, decoder input):",
+            {s: round(v["decoder"], 3) for s, v in drift[skill]["all_frames"].items()},
+            flush=True,
+        )
     final = stages[skills[-1]]
     steps = int(json.loads((final / "config.json").read_text())["base_config"].get("num_denoising_steps", 10))
     closed: dict[str, Any] = {}
@@ -199,13 +223,28 @@ def main() -> None:
             bases = torch.stack([b for _, b in stats[source]])
             starts = [s[0] if source == "decoder" else s[1] for s in rollout["starts"]]
             closed[skill][source] = routed(rollout[source], starts, per_chunk, k, means, bases)
-        print(skill, "closed-loop routing:", {s: round(closed[skill][s]["all"], 3) for s in ("decoder", "probe")}, flush=True)
-    write_json(args.out, {
-        "machine": f"{platform.machine()}, torch threads {args.threads}", "run": str(run.relative_to(args.workdir)),
-        "skills": skills, "frames": args.frames, "episodes": args.episodes, "affine_rank": args.rank,
-        "drift": drift, "closed_loop_routing": closed,
-        "mean_closed_loop_accuracy": {s: float(np.mean([closed[k][s]["all"] for k in skills])) for s in ("decoder", "probe")},
-    })  # fmt: skip
+        print(
+            skill,
+            "closed-loop routing:",
+            {s: round(closed[skill][s]["all"], 3) for s in ("decoder", "probe")},
+            flush=True,
+        )
+    write_json(
+        args.out,
+        {
+            "machine": f"{platform.machine()}, torch threads {args.threads}",
+            "run": str(run.relative_to(args.workdir)),
+            "skills": skills,
+            "frames": args.frames,
+            "episodes": args.episodes,
+            "affine_rank": args.rank,
+            "drift": drift,
+            "closed_loop_routing": closed,
+            "mean_closed_loop_accuracy": {
+                s: float(np.mean([closed[k][s]["all"] for k in skills])) for s in ("decoder", "probe")
+            },
+        },
+    )
 
 
 if __name__ == "__main__":

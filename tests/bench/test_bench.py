@@ -7,14 +7,25 @@ import math
 
 import numpy as np
 import pytest
+
 from orthoskill_bench import libero
 from orthoskill_bench.cli import main
 from orthoskill_bench.config import PRESETS, BenchConfig
 from orthoskill_bench.methods import METHODS
 
-TINY = ["--orderings=[[press,push]]", "--methods=[orthoskill,keeplora,seqlora,ewc,olora,joint,single,base]", "--episodes=2",
-        "--heldout_episodes=1", "--warmup_episodes=2", "--warmup_steps=6", "--stage_steps=6", "--eval_rollouts=2",
-        "--heldout_frames=6", "--grad_max_batches=2", "--jobs=2"]  # fmt: skip
+TINY = [
+    "--orderings=[[press,push]]",
+    "--methods=[orthoskill,keeplora,seqlora,ewc,olora,joint,single,base]",
+    "--episodes=2",
+    "--heldout_episodes=1",
+    "--warmup_episodes=2",
+    "--warmup_steps=6",
+    "--stage_steps=6",
+    "--eval_rollouts=2",
+    "--heldout_frames=6",
+    "--grad_max_batches=2",
+    "--jobs=2",
+]
 
 
 @pytest.fixture(scope="module")
@@ -30,10 +41,22 @@ def results(workdir):
 
 def test_the_run_writes_the_report_the_plots_and_a_rerun_recording(bench):
     report = (bench / "report" / "report.md").read_text()
-    for section in ("## Main table", "## Ablation", "## Thresholds and subspace occupancy", "## Router", "## Footprint and latency"):
+    for section in (
+        "## Main table",
+        "## Ablation",
+        "## Thresholds and subspace occupancy",
+        "## Router",
+        "## Footprint and latency",
+    ):
         assert section in report, section
-    for name in ("success_matrices.png", "retention_matrices.png", "average_over_stages.png", "sor_curves.png",
-                 "routing_confusion.png", "rollouts.rrd"):  # fmt: skip
+    for name in (
+        "success_matrices.png",
+        "retention_matrices.png",
+        "average_over_stages.png",
+        "sor_curves.png",
+        "routing_confusion.png",
+        "rollouts.rrd",
+    ):
         assert (bench / "report" / name).stat().st_size > 0, name
     assert "OrthoSkill vs SeqLoRA" in report  # the verdicts are computed and written
     assert "Final SR 95 % interval" in report and "**Differences outside the intervals**" in report
@@ -88,7 +111,18 @@ def test_config_presets_and_errors():
         BenchConfig(orderings=[["flip", "pick"], ["flip", "push"]])
     assert main(["--preset=huge"]) == 2
     # the default runs every baseline of the paper's main table with 20 rollouts per cell; CI's smoke preset the same methods
-    assert {"orthoskill", "keeplora", "seqlora", "inclora", "ewc", "olora", "peft_osf", "joint", "single", "base"} == set(quick.methods)
+    assert {
+        "orthoskill",
+        "keeplora",
+        "seqlora",
+        "inclora",
+        "ewc",
+        "olora",
+        "peft_osf",
+        "joint",
+        "single",
+        "base",
+    } == set(quick.methods)
     assert quick.eval_rollouts >= 20 and BenchConfig(preset="smoke").methods == quick.methods
     with pytest.raises(ValueError, match="--spread"):
         BenchConfig(spread=0.0)
@@ -107,8 +141,9 @@ def test_config_presets_and_errors():
 
 def test_osf_runs_through_lerobot_train_without_lora_keys():
     from lerobot.policies.pretrained import PreTrainedPolicy
-    from orthoskill_bench.lerobot_train_compat import drop_foreign_peft_keys
     from peft import PeftType
+
+    from orthoskill_bench.lerobot_train_compat import drop_foreign_peft_keys
 
     overrides = {"method_type": "OSF", "r": 16, "target_modules": "x", "lora_alpha": None}
     drop_foreign_peft_keys()
@@ -123,13 +158,22 @@ def test_libero_protocol_is_the_papers():
     assert len(set(instructions)) == 10
     assert libero.ORDERINGS[0] == ("OpenClose", "PickPlace", "Turn") and len(set(libero.ORDERINGS)) == 3
     assert all(sorted(o) == sorted(libero.SKILL_GROUPS) for o in libero.ORDERINGS)
-    episodes = [(0, ["Turn on the stove"]), (1, ["open the microwave"]), (2, ["turn off  the stove"]), (3, ["put the bowl on the stove"])]
+    episodes = [
+        (0, ["Turn on the stove"]),
+        (1, ["open the microwave"]),
+        (2, ["turn off  the stove"]),
+        (3, ["put the bowl on the stove"]),
+    ]
     assert libero.episodes_for(episodes, "Turn") == [0, 2] and libero.episodes_for(episodes, "OpenClose") == [1]
     with pytest.raises(ValueError, match="unknown skill group"):
         libero.episodes_for(episodes, "Pour")
-    commands = libero.stage_commands(libero.ORDERINGS[0], "lib/ds", "base", {"OpenClose": [1], "PickPlace": [5], "Turn": [0, 2]})
+    commands = libero.stage_commands(
+        libero.ORDERINGS[0], "lib/ds", "base", {"OpenClose": [1], "PickPlace": [5], "Turn": [0, 2]}
+    )
     assert "--policy.type=orthoskill" in commands[0] and "--policy.grad_episodes=[0,2]" in commands[2]
-    assert "--policy.path=out/libero/OpenClose-PickPlace-Turn/PickPlace/checkpoints/last/pretrained_model" in commands[2]
+    assert (
+        "--policy.path=out/libero/OpenClose-PickPlace-Turn/PickPlace/checkpoints/last/pretrained_model" in commands[2]
+    )
 
 
 def test_the_regularizer_states_are_written_and_read_by_the_next_stage(bench):
@@ -148,12 +192,15 @@ def test_the_regularizer_states_are_written_and_read_by_the_next_stage(bench):
 
 def test_penalties_vanish_at_the_anchor_and_grow_away_from_it():
     import torch
+
     from orthoskill_bench import regularizers as reg
 
     assert reg.lora_key("base_model.model.vlm.q.lora_A.default.weight") == "vlm.q.lora_A.weight"
     assert reg.lora_key("base_model.model.vlm.q.lora_B.weight") == "vlm.q.lora_B.weight"
     theta = {"l.lora_A.weight": torch.ones(2, 4), "l.lora_B.weight": torch.ones(4, 2)}
-    state = {f"fisher/{k}": torch.full_like(v, 2.0) for k, v in theta.items()} | {f"anchor/{k}": v.clone() for k, v in theta.items()}
+    state = {f"fisher/{k}": torch.full_like(v, 2.0) for k, v in theta.items()} | {
+        f"anchor/{k}": v.clone() for k, v in theta.items()
+    }
     assert float(reg.penalty("ewc", theta, state, 10.0)) == 0.0
     moved = {k: v + 0.5 for k, v in theta.items()}
     assert float(reg.penalty("ewc", moved, state, 10.0)) == pytest.approx(0.5 * 10 * 2 * 0.25 * 16)
@@ -193,6 +240,9 @@ def test_wilson_intervals_and_separated_pairs():
     low, high = wilson_interval(16, 20)
     assert low == pytest.approx(0.584, abs=1e-3) and high == pytest.approx(0.919, abs=1e-3)
     assert wilson_interval(0, 20)[0] == 0.0 and wilson_interval(20, 20)[1] == 1.0
-    methods = {"a": {"final_sr_ci": {"ci95": [0.6, 0.9]}}, "b": {"final_sr_ci": {"ci95": [0.1, 0.4]}},
-               "c": {"final_sr_ci": {"ci95": [0.3, 0.7]}}}  # fmt: skip
+    methods = {
+        "a": {"final_sr_ci": {"ci95": [0.6, 0.9]}},
+        "b": {"final_sr_ci": {"ci95": [0.1, 0.4]}},
+        "c": {"final_sr_ci": {"ci95": [0.3, 0.7]}},
+    }
     assert separated_pairs(methods) == [("a", "b")]

@@ -61,7 +61,11 @@ def learn(model, adapter, name, data):
 def test_discovery_by_role_and_size():
     layers = discover_layers(ToyVLA(), ROLE_MAP, min_dim=16)
     assert [(l.name, l.role) for l in layers] == [
-        ("vlm.0", Role.VLM), ("vlm.2", Role.VLM), ("vlm.4", Role.VLM), ("head.0", Role.ACTION_HEAD), ("head.2", Role.ACTION_HEAD)
+        ("vlm.0", Role.VLM),
+        ("vlm.2", Role.VLM),
+        ("vlm.4", Role.VLM),
+        ("head.0", Role.ACTION_HEAD),
+        ("head.2", Role.ACTION_HEAD),
     ]
     assert {l.threshold for l in layers if l.role is Role.VLM} == {0.99}
     assert {l.threshold for l in layers if l.role is Role.ACTION_HEAD} == {0.9999}

@@ -39,8 +39,12 @@ def test_caps_on_batches_and_fraction():
     model, batches, loss_fn = setup()
     target = {"w": model[2].weight}
     first_two = accumulate_gradients(model, target, batches[:2], loss_fn, progress=False)
-    assert torch.allclose(accumulate_gradients(model, target, batches, loss_fn, max_batches=2, progress=False)["w"], first_two["w"])
-    assert torch.allclose(accumulate_gradients(model, target, batches, loss_fn, fraction=0.4, progress=False)["w"], first_two["w"])
+    assert torch.allclose(
+        accumulate_gradients(model, target, batches, loss_fn, max_batches=2, progress=False)["w"], first_two["w"]
+    )
+    assert torch.allclose(
+        accumulate_gradients(model, target, batches, loss_fn, fraction=0.4, progress=False)["w"], first_two["w"]
+    )
     with pytest.raises(ValueError, match="fraction"):
         accumulate_gradients(model, target, batches, loss_fn, fraction=1.5)
 

@@ -16,7 +16,13 @@ def orthonormal(dim, m, seed):
 
 
 @settings(max_examples=25, deadline=None)
-@given(dim=st.integers(8, 40), m=st.integers(0, 40), rank=st.integers(1, 16), d_out=st.integers(2, 24), seed=st.integers(0, 9999))
+@given(
+    dim=st.integers(8, 40),
+    m=st.integers(0, 40),
+    rank=st.integers(1, 16),
+    d_out=st.integers(2, 24),
+    seed=st.integers(0, 9999),
+)
 def test_down_projection_is_orthonormal_and_orthogonal_to_old_subspace(dim, m, rank, d_out, seed):
     m = min(m, dim)
     rank = min(rank, dim)
@@ -51,7 +57,11 @@ def test_randomized_a_spans_the_exact_top_subspace(d_in, d_out, m):
     rank = 8
     generator = torch.Generator().manual_seed(d_in + m)
     basis = orthonormal(d_in, m, 3) if m else torch.zeros(d_in, 0)
-    strong = torch.randn(d_in, 12, generator=generator) @ torch.diag(torch.logspace(2, 0, 12)) @ torch.randn(12, d_out, generator=generator)
+    strong = (
+        torch.randn(d_in, 12, generator=generator)
+        @ torch.diag(torch.logspace(2, 0, 12))
+        @ torch.randn(12, d_out, generator=generator)
+    )
     grad = strong + 0.01 * torch.randn(d_in, d_out, generator=generator)
     exact = orthogonal_lora_init(grad, basis, rank, svd="exact")
     randomized = orthogonal_lora_init(grad, basis, rank, svd="randomized")

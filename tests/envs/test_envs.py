@@ -39,7 +39,9 @@ def test_arm_kinematics_follow_the_published_dh_table():
     model = mujoco.MjModel.from_xml_path(str(TASKS["reach"]().scene))
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
-    np.testing.assert_allclose(data.body("link7").xpos, [0.0525 + 0.0775 + 0.076, 0.0, 0.267 + 0.293 - 0.3425 - 0.097], atol=1e-6)
+    np.testing.assert_allclose(
+        data.body("link7").xpos, [0.0525 + 0.0775 + 0.076, 0.0, 0.267 + 0.293 - 0.3425 - 0.097], atol=1e-6
+    )
     masses = [model.body(f"link{i}").mass[0] for i in range(1, 8)]
     np.testing.assert_allclose(masses, [2.382, 1.869, 1.6383, 1.7269, 1.0, 1.3045, 0.17], rtol=1e-6)
 
@@ -65,7 +67,9 @@ def test_same_seed_same_observations_and_the_declared_layout():
 
     a, b, c = rollout(3), rollout(3), rollout(4)
     for x, y in zip(a, b, strict=True):
-        assert np.array_equal(x["agent_pos"], y["agent_pos"]) and np.array_equal(x["environment_state"], y["environment_state"])
+        assert np.array_equal(x["agent_pos"], y["agent_pos"]) and np.array_equal(
+            x["environment_state"], y["environment_state"]
+        )
         assert all(np.array_equal(x["pixels"][k], y["pixels"][k]) for k in ("wrist", "third_person"))
     assert not np.array_equal(a[0]["environment_state"], c[0]["environment_state"])  # the seed moves the objects
     assert a[0]["pixels"]["wrist"].shape == (32, 32, 3) and a[0]["agent_pos"].shape == (22,)
@@ -183,7 +187,9 @@ def test_lerobot_eval_runs_an_orthoskill_checkpoint_in_the_bundled_env(tmp_path)
     from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_xvla_base
 
     size = 32
-    inputs = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, size, size)) for c in ("wrist", "third_person")}
+    inputs = {
+        f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, size, size)) for c in ("wrist", "third_person")
+    }
     inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (22,))
     base = write_xvla_base(build_tiny_xvla(tmp_path, input_features=inputs), tmp_path / "base")
     policy = OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base), lora_rank=4, device="cpu"))
@@ -192,11 +198,25 @@ def test_lerobot_eval_runs_an_orthoskill_checkpoint_in_the_bundled_env(tmp_path)
         processor.save_pretrained(tmp_path / "ckpt")
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "MUJOCO_GL": "egl"}
     result = subprocess.run(
-        [sys.executable, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={tmp_path / 'ckpt'}", "--env.type=orthoskill",
-         "--env.task=press", f"--env.image_size={size}", "--env.episode_length=5", "--eval.n_episodes=1",
-         "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={tmp_path / 'eval'}"],
-        capture_output=True, text=True, env=env, timeout=600,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "lerobot.scripts.lerobot_eval",
+            f"--policy.path={tmp_path / 'ckpt'}",
+            "--env.type=orthoskill",
+            "--env.task=press",
+            f"--env.image_size={size}",
+            "--env.episode_length=5",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--policy.device=cpu",
+            f"--output_dir={tmp_path / 'eval'}",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr[-4000:]
     assert "pc_success" in result.stderr + result.stdout
 
@@ -230,7 +250,9 @@ def test_objects_obs_type_puts_the_object_poses_in_the_state():
     assert b["agent_pos"].shape == (38,) and joined.observation_space["agent_pos"].shape == (38,)
     assert np.array_equal(b["agent_pos"], np.concatenate([a["agent_pos"], a["environment_state"]]))
     assert "environment_state" not in b
-    assert env_to_policy_features(OrthoSkillEnv(task="pick", obs_type="pixels_agent_pos_objects"))["observation.state"].shape == (38,)
+    assert env_to_policy_features(OrthoSkillEnv(task="pick", obs_type="pixels_agent_pos_objects"))[
+        "observation.state"
+    ].shape == (38,)
     plain.close()
     joined.close()
 

@@ -15,7 +15,9 @@ from lerobot_orthoskill_envs.normalization import embodiment_stats
 def _base(tmp_path, state_dim=38):
     from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_xvla_base
 
-    inputs = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)) for c in ("wrist", "third_person")}
+    inputs = {
+        f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)) for c in ("wrist", "third_person")
+    }
     inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (state_dim,))
     policy = build_tiny_xvla(tmp_path, input_features=inputs, max_state_dim=64)
     return write_xvla_base(policy, tmp_path / "base", embodiment_normalization=True), policy.config
@@ -25,10 +27,18 @@ def _lerobot_train_overrides(config, stats):
     """What lerobot-train passes when it loads a pretrained policy's pipelines for a new dataset."""
     features = {**config.input_features, **config.output_features}
     return (
-        {"device_processor": {"device": "cpu"},
-         "normalizer_processor": {"stats": stats, "features": features, "norm_map": config.normalization_mapping}},
-        {"unnormalizer_processor": {"stats": stats, "features": config.output_features, "norm_map": config.normalization_mapping}},
-    )  # fmt: skip
+        {
+            "device_processor": {"device": "cpu"},
+            "normalizer_processor": {"stats": stats, "features": features, "norm_map": config.normalization_mapping},
+        },
+        {
+            "unnormalizer_processor": {
+                "stats": stats,
+                "features": config.output_features,
+                "norm_map": config.normalization_mapping,
+            }
+        },
+    )
 
 
 def _step(pipeline, name):
@@ -48,11 +58,14 @@ def test_stats_cover_the_env_layouts_and_refuse_others():
 
 def test_dataset_statistics_do_not_replace_the_embodiments(tmp_path):
     base, config = _base(tmp_path)
-    skewed = {"observation.state": {"mean": np.full(38, 5.0), "std": np.full(38, 0.01)},
-              "action": {"mean": np.full(15, 5.0), "std": np.full(15, 0.01)}}  # fmt: skip
+    skewed = {
+        "observation.state": {"mean": np.full(38, 5.0), "std": np.full(38, 0.01)},
+        "action": {"mean": np.full(15, 5.0), "std": np.full(15, 0.01)},
+    }
     pre_over, post_over = _lerobot_train_overrides(config, skewed)
-    pre, post = make_pre_post_processors(config, pretrained_path=str(base), preprocessor_overrides=pre_over,
-                                         postprocessor_overrides=post_over)  # fmt: skip
+    pre, post = make_pre_post_processors(
+        config, pretrained_path=str(base), preprocessor_overrides=pre_over, postprocessor_overrides=post_over
+    )
     expected = embodiment_stats(38)
     normalizer = _step(pre, "EmbodimentNormalizerStep")
     assert np.allclose(normalizer.stats["observation.state"]["mean"], expected["observation.state"]["mean"])
@@ -73,7 +86,10 @@ def test_the_orthoskill_policy_keeps_its_bases_saved_pipelines(tmp_path):
 
     base, _ = _base(tmp_path)
     config = OrthoSkillConfig(base_path=str(base), device="cpu")
-    stats = {"observation.state": {"mean": np.zeros(38), "std": np.ones(38)}, "action": {"mean": np.zeros(15), "std": np.ones(15)}}
+    stats = {
+        "observation.state": {"mean": np.zeros(38), "std": np.ones(38)},
+        "action": {"mean": np.zeros(15), "std": np.ones(15)},
+    }
     pre, post = make_orthoskill_pre_post_processors(config, dataset_stats=stats)
     names = [type(s).__name__ for s in pre.steps]
     assert names.index("EmbodimentNormalizerStep") == names.index("NormalizerProcessorStep") + 1

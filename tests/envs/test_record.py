@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from train_cli import ORTHOSKILL, run_train
 
 from lerobot_orthoskill_envs.record import main, record_dataset
-from train_cli import ORTHOSKILL, run_train
 
 SIZE = 32
 
@@ -15,7 +15,9 @@ SIZE = 32
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("recorded")
-    assert main(["--root", str(root), "--tasks", "press", "--warmup", "--episodes", "2", "--image-size", str(SIZE)]) == 0
+    assert (
+        main(["--root", str(root), "--tasks", "press", "--warmup", "--episodes", "2", "--image-size", str(SIZE)]) == 0
+    )
     return root
 
 
@@ -24,7 +26,10 @@ def test_recorded_datasets_round_trip_with_the_declared_features(recorded):
     assert press.meta.total_episodes == 2 and press.meta.fps == 10
     assert set(press.meta.tasks.index) == {"press two buttons in sequence red then blue"}
     frame = press[0]
-    assert frame["observation.images.wrist"].shape == (3, SIZE, SIZE) and frame["observation.images.wrist"].dtype == torch.float32
+    assert (
+        frame["observation.images.wrist"].shape == (3, SIZE, SIZE)
+        and frame["observation.images.wrist"].dtype == torch.float32
+    )
     assert frame["observation.images.third_person"].shape == (3, SIZE, SIZE)
     assert frame["observation.state"].shape == (22,) and frame["observation.environment_state"].shape == (16,)
     assert frame["action"].shape == (15,) and torch.isfinite(frame["action"]).all()
@@ -33,7 +38,9 @@ def test_recorded_datasets_round_trip_with_the_declared_features(recorded):
 
 
 def test_objects_datasets_carry_the_object_poses_in_the_state(tmp_path):
-    dataset = record_dataset(tmp_path / "reach", "orthoskill/reach", ["reach"], 1, SIZE, obs_type="pixels_agent_pos_objects", progress=False)
+    dataset = record_dataset(
+        tmp_path / "reach", "orthoskill/reach", ["reach"], 1, SIZE, obs_type="pixels_agent_pos_objects", progress=False
+    )
     frame = dataset[3]
     assert frame["observation.state"].shape == (38,)
     assert torch.equal(frame["observation.state"][-16:], frame["observation.environment_state"])
@@ -45,7 +52,9 @@ def test_noise_injected_demos_label_the_clean_expert_action(tmp_path):
     import numpy as np
 
     def frames(folder, noise):
-        dataset = record_dataset(tmp_path / folder, f"orthoskill/{folder}", ["reach"], 1, 16, progress=False, action_noise=noise)
+        dataset = record_dataset(
+            tmp_path / folder, f"orthoskill/{folder}", ["reach"], 1, 16, progress=False, action_noise=noise
+        )
         return torch.stack([dataset[i]["observation.state"] for i in range(len(dataset))]), torch.stack(
             [dataset[i]["action"] for i in range(len(dataset))]
         )
@@ -78,12 +87,22 @@ def test_lerobot_train_learns_a_skill_from_a_recorded_dataset(recorded, tmp_path
 
     from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_xvla_base
 
-    inputs = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)) for c in ("wrist", "third_person")}
+    inputs = {
+        f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)) for c in ("wrist", "third_person")
+    }
     inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (22,))
     base = write_xvla_base(build_tiny_xvla(tmp_path, input_features=inputs), tmp_path / "base")
-    run_train("--policy.type=orthoskill", f"--policy.base_path={base}", "--policy.skill=press", *ORTHOSKILL,
-              "--dataset.repo_id=orthoskill/press", f"--dataset.root={recorded / 'press'}", f"--output_dir={tmp_path / 'out'}",
-              "--steps=2", "--save_freq=2")  # fmt: skip
+    run_train(
+        "--policy.type=orthoskill",
+        f"--policy.base_path={base}",
+        "--policy.skill=press",
+        *ORTHOSKILL,
+        "--dataset.repo_id=orthoskill/press",
+        f"--dataset.root={recorded / 'press'}",
+        f"--output_dir={tmp_path / 'out'}",
+        "--steps=2",
+        "--save_freq=2",
+    )
     assert (tmp_path / "out" / "checkpoints" / "last" / "pretrained_model" / "orthoskill_state.json").is_file()
 
 

@@ -25,7 +25,9 @@ def main() -> None:
     meta = LeRobotDatasetMetadata("orthoskill/flip", root=data)
 
     def config():
-        return OrthoSkillConfig(base_path=str(base), skill="flip", lora_rank=4, n_basis=4, grad_max_batches=6, device="cpu")
+        return OrthoSkillConfig(
+            base_path=str(base), skill="flip", lora_rank=4, n_basis=4, grad_max_batches=6, device="cpu"
+        )
 
     torch.manual_seed(100 + rank)  # ranks differ in RNG, as they may in a real launch; results must not
     plain = OrthoSkillPolicy(config())

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from train_cli import ORTHOSKILL, dataset_args, run_train
 
 from lerobot_orthoskill import SubspaceCapacityWarning
 from lerobot_orthoskill.state import OrthoSkillStateError
 from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
 from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
-from train_cli import ORTHOSKILL, dataset_args, run_train
 
 FAST = {"lora_rank": 4, "n_basis": 4, "grad_max_batches": 2, "device": "cpu"}
 
@@ -33,14 +33,26 @@ def world(tmp_path_factory):
         "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
         "action": {"dtype": "float32", "shape": (15,), "names": None},
     }
-    LeRobotDataset.create("orthoskill/empty", fps=10, features=features, root=root / "data" / "empty", use_videos=False).finalize()
-    nan = LeRobotDataset.create("orthoskill/nan", fps=10, features=features, root=root / "data" / "nan", use_videos=False)
+    LeRobotDataset.create(
+        "orthoskill/empty", fps=10, features=features, root=root / "data" / "empty", use_videos=False
+    ).finalize()
+    nan = LeRobotDataset.create(
+        "orthoskill/nan", fps=10, features=features, root=root / "data" / "nan", use_videos=False
+    )
     for _ in range(12):
-        nan.add_frame({"observation.images.wrist": np.zeros((32, 32, 3), np.uint8), "observation.state": np.zeros(8, np.float32),
-                       "action": np.full(15, np.nan, np.float32), "task": "flip the cup upright"})  # fmt: skip
+        nan.add_frame(
+            {
+                "observation.images.wrist": np.zeros((32, 32, 3), np.uint8),
+                "observation.state": np.zeros(8, np.float32),
+                "action": np.full(15, np.nan, np.float32),
+                "task": "flip the cup upright",
+            }
+        )
     nan.save_episode()
     nan.finalize()
-    flip = OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base), skill="flip", **FAST), dataset_meta=meta(root, "flip"))
+    flip = OrthoSkillPolicy(
+        OrthoSkillConfig(base_path=str(base), skill="flip", **FAST), dataset_meta=meta(root, "flip")
+    )
     flip.save_pretrained(root / "ckpt_flip")
     return {"root": root, "base": base, "ckpt": root / "ckpt_flip"}
 
@@ -58,7 +70,9 @@ def stage(world, name, skill, **overrides):
     config.skill = skill
     for key, value in overrides.items():
         setattr(config, key, value)
-    return OrthoSkillPolicy.from_pretrained(world["ckpt"], config=config, dataset_meta=meta(world["root"], name), resume=False)
+    return OrthoSkillPolicy.from_pretrained(
+        world["ckpt"], config=config, dataset_meta=meta(world["root"], name), resume=False
+    )
 
 
 def test_dataset_with_another_action_space_is_refused(world):
@@ -69,13 +83,17 @@ def test_dataset_with_another_action_space_is_refused(world):
 
 
 def test_a_skill_name_already_in_the_checkpoint_needs_resume_or_overwrite(world, tmp_path):
-    with pytest.raises(ValueError, match=r"already has a skill named 'flip'.*--resume=true.*--policy.overwrite_skill=true"):
+    with pytest.raises(
+        ValueError, match=r"already has a skill named 'flip'.*--resume=true.*--policy.overwrite_skill=true"
+    ):
         stage(world, "pick", "flip")
     policy = stage(world, "pick", "pick")
     policy.save_pretrained(tmp_path / "two")
     config = OrthoSkillConfig.from_pretrained(tmp_path / "two")
     config.skill, config.overwrite_skill = "flip", True
-    again = OrthoSkillPolicy.from_pretrained(tmp_path / "two", config=config, dataset_meta=meta(world["root"], "flip"), resume=False)
+    again = OrthoSkillPolicy.from_pretrained(
+        tmp_path / "two", config=config, dataset_meta=meta(world["root"], "flip"), resume=False
+    )
     assert [r.name for r in again.adapter.skills] == ["flip@0", "pick"] and again.current_skill == "flip"
     assert again.adapter.decoder.has_routing_basis.tolist() == [False, True, False]
 
@@ -84,24 +102,32 @@ def test_resume_with_another_skill_is_refused(world):
     config = OrthoSkillConfig.from_pretrained(world["ckpt"])
     config.skill = "pick"
     with pytest.raises(ValueError, match=r"--resume=true continues the checkpoint's open skill \('flip'\)"):
-        OrthoSkillPolicy.from_pretrained(world["ckpt"], config=config, dataset_meta=meta(world["root"], "pick"), resume=True)
+        OrthoSkillPolicy.from_pretrained(
+            world["ckpt"], config=config, dataset_meta=meta(world["root"], "pick"), resume=True
+        )
 
 
 def test_training_without_a_skill_name_is_refused(world):
     with pytest.raises(ValueError, match="--policy.skill is required"):
-        OrthoSkillPolicy(OrthoSkillConfig(base_path=str(world["base"]), **FAST), dataset_meta=meta(world["root"], "flip"))
+        OrthoSkillPolicy(
+            OrthoSkillConfig(base_path=str(world["base"]), **FAST), dataset_meta=meta(world["root"], "flip")
+        )
     with pytest.raises(ValueError, match="not a usable skill name"):
         OrthoSkillConfig(skill="flip@2")
 
 
 def test_empty_dataset_is_refused(world):
     with pytest.raises(ValueError, match="has no frames: a skill cannot be learned from an empty dataset"):
-        OrthoSkillPolicy(OrthoSkillConfig(base_path=str(world["base"]), skill="x", **FAST), dataset_meta=meta(world["root"], "empty"))
+        OrthoSkillPolicy(
+            OrthoSkillConfig(base_path=str(world["base"]), skill="x", **FAST), dataset_meta=meta(world["root"], "empty")
+        )
 
 
 def test_non_finite_data_is_refused_before_anything_trains(world):
     with pytest.raises(ValueError, match=r"pre-skill gradient pass over 'orthoskill/nan'.*NaN/inf"):
-        OrthoSkillPolicy(OrthoSkillConfig(base_path=str(world["base"]), skill="x", **FAST), dataset_meta=meta(world["root"], "nan"))
+        OrthoSkillPolicy(
+            OrthoSkillConfig(base_path=str(world["base"]), skill="x", **FAST), dataset_meta=meta(world["root"], "nan")
+        )
 
 
 def test_a_base_without_a_role_map_is_refused(tmp_path):
@@ -109,13 +135,24 @@ def test_a_base_without_a_role_map_is_refused(tmp_path):
     from lerobot.policies.act.configuration_act import ACTConfig
     from lerobot.policies.act.modeling_act import ACTPolicy
 
-    act = ACTPolicy(ACTConfig(
-        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (8,)),
-                        "observation.environment_state": PolicyFeature(FeatureType.ENV, (4,))},
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (15,))},
-        pretrained_backbone_weights=None, dim_model=32, n_encoder_layers=1, n_decoder_layers=1, chunk_size=4,
-        n_action_steps=4, dim_feedforward=64, use_vae=False, device="cpu",
-    ))  # fmt: skip
+    act = ACTPolicy(
+        ACTConfig(
+            input_features={
+                "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
+                "observation.environment_state": PolicyFeature(FeatureType.ENV, (4,)),
+            },
+            output_features={"action": PolicyFeature(FeatureType.ACTION, (15,))},
+            pretrained_backbone_weights=None,
+            dim_model=32,
+            n_encoder_layers=1,
+            n_decoder_layers=1,
+            chunk_size=4,
+            n_action_steps=4,
+            dim_feedforward=64,
+            use_vae=False,
+            device="cpu",
+        )
+    )
     act.save_pretrained(tmp_path / "act")
     before = snapshot(tmp_path / "act")
     with pytest.raises(ValueError, match="write a role map"):
@@ -188,8 +225,15 @@ def test_a_save_that_fails_midway_leaves_the_previous_checkpoint_intact(world, t
 
 def test_lerobot_train_refuses_a_known_skill_and_writes_nothing(world):
     out = world["root"] / "out_refused"
-    result = run_train(f"--policy.path={world['ckpt']}", "--policy.skill=flip", *ORTHOSKILL,
-                       *dataset_args(world["root"] / "data", "pick"), f"--output_dir={out}", "--steps=2", check=False)  # fmt: skip
+    result = run_train(
+        f"--policy.path={world['ckpt']}",
+        "--policy.skill=flip",
+        *ORTHOSKILL,
+        *dataset_args(world["root"] / "data", "pick"),
+        f"--output_dir={out}",
+        "--steps=2",
+        check=False,
+    )
     assert result.returncode != 0
     assert "already has a skill named 'flip'" in result.stderr
     assert not (out / "checkpoints").exists()

@@ -12,19 +12,25 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from safetensors.torch import load_file
+from train_cli import COMMON, ORTHOSKILL
 
 from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
 from lerobot_policy_orthoskill.stage import StageData
 from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
-from train_cli import COMMON, ORTHOSKILL, dataset_args
 
 HERE = Path(__file__).parent
 
 
 def torchrun(*args, cwd):
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": "1",
-           "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}  # fmt: skip
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "TQDM_DISABLE": "1",
+        "ACCELERATE_USE_CPU": "1",
+        "OMP_NUM_THREADS": "1",
+        "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]),
+    }
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone", *args]
     result = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=cwd, timeout=600)
     assert result.returncode == 0, result.stderr[-6000:]
@@ -65,10 +71,20 @@ def test_two_ranks_sum_gradients_and_share_one_svd(world):
 def test_lerobot_train_under_two_processes(world):
     out = world["root"] / "train"
     result = torchrun(
-        "-m", "lerobot.scripts.lerobot_train", "--policy.type=orthoskill", f"--policy.base_path={world['base']}",
-        "--policy.skill=flip", *COMMON, *ORTHOSKILL, "--dataset.repo_id=orthoskill/flip", f"--dataset.root={world['data']}",
-        f"--output_dir={out}", "--steps=4", "--save_freq=4", cwd=world["root"],
-    )  # fmt: skip
+        "-m",
+        "lerobot.scripts.lerobot_train",
+        "--policy.type=orthoskill",
+        f"--policy.base_path={world['base']}",
+        "--policy.skill=flip",
+        *COMMON,
+        *ORTHOSKILL,
+        "--dataset.repo_id=orthoskill/flip",
+        f"--dataset.root={world['data']}",
+        f"--output_dir={out}",
+        "--steps=4",
+        "--save_freq=4",
+        cwd=world["root"],
+    )
     assert "Effective batch size: 4 x 2 = 8" in result.stderr
     assert (out / "checkpoints" / "last" / "pretrained_model" / "orthoskill_state.json").is_file()
     loaded = OrthoSkillPolicy.from_pretrained(out / "checkpoints" / "last" / "pretrained_model")

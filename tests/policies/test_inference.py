@@ -27,10 +27,12 @@ class TinyWristEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self):
-        self.observation_space = gym.spaces.Dict({
-            "pixels": gym.spaces.Dict({"wrist": gym.spaces.Box(0, 255, (32, 32, 3), np.uint8)}),
-            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (8,), np.float32),
-        })  # fmt: skip
+        self.observation_space = gym.spaces.Dict(
+            {
+                "pixels": gym.spaces.Dict({"wrist": gym.spaces.Box(0, 255, (32, 32, 3), np.uint8)}),
+                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (8,), np.float32),
+            }
+        )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (15,), np.float32)
         self.task_description = "flip the cup upright"
 
@@ -59,7 +61,9 @@ def checkpoint(tmp_path_factory):
     base = write_xvla_base(build_tiny_xvla(root), root / "base")
     write_skill_dataset(root / "flip", "flip", episodes=2, frames=12)
     meta = LeRobotDatasetMetadata("orthoskill/flip", root=root / "flip")
-    config = OrthoSkillConfig(base_path=str(base), skill="flip", lora_rank=4, n_basis=4, grad_max_batches=2, device="cpu")
+    config = OrthoSkillConfig(
+        base_path=str(base), skill="flip", lora_rank=4, n_basis=4, grad_max_batches=2, device="cpu"
+    )
     policy = OrthoSkillPolicy(config, dataset_meta=meta)
     folder = root / "ckpt"
     policy.save_pretrained(folder)
@@ -91,7 +95,10 @@ def test_the_async_policy_servers_load_path_works(checkpoint):
     pre, post = make_pre_post_processors(
         policy.config,
         pretrained_path=str(checkpoint),
-        preprocessor_overrides={"device_processor": {"device": "cpu"}, "rename_observations_processor": {"rename_map": {}}},
+        preprocessor_overrides={
+            "device_processor": {"device": "cpu"},
+            "rename_observations_processor": {"rename_map": {}},
+        },
         postprocessor_overrides={"device_processor": {"device": "cpu"}},
     )
     observation = {

@@ -12,12 +12,12 @@ import copy
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+from train_cli import ORTHOSKILL, copy_checkpoint_for_resume, dataset_args, last_checkpoint, run_train, state, weights
 
 from lerobot_orthoskill.lora import OrthogonalLoraLinear
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
 from lerobot_policy_orthoskill.stage import StageData
 from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
-from train_cli import ORTHOSKILL, copy_checkpoint_for_resume, dataset_args, last_checkpoint, run_train, state, weights
 
 STAGE_STEPS = 40
 
@@ -32,22 +32,48 @@ def runs(tmp_path_factory):
     out = root / "out"
     steps = [f"--steps={STAGE_STEPS}", f"--save_freq={STAGE_STEPS // 2}"]
     stage1 = run_train(
-        "--policy.type=orthoskill", f"--policy.base_path={base}", "--policy.skill=flip", *ORTHOSKILL,
-        *dataset_args(data, "flip"), f"--output_dir={out / 'flip'}", *steps,
-    )  # fmt: skip
+        "--policy.type=orthoskill",
+        f"--policy.base_path={base}",
+        "--policy.skill=flip",
+        *ORTHOSKILL,
+        *dataset_args(data, "flip"),
+        f"--output_dir={out / 'flip'}",
+        *steps,
+    )
     stage2 = run_train(
-        f"--policy.path={last_checkpoint(out / 'flip')}", "--policy.skill=pick",
-        *dataset_args(data, "pick"), f"--output_dir={out / 'pick'}", *steps,
-    )  # fmt: skip
+        f"--policy.path={last_checkpoint(out / 'flip')}",
+        "--policy.skill=pick",
+        *dataset_args(data, "pick"),
+        f"--output_dir={out / 'pick'}",
+        *steps,
+    )
     half = f"{STAGE_STEPS // 2:06d}"
-    resumed = run_train("--resume=true", f"--config_path={copy_checkpoint_for_resume(out / 'flip', half, out / 'flip_resumed')}",
-                        f"--output_dir={out / 'flip_resumed'}")  # fmt: skip
+    resumed = run_train(
+        "--resume=true",
+        f"--config_path={copy_checkpoint_for_resume(out / 'flip', half, out / 'flip_resumed')}",
+        f"--output_dir={out / 'flip_resumed'}",
+    )
     # LeRobot's own resume of the plain base on the same data: the exactness reference.
-    run_train(f"--policy.path={base}", "--policy.optimizer_lr=1e-3", *dataset_args(data, "flip"), f"--output_dir={out / 'xvla'}", *steps)
-    run_train("--resume=true", f"--config_path={copy_checkpoint_for_resume(out / 'xvla', half, out / 'xvla_resumed')}",
-              f"--output_dir={out / 'xvla_resumed'}")  # fmt: skip
-    return {"root": root, "base": base, "data": data, "out": out, "half": half,
-            "logs": {"stage1": stage1.stderr, "stage2": stage2.stderr, "resumed": resumed.stderr}}  # fmt: skip
+    run_train(
+        f"--policy.path={base}",
+        "--policy.optimizer_lr=1e-3",
+        *dataset_args(data, "flip"),
+        f"--output_dir={out / 'xvla'}",
+        *steps,
+    )
+    run_train(
+        "--resume=true",
+        f"--config_path={copy_checkpoint_for_resume(out / 'xvla', half, out / 'xvla_resumed')}",
+        f"--output_dir={out / 'xvla_resumed'}",
+    )
+    return {
+        "root": root,
+        "base": base,
+        "data": data,
+        "out": out,
+        "half": half,
+        "logs": {"stage1": stage1.stderr, "stage2": stage2.stderr, "resumed": resumed.stderr},
+    }
 
 
 def _meta(runs, skill):
@@ -101,7 +127,9 @@ def test_stage_one_expert_is_bit_identical_after_stage_two(runs):
     w2 = weights(last_checkpoint(runs["out"] / "pick"))
     key = next(k for k in w1 if k.endswith("experts.0"))
     assert torch.equal(w1[key], w2[key])
-    assert not torch.equal(w2[key.replace("experts.0", "experts.1")], torch.zeros_like(w2[key.replace("experts.0", "experts.1")]))
+    assert not torch.equal(
+        w2[key.replace("experts.0", "experts.1")], torch.zeros_like(w2[key.replace("experts.0", "experts.1")])
+    )
 
 
 def test_old_skill_features_drift_far_less_than_with_sequential_lora(runs):
@@ -177,4 +205,6 @@ def test_resume_continues_the_stage_as_exactly_as_lerobot_resumes_its_own_polici
     # resume of a flow-matching policy (noise sampled in forward) is bit-exact; ours must be no worse.
     lerobot = gap(weights(last_checkpoint(out / "xvla_resumed")), weights(last_checkpoint(out / "xvla")))
     assert moved > 0
-    assert ours <= max(2 * lerobot, 1e-6), f"resume gap {ours:.2e} vs LeRobot's own {lerobot:.2e} (training moved {moved:.2e})"
+    assert ours <= max(2 * lerobot, 1e-6), (
+        f"resume gap {ours:.2e} vs LeRobot's own {lerobot:.2e} (training moved {moved:.2e})"
+    )

@@ -5,13 +5,12 @@ import json
 import pytest
 import torch
 from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+from xvla_helpers import xvla_batch
 
 from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
 from lerobot_policy_orthoskill.processor_orthoskill import make_orthoskill_pre_post_processors
 from orthoskill_bench.fixtures.tiny_bases import write_xvla_base
-
-from xvla_helpers import xvla_batch
 
 
 @pytest.fixture
@@ -81,7 +80,8 @@ def test_base_fields_are_overridable_from_the_command_line(base_dir):
     import draccus
 
     config = draccus.parse(
-        OrthoSkillConfig, args=[f"--base_path={base_dir}", '--base_overrides={"num_denoising_steps": 2}', "--device=cpu"]
+        OrthoSkillConfig,
+        args=[f"--base_path={base_dir}", '--base_overrides={"num_denoising_steps": 2}', "--device=cpu"],
     )
     assert config.base.num_denoising_steps == 2 and config.base_config["num_denoising_steps"] == 2
     assert config.base.hidden_size == 64  # everything else still comes from base_path
@@ -107,7 +107,9 @@ def test_frozen_decoder_checkpoints_close_and_continue_without_experts(base_dir,
     config = OrthoSkillConfig.from_pretrained(tmp_path / "flip_ckpt")
     config.skill = "pick"
     pick_meta = LeRobotDatasetMetadata("orthoskill/pick", root=tmp_path / "pick")
-    second = OrthoSkillPolicy.from_pretrained(tmp_path / "flip_ckpt", config=config, dataset_meta=pick_meta, resume=False)
+    second = OrthoSkillPolicy.from_pretrained(
+        tmp_path / "flip_ckpt", config=config, dataset_meta=pick_meta, resume=False
+    )
     assert [s.name for s in second.adapter.skills] == ["flip"] and second.adapter.current_skill == "pick"
     with pytest.raises(ValueError, match="'moe' or 'frozen'"):
         OrthoSkillConfig(base_path=str(base_dir), decoder="shared")
@@ -191,5 +193,7 @@ def test_gradient_passes_use_the_training_pipeline_with_the_bases_custom_steps(t
         part.save_pretrained(folder)
     later = OrthoSkillConfig.from_pretrained(folder)
     later.pretrained_path = folder
-    later.base_path = str(tmp_path / "moved")  # the base folder is gone: the checkpoint's pipeline still holds the steps
+    later.base_path = str(
+        tmp_path / "moved"
+    )  # the base folder is gone: the checkpoint's pipeline still holds the steps
     assert "EmbodimentNormalizerStep" in [type(s).__name__ for s in StageData(later, meta).preprocessor.steps]

@@ -15,7 +15,6 @@ from torch import nn
 from lerobot_orthoskill import FeatureAwareMoEDecoder, OrthoSkillAdapter, Role
 from lerobot_orthoskill.lora import OrthogonalLoraLinear
 from lerobot_policy_orthoskill.role_maps import BUILTIN_ROLES, resolve_roles
-
 from orthoskill_bench.fixtures.other_bases import build_pi0, build_pi05, build_tiny_smolvla, random_batch
 
 
@@ -86,7 +85,9 @@ def test_real_size_pi_eligibility_on_meta(kind, build):
     head = [l for l in layers if l.role is Role.ACTION_HEAD]
     # Gemma-2B: 18 layers × (q, o, gate, up, down); k/v (2048→256) and SigLIP (1152 wide) are too narrow.
     assert len(vlm) == 18 * 5 and not any("vision_tower" in l.name or "k_proj" in l.name for l in vlm)
-    assert all(l.name.startswith("model.paligemma_with_expert.gemma_expert") or l.name.startswith("model.") for l in head)
+    assert all(
+        l.name.startswith("model.paligemma_with_expert.gemma_expert") or l.name.startswith("model.") for l in head
+    )
     assert not any("lm_head" in l.name for l in layers)
     decoder = policy.get_submodule(role_map.decoder)
     assert (decoder.in_features, decoder.out_features) == (1024, 32)

@@ -8,13 +8,12 @@ import pytest
 import safetensors.torch
 import torch
 from torch import nn
+from xvla_helpers import xvla_batch
 
 from lerobot_orthoskill import FeatureAwareMoEDecoder, OrthoSkillAdapter
 from lerobot_orthoskill.orthoskill import ROUTING_AFFINE_BASIS_KEY, ROUTING_MEAN_KEY
 from lerobot_orthoskill.routing import FeatureMoments, affine_scores
 from lerobot_orthoskill.state import AdapterState
-
-from xvla_helpers import xvla_batch
 
 DIM, ACTION, TOKENS = 16, 4, 5
 
@@ -99,10 +98,7 @@ def test_affine_scores_equal_the_direct_residual():
     means = torch.randn(3, DIM, generator=generator)
     bases = torch.linalg.qr(torch.randn(3, DIM, 2, generator=generator)).Q
     direct = torch.stack(
-        [
-            -((x - m) - (x - m) @ v @ v.T).square().sum(-1).mean(-1)
-            for m, v in zip(means, bases, strict=True)
-        ],
+        [-((x - m) - (x - m) @ v @ v.T).square().sum(-1).mean(-1) for m, v in zip(means, bases, strict=True)],
         dim=-1,
     )
     torch.testing.assert_close(affine_scores(x, means, bases), direct, rtol=1e-4, atol=1e-4)
@@ -164,7 +160,10 @@ def test_the_post_skill_pass_measures_the_statistics_and_the_state_keeps_them():
     assert adapter.decoder.rule == "affine"
     batches = [torch.randn(8, DIM) for _ in range(3)]
     loss = lambda x: model(x).square().mean()  # noqa: E731
-    adapter.begin_skill("a", lora_inits={k: v for k, v in adapter.lora_inits(adapter.learn_skill_gradients("pre", batches, loss)).items()})
+    adapter.begin_skill(
+        "a",
+        lora_inits={k: v for k, v in adapter.lora_inits(adapter.learn_skill_gradients("pre", batches, loss)).items()},
+    )
     adapter.merge_adapters()
     gradients = adapter.learn_skill_gradients("post", batches, loss, progress=False)
     features = torch.relu(model.body(torch.cat(batches))).detach()
@@ -189,7 +188,9 @@ def skill_checkpoint(tmp_path_factory):
     base = write_xvla_base(build_tiny_xvla(root), root / "base")
     write_skill_dataset(root / "flip", "flip", episodes=2, frames=12)
     meta = LeRobotDatasetMetadata("orthoskill/flip", root=root / "flip")
-    config = OrthoSkillConfig(base_path=str(base), skill="flip", lora_rank=4, n_basis=4, grad_max_batches=2, device="cpu")
+    config = OrthoSkillConfig(
+        base_path=str(base), skill="flip", lora_rank=4, n_basis=4, grad_max_batches=2, device="cpu"
+    )
     OrthoSkillPolicy(config, dataset_meta=meta).save_pretrained(root / "ckpt")
     return root / "ckpt"
 
@@ -220,8 +221,10 @@ def test_a_checkpoint_from_before_the_affine_rule_loads_and_keeps_the_paper_rule
     state = json.loads((old / STATE_JSON).read_text())
     state["fingerprint"].pop("routing_probe")  # states written before frozen routing features lack it
     (old / STATE_JSON).write_text(json.dumps(state))
-    for name, dropped in ((MODEL_FILE, (".routing_means", ".routing_affine_bases", ".has_routing_stats")),
-                          (STATE_TENSORS, ("routing_mean", "routing_affine_basis"))):  # fmt: skip
+    for name, dropped in (
+        (MODEL_FILE, (".routing_means", ".routing_affine_bases", ".has_routing_stats")),
+        (STATE_TENSORS, ("routing_mean", "routing_affine_basis")),
+    ):
         with safetensors.safe_open(old / name, framework="pt") as handle:
             metadata = handle.metadata()
         tensors = safetensors.torch.load_file(old / name)
@@ -339,7 +342,9 @@ def test_frozen_routing_features_stay_put_when_a_later_skill_moves_the_decoders_
         routed_b = adapter.decoder.last_decision.experts
     hook.remove(), hook2.remove()
     assert torch.equal(after[0], seen[0])  # bit-identical: nothing upstream of the probe is trained
-    assert (decoder_after[0] - decoder_in[0]).norm() > 1e-3 * decoder_in[0].norm()  # ... while the decoder's input moved
+    assert (decoder_after[0] - decoder_in[0]).norm() > 1e-3 * decoder_in[
+        0
+    ].norm()  # ... while the decoder's input moved
     assert routed_a.tolist() == [0] * 64 and routed_b.tolist() == [1] * 64
 
 
@@ -351,8 +356,9 @@ def get_probe(adapter):
 
 def external_decoder(skills: int, generator: torch.Generator) -> FeatureAwareMoEDecoder:
     """Affine statistics on external features of width DIM + 3, the decoder itself DIM wide."""
-    decoder = FeatureAwareMoEDecoder(nn.Linear(DIM, ACTION), n_basis=1, rule="affine", feature_source="external",
-                                     routing_dim=DIM + 3, affine_rank=2)  # fmt: skip
+    decoder = FeatureAwareMoEDecoder(
+        nn.Linear(DIM, ACTION), n_basis=1, rule="affine", feature_source="external", routing_dim=DIM + 3, affine_rank=2
+    )
     for skill in range(skills):
         index = decoder.add_expert()
         decoder.bind_routing_basis(index, torch.randn(ACTION, DIM, generator=generator))

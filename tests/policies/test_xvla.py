@@ -3,12 +3,11 @@
 import copy
 
 import torch
+from xvla_helpers import xvla_batch
 
 from lerobot_orthoskill import FeatureAwareMoEDecoder, OrthoSkillAdapter, Role
 from lerobot_orthoskill.lora import OrthogonalLoraLinear
 from lerobot_policy_orthoskill.role_maps import resolve_roles
-
-from xvla_helpers import xvla_batch
 
 
 def adapter_for(policy, rank=4):
@@ -33,7 +32,9 @@ def test_role_discovery_finds_the_expected_layers(tiny_xvla):
         f"model.vlm.language_model.encoder.layers.0.{n}"
         for n in ("self_attn.k_proj", "self_attn.v_proj", "self_attn.q_proj", "self_attn.out_proj", "fc1", "fc2")
     ]
-    blocks = [f"model.transformer.blocks.{i}.{n}" for i in range(2) for n in ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2")]
+    blocks = [
+        f"model.transformer.blocks.{i}.{n}" for i in range(2) for n in ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2")
+    ]
     assert by_role[Role.ACTION_HEAD] == [*blocks, "model.transformer.vlm_proj", "model.transformer.aux_visual_proj"]
     assert not any("action_decoder" in l.name or "vision_tower" in l.name for l in adapter.layers)
     decoder = tiny_xvla.model.transformer.action_decoder
