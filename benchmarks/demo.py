@@ -3,11 +3,12 @@
 A one-minute tour of the lifecycle without the sim (the benchmark on the bundled MuJoCo envs is
 ``orthoskill-bench``): it builds a tiny random-init LeRobot X-VLA (offline, CPU), makes one synthetic
 dataset per skill (each skill has its own instruction, camera tint and action trajectory, i.e. its own
-action distribution) and runs the OrthoSkill lifecycle on each in turn — pre-skill gradient pass, orthogonal LoRA + new decoder expert, training
-of B and the expert only, merge, post-skill pass, basis growth. After every stage it measures the
-action error of every skill learned so far on held-out samples (an offline retention matrix: row =
-after stage i, column = skill j, lower is better) and how the router assigns them, then prints SOR
-and m_k per role. Everything printed is measured by this run.
+action distribution) and runs the OrthoSkill lifecycle on each in turn — pre-skill gradient pass,
+orthogonal LoRA + new decoder expert, training of B and the expert only, merge, post-skill pass,
+basis growth. After every stage it measures the action error of every skill learned so far on
+held-out samples (an offline retention matrix: row = after stage i, column = skill j, lower is
+better) and how the router assigns them, then prints SOR and m_k per role. Everything printed is
+measured by this run.
 
     orthoskill-demo                 # defaults: 3 skills, 300 steps each, routing basis of 3
     orthoskill-demo --steps 200 --skills 3 --seed 1 --json out.json
@@ -127,7 +128,7 @@ def run(
         "action_mse": errors,
         "routing_accuracy": routing,
         "stages": stages,
-        "adapted_layers": {role.value: sum(1 for l in adapter.layers if l.role is role) for role in min_dims},
+        "adapted_layers": {role.value: sum(1 for layer in adapter.layers if layer.role is role) for role in min_dims},
         "config": {"steps": steps, "seed": seed, "batch_size": batch_size, "rank": rank, "lr": lr, "n_basis": n_basis},
     }
 

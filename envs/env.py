@@ -21,6 +21,7 @@ fires; ``info["is_success"]`` carries it, as LeRobot's rollout expects. Reward: 
 from __future__ import annotations
 
 import os
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -33,7 +34,7 @@ from .tasks import make_task
 
 
 class XArmHandEnv(MujocoEnv):
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(
         self,

@@ -220,11 +220,11 @@ class PickExpert(WaypointExpert):
         before = grasp - rotation[:, 2] * 0.08  # back off along the tool axis
         shut = self.closed
         return [
-            Waypoint(before + [0, 0, 0.05], rotation, 0.0, 12),
+            Waypoint(before + np.array([0.0, 0.0, 0.05]), rotation, 0.0, 12),
             Waypoint(before, rotation, 0.0, 6),
             Waypoint(grasp, rotation, 0.0, 8),
             Waypoint(grasp, rotation, shut, 8),
-            Waypoint(grasp + [0, 0, 0.15], rotation, shut, 12),
+            Waypoint(grasp + np.array([0.0, 0.0, 0.15]), rotation, shut, 12),
         ]
 
     def feedback(self, step):
@@ -243,7 +243,7 @@ class PickExpert(WaypointExpert):
                 Waypoint(carry, rot, shut, self.carry_steps),
                 Waypoint(put, rot, shut, self.lower_steps),
                 Waypoint(put, rot, 0.0, self.release_steps),
-                Waypoint(put + [0, 0, 0.1], rot, 0.0, self.retreat_steps),
+                Waypoint(put + np.array([0.0, 0.0, 0.1]), rot, 0.0, self.retreat_steps),
             ]
             self._carry = []
             for waypoint in route:

@@ -171,7 +171,10 @@ def main(argv: list[str] | None = None) -> int:
         "--obs-type",
         default="pixels_agent_pos_env_state",
         choices=["pixels_agent_pos_env_state", "pixels_agent_pos_objects"],
-        help="pixels_agent_pos_objects: observation.state = proprio + object poses (38), as the env's obs type of that name",
+        help=(
+            "pixels_agent_pos_objects: observation.state = proprio + object poses (38), "
+            "as the env's obs type of that name"
+        ),
     )
     parser.add_argument(
         "--action-noise",

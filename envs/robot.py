@@ -11,7 +11,8 @@ Action (float32, 15): ``[x, y, z, r6d(6), hand(6)]``
 
 Out-of-range values are clipped to the bounds; non-finite values raise :class:`ValueError`. Each step the
 target pose is turned into joint targets for the arm's position servos by damped least squares on the
-site Jacobian (a few iterations on a scratch ``MjData``), with a null-space pull toward the home posture.
+site Jacobian (a few iterations on a scratch ``MjData``), with a null-space pull toward the home posture (the
+arm's start at every reset), which the model holds as its ``home`` keyframe.
 """
 
 from __future__ import annotations
@@ -32,7 +33,12 @@ ACTION_HIGH = np.concatenate([POSITION_HIGH, np.ones(6, np.float32), np.ones(6, 
 
 #: The tool pointing straight down (palm toward -y): tool x = world x, tool z = world -z.
 DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
-#: A home posture with the tool 0.25 m above the table, pointing down (solved once by :meth:`ArmHand.solve_ik`).
+#: The model's keyframe holding the home posture: the tool at :data:`HOME_POSITION`, pointing :data:`DOWN`.
+HOME_KEY = "home"
+#: Where the home posture puts the tool point: 0.25 m above the table.
+HOME_POSITION = np.array([0.35, 0.0, 0.25])
+#: The seed (and null-space rest) of the 200-iteration :meth:`ArmHand.solve_ik` that gave the ``home`` keyframe's arm
+#: posture (the tests re-solve it and check the keyframe still agrees).
 HOME_GUESS = np.array([0.0, -0.5, 0.0, 0.9, 0.0, 1.4, 0.0])
 
 
@@ -68,7 +74,7 @@ class ArmHand:
         self.hand_range = model.actuator_ctrlrange[self.hand_actuators].copy()
         self.arm_range = model.jnt_range[[model.joint(n).id for n in ARM_JOINTS]].copy()
         self.tcp = model.site(TCP_SITE).id
-        self.home = self.solve_ik(HOME_GUESS, np.array([0.35, 0.0, 0.25]), DOWN, iterations=200)
+        self.home = model.key(HOME_KEY).qpos[self.arm_qpos].copy()
 
     # ------------------------------------------------------------------ kinematics
     def tcp_pose(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
@@ -88,10 +94,14 @@ class ArmHand:
         damping: float = 0.05,
         rotation_weight: float = 0.5,
         null_gain: float = 0.05,
+        rest: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Joint targets reaching ``(position, rotation)``: damped least squares from ``q_seed``."""
+        """Joint targets reaching ``(position, rotation)``: damped least squares from ``q_seed``.
+
+        The null-space pull goes toward ``rest``, the home posture unless given.
+        """
         q = np.array(q_seed, dtype=float)
-        home = getattr(self, "home", HOME_GUESS)
+        rest = self.home if rest is None else rest
         jacp = np.zeros((3, self.model.nv))
         jacr = np.zeros((3, self.model.nv))
         quat = np.zeros(4)
@@ -107,7 +117,7 @@ class ArmHand:
             jjt = jac @ jac.T + damping**2 * np.eye(6)
             step = jac.T @ np.linalg.solve(jjt, error)
             pinv = jac.T @ np.linalg.solve(jjt, jac)
-            step += (np.eye(7) - pinv) @ (null_gain * (home - q))
+            step += (np.eye(7) - pinv) @ (null_gain * (rest - q))
             q = np.clip(q + step, self.arm_range[:, 0], self.arm_range[:, 1])
         return q
 

@@ -13,6 +13,7 @@ from .metrics import (
     forward_transfer,
     negative_backward_transfer,
 )
+from .options import FeatureSource, LoraInitSvd, RoutingFeatures, RoutingRule
 from .orthoskill import DECODER_EXPERT_KEY, ROUTING_FEATURES, OrthoSkillAdapter, SkillRecord
 from .roles import DEFAULT_THRESHOLDS, BudgetConfig, LayerSpec, Role, RoleMap, discover_layers
 from .routing import RULES as ROUTING_RULES
@@ -37,13 +38,17 @@ __all__ = [
     "BudgetConfig",
     "FeatureAwareMoEDecoder",
     "FeatureMoments",
+    "FeatureSource",
     "GrowthReport",
     "LayerSpec",
+    "LoraInitSvd",
     "OrthoSkillAdapter",
     "OrthogonalLoraLinear",
     "Role",
     "RoleMap",
     "RoutingDecision",
+    "RoutingFeatures",
+    "RoutingRule",
     "SkillRecord",
     "SkillSubspace",
     "SubspaceCapacityWarning",

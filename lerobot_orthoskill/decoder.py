@@ -33,11 +33,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .routing import RULES, affine_scores_from_terms, affine_terms
+from .options import FeatureSource, RoutingRule, choice
+from .routing import affine_scores_from_terms, affine_terms
 from .subspace import input_space_gradient
 
 #: What the affine rule reads: the decoder's input, or features set with ``set_routing_context``.
-FEATURE_SOURCES = ("decoder", "external")
+FEATURE_SOURCES = tuple(FeatureSource)
 
 
 def linear_dims(module: nn.Module) -> tuple[int, int]:
@@ -132,9 +133,8 @@ class FeatureAwareMoEDecoder(nn.Module):
                 f"n_basis must be in [1, d_action={out_features}] (the expert gradient has rank ≤ d_action), "
                 f"got {self.n_basis}"
             )
-        if feature_source not in FEATURE_SOURCES:
-            raise ValueError(f"feature_source must be one of {FEATURE_SOURCES}, got {feature_source!r}")
-        self.feature_source = feature_source
+        # plain strings inside the module: torch.compile traces comparisons with them
+        self.feature_source = str(choice(FeatureSource, feature_source, "feature_source"))
         self.routing_dim = in_features if routing_dim is None else int(routing_dim)
         if feature_source == "decoder" and self.routing_dim != in_features:
             raise ValueError(
@@ -186,9 +186,7 @@ class FeatureAwareMoEDecoder(nn.Module):
 
     @rule.setter
     def rule(self, rule: str) -> None:
-        if rule not in RULES:
-            raise ValueError(f"routing rule must be one of {RULES}, got {rule!r}")
-        self._rule = rule
+        self._rule = str(choice(RoutingRule, rule, "routing rule"))
         self._routing_cache = None
         self._context_decision = None
 
@@ -233,7 +231,8 @@ class FeatureAwareMoEDecoder(nn.Module):
         directions ``(d, affine_rank)`` (see :class:`.routing.FeatureMoments`)."""
         if tuple(mean.shape) != (self.routing_dim,) or tuple(basis.shape) != tuple(self.routing_affine_bases.shape[1:]):
             raise ValueError(
-                f"routing statistics must be a ({self.routing_dim},) mean and a {tuple(self.routing_affine_bases.shape[1:])} "
+                f"routing statistics must be a ({self.routing_dim},) mean and a "
+                f"{tuple(self.routing_affine_bases.shape[1:])} "
                 f"basis, got {tuple(mean.shape)} and {tuple(basis.shape)}"
             )
         if not (torch.isfinite(mean).all() and torch.isfinite(basis).all()):

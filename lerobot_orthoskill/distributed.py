@@ -8,11 +8,8 @@ Everything degrades to a no-op in a single process.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TypeVar
 
 import torch
-
-T = TypeVar("T")
 
 
 def is_distributed() -> bool:
@@ -31,12 +28,12 @@ def is_main_process() -> bool:
     return rank() == 0
 
 
-def shard(items: Sequence[T]) -> list[T]:
+def shard[T](items: Sequence[T]) -> list[T]:
     """This rank's share of ``items`` (round-robin), all of them in a single process."""
     return list(items[rank() :: world_size()])
 
 
-def run_on_main_and_broadcast(compute: Callable[[], T]) -> T:
+def run_on_main_and_broadcast[T](compute: Callable[[], T]) -> T:
     """``compute()`` on rank 0 only; every rank returns rank 0's result.
 
     The result travels as a pickled object over the process group (rank-to-rank, never from disk).

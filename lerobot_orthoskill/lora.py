@@ -21,7 +21,8 @@ from peft import LoraConfig  # noqa: E402
 from peft.tuners.lora import Linear as PeftLoraLinear  # noqa: E402
 from torch import Tensor, nn  # noqa: E402
 
-from .subspace import orthonormalize_against, project_off
+from .options import LoraInitSvd, choice  # noqa: E402 (as above: after the filter)
+from .subspace import orthonormalize_against, project_off  # noqa: E402 (as above: after the filter)
 
 ADAPTER_NAME = "orthoskill"
 
@@ -40,8 +41,7 @@ def top_left_singular_vectors(matrix: Tensor, k: int, method: str = "auto", seed
     power iterations) when the sketch is small against the matrix, else the exact SVD. Only ``A`` uses this:
     it needs the top directions, not the spectrum, and the sketch is seeded so every run gets the same ``A``.
     """
-    if method not in ("auto", "exact", "randomized"):
-        raise ValueError(f"SVD method must be 'auto', 'exact' or 'randomized', got {method!r}")
+    method = choice(LoraInitSvd, method, "SVD method")
     sketch = 2 * k + 8
     smaller = min(matrix.shape)
     if method == "randomized" or (method == "auto" and sketch <= RANDOMIZED_MAX_SKETCH_SHARE * smaller):

@@ -30,6 +30,7 @@ from torch.profiler import record_function
 from .decoder import FeatureAwareMoEDecoder
 from .gradients import accumulate_gradients
 from .lora import OrthogonalLoraLinear, orthogonal_lora_init
+from .options import LoraInitSvd, RoutingFeatures, choice
 from .roles import BudgetConfig, LayerSpec, Role, RoleMap, discover_layers, layers_by_role
 from .routing import FeatureMoments
 from .subspace import SkillSubspace, input_space_gradient, subspace_occupancy_ratio
@@ -44,7 +45,7 @@ DECODER_EXPERT_KEY = "__decoder_expert__"
 ROUTING_MEAN_KEY = "__routing_mean__"
 ROUTING_AFFINE_BASIS_KEY = "__routing_affine_basis__"
 #: What the affine routing rule reads (see :class:`OrthoSkillAdapter`).
-ROUTING_FEATURES = ("frozen", "decoder")
+ROUTING_FEATURES = tuple(RoutingFeatures)
 
 
 def _input_width(model: nn.Module, name: str, layers: Sequence[LayerSpec]) -> int:
@@ -81,7 +82,8 @@ class SkillRecord:
 
 @dataclass
 class Consolidation:
-    """The result of consolidating a skill: grown bases, routing basis, record (see :meth:`OrthoSkillAdapter.consolidate`)."""
+    """The result of consolidating a skill: grown bases, routing basis, record (see
+    :meth:`OrthoSkillAdapter.consolidate`)."""
 
     subspaces: dict[str, SkillSubspace]
     routing_basis: Tensor | None  # None when the adapter adds no decoder experts
@@ -89,6 +91,33 @@ class Consolidation:
     # the affine rule's statistics of the expert's decoder inputs: mean (d,), principal directions (d, n)
     routing_mean: Tensor | None = None
     routing_affine_basis: Tensor | None = None
+
+
+@dataclass
+class OpenStage:
+    """A skill saved before it was closed: its expert, its training steps so far, and its consolidation as of the
+    save (what closing it gives)."""
+
+    skill: str
+    expert_index: int | None
+    steps: int
+    consolidation: Consolidation
+
+
+@dataclass
+class AdapterSnapshot:
+    """An adapter's complete saved state, verified as a whole before any of it touches a model (read with
+    :meth:`lerobot_orthoskill.state.AdapterState.decode`; applied with :meth:`OrthoSkillAdapter.prepare_for` and
+    :meth:`OrthoSkillAdapter.restore`)."""
+
+    num_experts: int
+    subspaces: dict[str, SkillSubspace]  # the bases before the open stage, if any
+    skills: list[SkillRecord]
+    stage: OpenStage | None
+
+    @property
+    def skill_names(self) -> list[str]:
+        return [record.name for record in self.skills] + ([self.stage.skill] if self.stage else [])
 
 
 class OrthoSkillAdapter:
@@ -133,12 +162,8 @@ class OrthoSkillAdapter:
         self.rank = rank
         self.lora_alpha = lora_alpha
         self.decoder_experts = decoder_experts
-        if lora_init_svd not in ("auto", "exact", "randomized"):
-            raise ValueError(f"lora_init_svd must be 'auto', 'exact' or 'randomized', got {lora_init_svd!r}")
-        self.lora_init_svd = lora_init_svd
-        if routing_features not in ROUTING_FEATURES:
-            raise ValueError(f"routing_features must be one of {ROUTING_FEATURES}, got {routing_features!r}")
-        self.routing_features = routing_features
+        self.lora_init_svd = choice(LoraInitSvd, lora_init_svd, "lora_init_svd")
+        self.routing_features = choice(RoutingFeatures, routing_features, "routing_features")
         self.routing_probe: str | None = None
         routing_dim = None
         if routing_features == "frozen":
@@ -249,6 +274,35 @@ class OrthoSkillAdapter:
                 )
             replace_submodule(self.model, layer.name, OrthogonalLoraLinear(base, down, self.lora_alpha))
         self._attach_probe()
+
+    # ------------------------------------------------------------------ checkpoints
+    def prepare_for(self, snapshot: AdapterSnapshot) -> None:
+        """Give the model the modules a checkpoint's weights fill: its expert bank and, while a stage is open, the
+        LoRA modules (their ``A`` and ``B`` come with the weights). Needs a freshly wrapped model."""
+        if self.decoder.num_experts or self.skills or self.in_skill:
+            raise RuntimeError("prepare_for needs a freshly wrapped model")
+        for _ in range(snapshot.num_experts):
+            self.decoder.add_expert()
+        if snapshot.stage is not None:
+            self.install_adapters({spec.name: torch.zeros(spec.in_features, self.rank) for spec in self.layers})
+
+    def restore(self, snapshot: AdapterSnapshot, *, keep_stage_open: bool) -> SkillRecord | None:
+        """Continue from ``snapshot`` once its weights are loaded (after :meth:`prepare_for`).
+
+        With an open stage and ``keep_stage_open`` the skill continues exactly where it was (same ``A``, the
+        pre-stage bases); otherwise the stage is closed with its saved consolidation (LoRA merged, bases grown,
+        routing basis and statistics bound) and its record is returned.
+        """
+        self.subspaces = dict(snapshot.subspaces)
+        self.skills = list(snapshot.skills)
+        stage = snapshot.stage
+        if stage is None:
+            return None
+        self.activate_stage(stage.skill, stage.expert_index)
+        if keep_stage_open:
+            return None
+        self.merge_adapters()
+        return self.apply_consolidation(stage.consolidation)
 
     def activate_stage(self, name: str, expert_index: int | None) -> None:
         """Mark skill ``name`` as being learned with decoder expert ``expert_index`` (trainable; None: no expert)."""

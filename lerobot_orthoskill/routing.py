@@ -19,7 +19,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-RULES = ("affine", "paper")
+from .options import RoutingRule
+
+RULES = tuple(RoutingRule)
 
 
 class FeatureMoments:

@@ -10,7 +10,7 @@ Two files beside the model weights, neither of which can execute code when loade
 The decoder experts and the routing bases of finished skills are module parameters/buffers, so they
 live in the model's own weight file. A checkpoint taken during a skill keeps the LoRA modules
 unmerged (for an exact resume) *and* carries the consolidation computed at save time, so loading it
-for inference or for the next skill gives a consolidated model (see :meth:`AdapterState.restore`).
+for inference or for the next skill gives a consolidated model (see :meth:`OrthoSkillAdapter.restore`).
 
 All files of a save are first written in full under temporary names, then renamed into place
 (:class:`AtomicFileGroup`): a save that fails or is killed while writing leaves the folder's previous
@@ -34,7 +34,7 @@ from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 from torch import Tensor
 
-from .orthoskill import Consolidation, OrthoSkillAdapter, SkillRecord
+from .orthoskill import AdapterSnapshot, Consolidation, OpenStage, OrthoSkillAdapter, SkillRecord
 from .subspace import SkillSubspace
 
 STATE_JSON = "orthoskill_state.json"
@@ -139,7 +139,8 @@ class AdapterState:
         """The state of ``adapter`` now; ``consolidation`` is required while a skill is open."""
         if adapter.in_skill and consolidation is None:
             raise ValueError(
-                f"skill {adapter.current_skill!r} is still open: consolidate it (adapter.consolidate(G_k)) before saving"
+                f"skill {adapter.current_skill!r} is still open: consolidate it (adapter.consolidate(G_k)) "
+                "before saving"
             )
         tensors: dict[str, Tensor] = {}
         dims: dict[str, list[int]] = {}
@@ -217,7 +218,8 @@ class AdapterState:
         if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
             version = meta.get("format_version") if isinstance(meta, dict) else None
             raise OrthoSkillStateError(
-                f"{json_file} has format version {version!r}; this lerobot_policy_orthoskill reads version {FORMAT_VERSION}"
+                f"{json_file} has format version {version!r}; this lerobot_policy_orthoskill reads version "
+                f"{FORMAT_VERSION}"
             )
         required = ("fingerprint", "num_experts", "skills", "skill_dims", "stage")
         absent = [key for key in required if key not in meta]
@@ -267,73 +269,54 @@ class AdapterState:
             "min_adapted_dim)"
         )
 
-    def prepare_structure(self, adapter: OrthoSkillAdapter) -> None:
-        """Give ``adapter``'s model the modules the saved weights need: the expert bank and, while a
-        stage is open, the LoRA modules (their ``A`` and ``B`` are filled by the weight load)."""
+    def decode(self, adapter: OrthoSkillAdapter) -> AdapterSnapshot:
+        """The whole saved state as objects for ``adapter`` (on its device), every tensor checked first, so a bad
+        file fails here, before any of it reaches the model (see :meth:`OrthoSkillAdapter.restore`)."""
         self.check_compatible(adapter)
-        if adapter.decoder.num_experts or adapter.skills or adapter.in_skill:
-            raise RuntimeError("prepare_structure needs a freshly wrapped model")
-        for _ in range(int(self.meta["num_experts"])):
-            adapter.decoder.add_expert()
-        if self.stage is not None:
-            placeholders = {spec.name: torch.zeros(spec.in_features, adapter.rank) for spec in adapter.layers}
-            adapter.install_adapters(placeholders)
-
-    def restore(self, adapter: OrthoSkillAdapter, *, keep_stage_open: bool) -> SkillRecord | None:
-        """Fill in subspaces and registry after the weights were loaded.
-
-        With an open stage and ``keep_stage_open`` the skill continues exactly where it was (same ``A``,
-        pre-stage bases); otherwise the stage is closed with its saved consolidation — LoRA merged,
-        bases grown, routing basis bound — and its record is returned.
-        """
         device = adapter.decoder.routing_bases.device
-        for spec in adapter.layers:
-            basis = self._tensor(f"subspace/{spec.name}", (spec.in_features, None))
-            adapter.subspaces[spec.name] = SkillSubspace(
-                spec.in_features, basis.to(device), list(self.meta["skill_dims"][spec.name])
+
+        def subspaces(prefix: str, dims: Mapping[str, list[int]]) -> dict[str, SkillSubspace]:
+            found = {}
+            for spec in adapter.layers:
+                basis = self._tensor(f"{prefix}/{spec.name}", (spec.in_features, None)).to(device)
+                found[spec.name] = SkillSubspace(spec.in_features, basis, list(dims[spec.name]))
+            return found
+
+        stage = None
+        saved = self.stage
+        if saved is not None:
+            expert = None if saved["expert_index"] is None else int(saved["expert_index"])
+            routing = mean = affine = None
+            if expert is not None:
+                decoder = adapter.decoder
+                routing = self._tensor("consolidated/routing_basis", tuple(decoder.routing_bases.shape[1:]))
+                if "consolidated/routing_mean" in self.tensors:  # (absent in states written before the affine rule)
+                    mean = self._tensor("consolidated/routing_mean", (decoder.routing_dim,))
+                    affine = self._tensor(
+                        "consolidated/routing_affine_basis", tuple(decoder.routing_affine_bases.shape[1:])
+                    )
+            consolidation = Consolidation(
+                subspaces=subspaces("consolidated", saved["consolidated_skill_dims"]),
+                routing_basis=routing,
+                record=_record_from_dict(saved["record"]),
+                routing_mean=mean,
+                routing_affine_basis=affine,
             )
-        adapter.skills = [_record_from_dict(r) for r in self.meta["skills"]]
-        stage = self.stage
-        if stage is None:
-            return None
-        expert = stage["expert_index"]
-        adapter.activate_stage(stage["skill"], None if expert is None else int(expert))
-        if keep_stage_open:
-            return None
-        grown = {
-            spec.name: SkillSubspace(
-                spec.in_features,
-                self._tensor(f"consolidated/{spec.name}", (spec.in_features, None)).to(device),
-                list(stage["consolidated_skill_dims"][spec.name]),
-            )
-            for spec in adapter.layers
-        }
-        routing = (
-            None
-            if expert is None
-            else self._tensor("consolidated/routing_basis", tuple(adapter.decoder.routing_bases.shape[1:]))
+            stage = OpenStage(saved["skill"], expert, int(saved.get("steps", 0)), consolidation)
+        return AdapterSnapshot(
+            num_experts=int(self.meta["num_experts"]),
+            subspaces=subspaces("subspace", self.meta["skill_dims"]),
+            skills=[_record_from_dict(r) for r in self.meta["skills"]],
+            stage=stage,
         )
-        mean = affine = None
-        if expert is not None and "consolidated/routing_mean" in self.tensors:  # (absent in states written before it)
-            mean = self._tensor("consolidated/routing_mean", (adapter.decoder.routing_dim,))
-            affine = self._tensor(
-                "consolidated/routing_affine_basis", tuple(adapter.decoder.routing_affine_bases.shape[1:])
-            )
-        consolidation = Consolidation(
-            subspaces=grown,
-            routing_basis=routing,
-            record=_record_from_dict(stage["record"]),
-            routing_mean=mean,
-            routing_affine_basis=affine,
-        )
-        adapter.merge_adapters()
-        return adapter.apply_consolidation(consolidation)
 
     def _tensor(self, key: str, shape: tuple[int | None, ...]) -> Tensor:
         if key not in self.tensors:
             raise OrthoSkillStateError(f"{STATE_TENSORS} is corrupted: it lacks {key!r}")
         tensor = self.tensors[key]
-        if tensor.ndim != len(shape) or any(want is not None and got != want for got, want in zip(tensor.shape, shape)):
+        if tensor.ndim != len(shape) or any(
+            want is not None and got != want for got, want in zip(tensor.shape, shape, strict=True)
+        ):
             raise OrthoSkillStateError(
                 f"{STATE_TENSORS} is corrupted: {key!r} has shape {tuple(tensor.shape)}, expected {shape}"
             )

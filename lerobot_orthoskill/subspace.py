@@ -162,7 +162,8 @@ class SkillSubspace:
         """Add the fewest directions of ``(I − MMᵀ)G`` that reach the energy ``threshold`` (Eq. 2).
 
         Never exceeds ``dim``: when the threshold takes every direction that is left, the subspace is
-        full, a :class:`SubspaceCapacityWarning` is issued and the report says ``saturated``. The basis is kept orthonormal (re-orthonormalized if round-off drifts).
+        full, a :class:`SubspaceCapacityWarning` is issued and the report says ``saturated``. The basis is kept
+        orthonormal (re-orthonormalized if round-off drifts).
         """
         self._check_rows(gradient)
         basis = self.basis.to(gradient.device)

@@ -19,7 +19,7 @@ from safetensors import safe_open
 
 from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, OrthoSkillStateError
 
-MODEL_FILE = "model.safetensors"
+from .checkpoint import MODEL_FILE
 
 
 def _shapes(path: Path) -> dict[str, tuple[int, ...]]:
@@ -39,7 +39,8 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     checkpoint = Path(checkpoint)
     if not (checkpoint / MODEL_FILE).is_file():
         raise FileNotFoundError(
-            f"{checkpoint} has no {MODEL_FILE}: pass a pretrained_model folder (e.g. out/flip/checkpoints/last/pretrained_model)"
+            f"{checkpoint} has no {MODEL_FILE}: pass a pretrained_model folder "
+            "(e.g. out/flip/checkpoints/last/pretrained_model)"
         )
     saved = AdapterState.read(checkpoint / STATE_JSON, checkpoint / STATE_TENSORS)
     meta = saved.meta
@@ -108,7 +109,8 @@ def _print_info(summary: dict) -> None:
         sor = ", ".join(f"{role} {v:.3f}" for role, v in record["sor_by_role"].items())
         print(f"  [{record['index']}] {record['name']:<16} {record['status']}")
         print(
-            f"      dataset {data.get('repo_id')} (revision {data.get('revision')}), steps {record.get('metadata', {}).get('steps')}"
+            f"      dataset {data.get('repo_id')} (revision {data.get('revision')}), "
+            f"steps {record.get('metadata', {}).get('steps')}"
         )
         print(f"      m_k: {dims}   SOR after: {sor}   paper-basis rank {record['routing_rank']}")
         timing = record.get("metadata", {}).get("timing_s")
@@ -123,7 +125,8 @@ def _print_info(summary: dict) -> None:
         if record.get("saturated_layers"):
             print(f"      saturated layers: {len(record['saturated_layers'])}")
     print(
-        f"expert bank: {bank['experts']} experts on {bank['decoder']} ({bank['d_in']} → {bank['d_out']}), n_basis {bank['n_basis']}, "
+        f"expert bank: {bank['experts']} experts on {bank['decoder']} ({bank['d_in']} → {bank['d_out']}), "
+        f"n_basis {bank['n_basis']}, "
         f"affine routing rank {bank['routing_rank']} on the {bank['routing_features']} (width {bank['d_route']})"
     )
     print(f"adapted layers: {summary['adapted_layers']}")
@@ -133,7 +136,8 @@ def _print_info(summary: dict) -> None:
     )
     print(
         f"inference footprint: +{summary['floats_per_skill_at_inference']:,} floats per skill "
-        f"(d_h·(d_a + n_basis) + d_route·(1 + routing rank)); total {summary['inference_overhead_vs_base']:.4%} of the base"
+        f"(d_h·(d_a + n_basis) + d_route·(1 + routing rank)); "
+        f"total {summary['inference_overhead_vs_base']:.4%} of the base"
     )
     print(
         f"subspace bases (training-time state, not needed for inference): {summary['subspace_basis_floats']:,} floats"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -11,14 +12,30 @@ import draccus
 from lerobot.configs import PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
+from lerobot_orthoskill.options import LoraInitSvd, RoutingFeatures, choice
 from lerobot_orthoskill.roles import DEFAULT_THRESHOLDS, BudgetConfig, Role
 
 logger = logging.getLogger(__name__)
 
-#: --policy.routing values: the two training-free rules (lerobot_orthoskill.routing) and the oracle ablation.
-ROUTING_CHOICES = ("affine", "paper", "oracle")
-#: --policy.routing_features values: what the affine rule reads (lerobot_orthoskill.ROUTING_FEATURES).
-ROUTING_FEATURE_CHOICES = ("frozen", "decoder")
+
+class Routing(StrEnum):
+    """``--policy.routing``: the two training-free rules (:mod:`lerobot_orthoskill.routing`) and the oracle."""
+
+    AFFINE = "affine"
+    PAPER = "paper"
+    ORACLE = "oracle"  # ablation: the expert of the skill id in the batch
+
+    @classmethod
+    def _missing_(cls, value: object) -> Routing | None:
+        # "router" is what checkpoints written before the affine rule carry: it was the paper's rule
+        return cls.PAPER if value == "router" else None
+
+
+class DecoderMode(StrEnum):
+    """``--policy.decoder``: one expert and routing basis per skill (the method), or the base decoder untouched."""
+
+    MOE = "moe"
+    FROZEN = "frozen"  # no experts: the paper's Frozen-decoder ablation cells (e.g. KeepLoRA)
 
 
 def _override(base: PreTrainedConfig, overrides: dict[str, Any]) -> PreTrainedConfig:
@@ -82,13 +99,13 @@ class OrthoSkillConfig(PreTrainedConfig):
     # ---- MoE decoder
     # "moe": one expert + routing basis per skill (the method); "frozen": the base decoder untouched, no
     # experts (the paper's Frozen-decoder ablation cells, e.g. KeepLoRA = eps_vlm = eps_head = 0.999 + frozen)
-    decoder: str = "moe"
+    decoder: DecoderMode = DecoderMode.MOE
     n_basis: int | None = None  # routing basis size per skill; None: the decoder's output dim
     # Which expert serves a sample at inference, with no skill id: "affine" (default: the skill whose affine
     # subspace of decoder features, mean + principal directions of its own data, is nearest), "paper" (the paper's
     # argmax_i ‖x U_i‖² over the experts' gradient bases, exactly), or "oracle" (ablation; needs skill ids).
     # "router" is the name checkpoints written before the affine rule carry: it means "paper".
-    routing: str = "affine"
+    routing: Routing = Routing.AFFINE
     # Principal directions per skill of the affine rule (capped at the routing features' width): 16 routed held-out
     # frames of six skills 100 % right on the tiny bench base where 3 got 95 % (benchmarks/results/routing.json).
     routing_rank: int = 16
@@ -98,7 +115,7 @@ class OrthoSkillConfig(PreTrainedConfig):
     # old skills' frames moved by up to 2x its spread when a later skill trained, and the router followed it
     # (benchmarks/results/routing_drift.json). "decoder": the decoder's input at every denoising step (the only
     # source before this option; the paper rule always reads it).
-    routing_features: str = "frozen"
+    routing_features: RoutingFeatures = RoutingFeatures.FROZEN
     routing_probe: str | None = None  # a module name (policy.base.named_modules()); None: the first adapted layer
 
     # ---- gradient passes (pre-skill G′, post-skill G_k)
@@ -115,7 +132,7 @@ class OrthoSkillConfig(PreTrainedConfig):
     # SVD for LoRA A (top-r of the projected G′): "auto" = randomized (torch.svd_lowrank, seeded) on layers where its
     # sketch is ≤ 1/8 of the smaller side, exact elsewhere; "exact" everywhere; "randomized" everywhere. The subspace
     # growth after a skill always takes the exact SVD: the energy criterion needs the whole spectrum.
-    lora_init_svd: str = "auto"
+    lora_init_svd: LoraInitSvd = LoraInitSvd.AUTO
     # The post-skill pass reads the same frames as the pre-skill one: keep up to this many MB of them (as read,
     # before the preprocessor) for it, and for every later save. 0 reads them again each time.
     grad_cache_mb: float = 1024.0
@@ -145,26 +162,15 @@ class OrthoSkillConfig(PreTrainedConfig):
                 f"--policy.skill={self.skill!r} is not a usable skill name: use letters, digits, '_', '-' or '.' "
                 "(no '@', which marks overwritten skills)"
             )
-        if self.decoder not in ("moe", "frozen"):
-            raise ValueError(f"--policy.decoder must be 'moe' or 'frozen', got {self.decoder!r}")
-        if self.lora_init_svd not in ("auto", "exact", "randomized"):
-            raise ValueError(
-                f"--policy.lora_init_svd must be 'auto', 'exact' or 'randomized', got {self.lora_init_svd!r}"
-            )
-        if self.routing == "router":  # the old name (checkpoints written before the affine rule): the paper's rule
-            logger.info(
-                "--policy.routing='router' is the paper's rule (the name before 'affine' existed): using 'paper'"
-            )
-            self.routing = "paper"
+        # The one place the string options are checked (draccus decodes them from the CLI; Python callers may
+        # pass plain strings, which become the enum members here).
+        self.decoder = choice(DecoderMode, self.decoder, "--policy.decoder")
+        self.lora_init_svd = choice(LoraInitSvd, self.lora_init_svd, "--policy.lora_init_svd")
+        self.routing = choice(Routing, self.routing, "--policy.routing")
+        self.routing_features = choice(RoutingFeatures, self.routing_features, "--policy.routing_features")
         if self.routing_rank <= 0:
             raise ValueError(f"--policy.routing_rank must be positive, got {self.routing_rank}")
-        if self.routing not in ROUTING_CHOICES:
-            raise ValueError(f"--policy.routing must be one of {ROUTING_CHOICES}, got {self.routing!r}")
-        if self.routing_features not in ROUTING_FEATURE_CHOICES:
-            raise ValueError(
-                f"--policy.routing_features must be one of {ROUTING_FEATURE_CHOICES}, got {self.routing_features!r}"
-            )
-        if self.routing_probe is not None and self.routing_features != "frozen":
+        if self.routing_probe is not None and self.routing_features is not RoutingFeatures.FROZEN:
             raise ValueError("--policy.routing_probe is read with --policy.routing_features=frozen only")
         self.budget()  # validates the thresholds now, not after a long model load
         self._base: PreTrainedConfig | None = None

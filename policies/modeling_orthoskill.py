@@ -30,16 +30,12 @@ from __future__ import annotations
 import builtins
 import contextlib
 import logging
-import os
 import time
-import uuid
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import safetensors
-import safetensors.torch
 import torch
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.types import FeatureType
@@ -49,21 +45,19 @@ from lerobot.utils.feature_utils import dataset_to_policy_features
 from torch import Tensor
 
 from lerobot_orthoskill import OrthoSkillAdapter, SubspaceCapacityWarning, distributed
-from lerobot_orthoskill.orthoskill import Consolidation
-from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, AtomicFileGroup, OrthoSkillStateError
+from lerobot_orthoskill.options import RoutingFeatures, RoutingRule
+from lerobot_orthoskill.orthoskill import AdapterSnapshot, Consolidation
+from lerobot_orthoskill.state import AdapterState
 
-from .configuration_orthoskill import OrthoSkillConfig
+from . import checkpoint
+from .configuration_orthoskill import DecoderMode, OrthoSkillConfig, Routing
 from .role_maps import resolve_roles
 from .stage import StageData, dataset_identity, require_non_empty
 
 logger = logging.getLogger(__name__)
 
-#: The decoder's buffers of the affine router's statistics (absent from checkpoints written before it).
-ROUTING_STATS_BUFFERS = (".routing_means", ".routing_affine_bases", ".has_routing_stats")
 #: Batch key holding per-sample skill indices, read when ``routing == "oracle"``.
 SKILL_INDEX_KEY = "skill_index"
-MODEL_FILE = "model.safetensors"
-_SAVE_ID_KEY = "orthoskill_save_id"
 
 
 @dataclass
@@ -122,9 +116,9 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             rank=config.lora_rank,
             lora_alpha=config.lora_alpha,
             n_basis=config.n_basis,
-            decoder_experts=config.decoder == "moe",
+            decoder_experts=config.decoder is DecoderMode.MOE,
             lora_init_svd=config.lora_init_svd,
-            routing_rule="paper" if config.routing == "paper" else "affine",
+            routing_rule=RoutingRule.PAPER if config.routing is Routing.PAPER else RoutingRule.AFFINE,
             routing_rank=config.routing_rank,
             routing_features=config.routing_features,
             routing_probe=config.routing_probe,
@@ -173,18 +167,19 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             raise ValueError(f"{pretrained_name_or_path} holds a {config.type!r} policy, not an orthoskill checkpoint")
         if config.pretrained_path is None:
             config.pretrained_path = Path(str(pretrained_name_or_path))
-        files = _checkpoint_files(pretrained_name_or_path, **hub)
-        saved = AdapterState.read(files[STATE_JSON], files[STATE_TENSORS])
+        files = checkpoint.locate(pretrained_name_or_path, **hub)
+        saved = checkpoint.read(files)
         _match_routing_features(config, saved, pretrained_name_or_path)
         policy = cls(config, _from_checkpoint=True)
-        saved.prepare_structure(policy.adapter)
-        policy._load_weights(files[MODEL_FILE], saved.meta.get("save_id"))
+        snapshot = saved.decode(policy.adapter)
+        policy.adapter.prepare_for(snapshot)
+        checkpoint.load_weights(policy, files.model)
         if resume is None:
             resume = str(_cli_arg("resume")).lower() in ("true", "1", "yes")
         if dataset_meta is not None:
-            policy._start_training(dataset_meta, saved=saved, resume=resume)
+            policy._start_training(dataset_meta, saved=snapshot, resume=resume)
         else:
-            saved.restore(policy.adapter, keep_stage_open=False)
+            policy.adapter.restore(snapshot, keep_stage_open=False)
         policy._check_routing_statistics(pretrained_name_or_path)
         policy.to(config.device)
         policy.eval()
@@ -195,7 +190,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         rule (what they were routed by when they were written) rather than fail at the first action."""
         decoder = self.adapter.decoder
         lacking = (decoder.has_routing_basis & ~decoder.has_routing_stats).nonzero().flatten().tolist()
-        if decoder.rule == "affine" and lacking:
+        if decoder.rule == RoutingRule.AFFINE and lacking:
             names = [r.name for r in self.adapter.skills if r.index in lacking]
             warnings.warn(
                 f"{source}: the experts of skills {names} were saved without the affine router's feature statistics "
@@ -203,67 +198,23 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                 "this version to give new skills statistics; old ones keep the paper rule",
                 stacklevel=3,
             )
-            decoder.rule = "paper"
-            self.config.routing = "paper"
-
-    def _load_weights(self, model_file: str, save_id: str | None) -> None:
-        try:
-            with safetensors.safe_open(model_file, framework="pt") as handle:
-                file_save_id = (handle.metadata() or {}).get(_SAVE_ID_KEY)
-            state_dict = safetensors.torch.load_file(model_file)
-        except (safetensors.SafetensorError, OSError) as err:
-            raise OrthoSkillStateError(
-                f"{model_file} is corrupted ({err}); re-download or re-save the checkpoint"
-            ) from err
-        if save_id is not None and file_save_id != save_id:
-            raise OrthoSkillStateError(
-                f"{model_file} and {STATE_JSON} come from different saves (save id {file_save_id} vs {save_id}): the "
-                "checkpoint was written partially; use the previous checkpoint (lerobot-train's checkpoints/ keeps one "
-                "folder per save)"
-            )
-        own = self.state_dict(keep_vars=True)
-        missing = set(own) - set(state_dict)
-        unexpected = set(state_dict) - set(own)
-        # safetensors stores tied tensors once (X-VLA ties its token embeddings): a missing alias is fine
-        # when the tensor it shares storage with was loaded.
-        loaded_ptrs = {own[k].data_ptr() for k in state_dict if k in own}
-        missing = {k for k in missing if own[k].data_ptr() not in loaded_ptrs}
-        # checkpoints written before the affine router lack its statistics (zero, unset: see _check_routing_statistics)
-        missing = {k for k in missing if not k.endswith(ROUTING_STATS_BUFFERS)}
-        shape_errors = [k for k in set(own) & set(state_dict) if tuple(own[k].shape) != tuple(state_dict[k].shape)]
-        if missing or unexpected or shape_errors:
-            raise OrthoSkillStateError(
-                f"{model_file} does not match the model built from config.json (missing {sorted(missing)[:3]}, "
-                f"unexpected {sorted(unexpected)[:3]}, wrong shape {sorted(shape_errors)[:3]}): the weights come from "
-                "another base or the config was overridden; load the checkpoint with its own config.json"
-            )
-        self.load_state_dict(state_dict, strict=False)
+            decoder.rule = RoutingRule.PAPER
+            self.config.routing = Routing.PAPER
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
-        """config.json, model.safetensors and the OrthoSkill state; every file is replaced atomically."""
+        """config.json, model.safetensors and the OrthoSkill state (:func:`checkpoint.write`: atomically)."""
         consolidation = self.consolidation() if self.adapter.in_skill else None
-        save_id = uuid.uuid4().hex
         stage_info = None
         if self._stage is not None:
             stage_info = {
                 "steps": self._stage.steps,
                 "dataset": dataset_identity(self._stage.data.meta) if self._stage.data else None,
             }
-        state = AdapterState.capture(self.adapter, consolidation, stage_info, save_id)
-        tensors = state_dict if state_dict is not None else _dedup_shared(self.state_dict())
-        # Every file is written in full before any of them replaces the folder's previous one.
-        with AtomicFileGroup(save_directory) as files, _staging_dir(save_directory) as staging:
-            self.config._save_pretrained(staging)
-            os.replace(staging / "config.json", files.path("config.json"))
-            safetensors.torch.save_file(
-                {k: v.contiguous() for k, v in tensors.items()},
-                files.path(MODEL_FILE),
-                metadata={"format": "pt", _SAVE_ID_KEY: save_id},
-            )
-            state.write(files)
+        state = AdapterState.capture(self.adapter, consolidation, stage_info, checkpoint.new_save_id())
+        checkpoint.write(save_directory, self.config, self, state, state_dict)
 
     # ------------------------------------------------------------------ the continual stage
-    def _start_training(self, dataset_meta: Any, saved: AdapterState | None, resume: bool) -> None:
+    def _start_training(self, dataset_meta: Any, saved: AdapterSnapshot | None, resume: bool) -> None:
         config = self.config
         skill = config.skill
         if not skill:
@@ -276,15 +227,15 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         self._check_dataset_fits(dataset_meta, has_skills=bool(learned))
         open_stage = saved.stage if saved is not None else None
         if resume:
-            if open_stage is None or open_stage["skill"] != skill:
-                have = open_stage["skill"] if open_stage else None
+            if open_stage is None or open_stage.skill != skill:
+                have = open_stage.skill if open_stage else None
                 raise ValueError(
                     f"--resume=true continues the checkpoint's open skill ({have!r}), but --policy.skill={skill!r}; "
                     "resume without changing --policy.skill, or start a new stage from this checkpoint with "
                     "--policy.path=<checkpoint> (without --resume)"
                 )
-            saved.restore(self.adapter, keep_stage_open=True)
-            self._stage = _Stage(skill, StageData(config, dataset_meta), steps=int(open_stage.get("steps", 0)))
+            self.adapter.restore(saved, keep_stage_open=True)
+            self._stage = _Stage(skill, StageData(config, dataset_meta), steps=open_stage.steps)
             logger.info("resuming skill %r at stage step %d (A kept, no pre-skill pass)", skill, self._stage.steps)
             return
         if skill in learned and not config.overwrite_skill:
@@ -297,7 +248,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         if learned:
             self._warn_about_normalization()
         if saved is not None:
-            saved.restore(self.adapter, keep_stage_open=False)
+            self.adapter.restore(saved, keep_stage_open=False)
         if skill in learned:
             self._retire_skill(skill)
         self._begin_skill(skill, data)
@@ -407,7 +358,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                     problems.append(f"{key} {tuple(saved.shape)} is missing from the dataset")
                 elif tuple(features[key].shape) != tuple(saved.shape):
                     problems.append(
-                        f"{key} is {tuple(features[key].shape)} in the dataset but {tuple(saved.shape)} in the checkpoint"
+                        f"{key} is {tuple(features[key].shape)} in the dataset but {tuple(saved.shape)} in the "
+                        "checkpoint"
                     )
         if problems:
             raise ValueError(
@@ -441,7 +393,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         return self.adapter.decoder.record_routing()
 
     def _routed(self, batch: dict[str, Tensor]):
-        if self.config.routing == "oracle":
+        if self.config.routing is Routing.ORACLE:
             if SKILL_INDEX_KEY not in batch:
                 raise KeyError(f"routing='oracle' needs per-sample skill indices in batch[{SKILL_INDEX_KEY!r}]")
             return self.adapter.decoder.oracle(torch.as_tensor(batch[SKILL_INDEX_KEY]).flatten().long())
@@ -470,7 +422,7 @@ def _match_routing_features(config: OrthoSkillConfig, saved: AdapterState, sourc
     bank shares them, so the checkpoint decides (an older checkpoint, without the entry, routed on the decoder's
     input; its config.json reads as the new default)."""
     probe = saved.meta["fingerprint"].get("routing_probe")
-    features, name = ("decoder", None) if probe is None else ("frozen", probe[0])
+    features, name = (RoutingFeatures.DECODER, None) if probe is None else (RoutingFeatures.FROZEN, probe[0])
     if (config.routing_features, config.routing_probe if probe is None else config.routing_probe or name) != (
         features,
         name,
@@ -490,40 +442,3 @@ def _cli_arg(name: str) -> str | None:
     from lerobot.configs import parser
 
     return parser.parse_arg(name)
-
-
-def _checkpoint_files(name_or_path: str | Path, **hub: Any) -> dict[str, str]:
-    names = (MODEL_FILE, STATE_JSON, STATE_TENSORS)
-    if os.path.isdir(name_or_path):
-        return {name: os.path.join(name_or_path, name) for name in names}
-    from huggingface_hub import hf_hub_download
-
-    hub = {k: v for k, v in hub.items() if v is not None}
-    return {name: hf_hub_download(repo_id=str(name_or_path), filename=name, **hub) for name in names}
-
-
-def _dedup_shared(state_dict: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Drop aliases of tensors that share storage (tied weights), as safetensors requires."""
-    seen: set[tuple[int, int, tuple[int, ...]]] = set()
-    out = {}
-    for key, tensor in state_dict.items():
-        ident = (tensor.untyped_storage().data_ptr(), tensor.storage_offset(), tuple(tensor.shape))
-        if ident in seen:
-            continue
-        seen.add(ident)
-        out[key] = tensor.detach().cpu()
-    return out
-
-
-@contextlib.contextmanager
-def _staging_dir(directory: Path):
-    import shutil
-    import tempfile
-
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".orthoskill-save-", dir=directory))
-    try:
-        yield staging
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)

@@ -8,9 +8,9 @@ the gradients ``G′`` / ``G_k`` are those of the training loss.
 
 Which samples: ``grad_max_batches`` batches (or ``grad_data_fraction`` of the dataset) of
 ``grad_batch_size`` frames, drawn by a generator seeded with ``grad_seed`` — the same frames at
-every save, whatever the training RNG did, with the same noise (seeded per batch). Under ``torch.distributed`` the pre-skill pass splits the
-batches across ranks and the sums are all-reduced; the save-time pass runs on the saving rank alone
-over all of them, so both passes see the same frames.
+every save, whatever the training RNG did, with the same noise (seeded per batch). Under ``torch.distributed``
+the pre-skill pass splits the batches across ranks and the sums are all-reduced; the save-time pass runs on the
+saving rank alone over all of them, so both passes see the same frames.
 
 Reading the frames (LeRobot's dataset ``__getitem__``) costs more than the forward/backward on small models, so
 the passes keep what they read (``grad_cache_mb``): the post-skill pass at each save reuses the pre-skill pass's

@@ -22,7 +22,7 @@ def test_readme_has_exactly_two_setup_commands():
 
 def test_ci_runs_the_readme_commands():
     ci = (ROOT / ".ci" / "run").read_text()
-    install, tests = readme_commands()
+    _install, tests = readme_commands()
     assert 'python -m pip install -e ".[test]"' in ci
     # the default takes about an hour, so CI runs the documented smoke preset of the same main job
     assert "\northoskill-bench --preset=smoke" in ci and "MUJOCO_GL=egl" in ci

@@ -155,8 +155,8 @@ def main(argv: list[str] | None = None) -> None:
                 rows.append(row)
                 print(
                     f"{stage['steps']} steps, repeat {repeat}: bookkeeping {bookkeeping:.2f} s = "
-                    f"{row['fraction_of_training_loop']:.1%} of the {timing['training_loop']:.1f} s training loop; stage "
-                    f"{row['orthoskill_stage_s']:.1f} s vs plain LoRA {row['seqlora_stage_s']:.1f} s; "
+                    f"{row['fraction_of_training_loop']:.1%} of the {timing['training_loop']:.1f} s training loop; "
+                    f"stage {row['orthoskill_stage_s']:.1f} s vs plain LoRA {row['seqlora_stage_s']:.1f} s; "
                     + ", ".join(f"{k} {v:.2f} s" for k, v in timing.items())
                 )
             runs += rows
@@ -173,8 +173,9 @@ def main(argv: list[str] | None = None) -> None:
     for steps, summary in summaries.items():
         print(
             f"{steps} steps, median: bookkeeping {summary['bookkeeping_s']:.2f} s = "
-            f"{summary['fraction_of_training_loop']:.1%} of the training loop, {summary['fraction_of_stage_wall']:.1%} of "
-            f"the stage's wall time; stage wall / plain LoRA stage {summary['stage_wall_ratio_vs_plain_lora']:.3f}"
+            f"{summary['fraction_of_training_loop']:.1%} of the training loop, "
+            f"{summary['fraction_of_stage_wall']:.1%} of the stage's wall time; "
+            f"stage wall / plain LoRA stage {summary['stage_wall_ratio_vs_plain_lora']:.3f}"
         )
     print("profile of the passes (named ranges, s):", {k: round(v, 3) for k, v in profile["named_ranges_s"].items()})
     for op in profile["top_ops_by_self_cpu"]:

@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> None:
                 f"{result['size']:>5} skill {row['skills']}: +{row['added_floats_this_skill']:,} floats "
                 f"(formula d_h·(d_a + n_basis) + d_r·(1 + r) = {row['d_h']}·({row['d_a']} + {row['n_basis']}) + "
                 f"{row['d_route']}·(1 + {row['routing_rank']}) = "
-                f"{row['formula_floats_per_skill']:,}; +{extra}: the two routing flags, bools), +{row['added_bytes_this_skill']:,} bytes; "
+                f"{row['formula_floats_per_skill']:,}; +{extra}: the two routing flags, bools), "
+                f"+{row['added_bytes_this_skill']:,} bytes; "
                 f"total {row['added_floats'] / result['base_floats']:.3%} of the base; subspace bases "
                 f"+{row['basis_floats_this_skill']:,} floats (training-time state)"
             )

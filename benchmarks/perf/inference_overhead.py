@@ -114,7 +114,7 @@ def measure(size: str, skills: list[int], reps: int, batch_size: int, workdir: P
         base.to(device)
         peaks = {"base": 0, "wrapped": 0}
 
-        def call(name: str, model):
+        def call(name: str, model, peaks: dict[str, int]):
             def timed() -> float:
                 seconds, peak = timed_call(model, batch)
                 peaks[name] = max(peaks[name], peak or 0)
@@ -122,7 +122,7 @@ def measure(size: str, skills: list[int], reps: int, batch_size: int, workdir: P
 
             return timed
 
-        calls = {"base": call("base", base), "wrapped": call("wrapped", wrapped)}
+        calls = {"base": call("base", base, peaks), "wrapped": call("wrapped", wrapped, peaks)}
         times = interleaved_timings(calls, reps=reps, warmup=3, progress=f"{size} K={k}")
         base_ms, wrapped_ms = (1e3 * statistics.median(times[n]) for n in ("base", "wrapped"))
         decoder_us = decoder_call_overhead_us(base, wrapped, batch)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import os
 import platform
 import time
@@ -114,9 +115,15 @@ def main(argv: list[str] | None = None) -> None:
             "d_in": d_in,
             "d_out": d_out,
             "layers": count,
-            "a_exact_s": best_of(lambda: orthogonal_lora_init(grad, basis, args.rank, svd="exact"), args.repeats),
-            "a_auto_s": best_of(lambda: orthogonal_lora_init(grad, basis, args.rank, svd="auto"), args.repeats),
-            "growth_exact_s": best_of(lambda: subspace.copy().grow(grad, 0.99), args.repeats),
+            "a_exact_s": best_of(
+                functools.partial(orthogonal_lora_init, grad, basis, args.rank, svd="exact"), args.repeats
+            ),
+            "a_auto_s": best_of(
+                functools.partial(orthogonal_lora_init, grad, basis, args.rank, svd="auto"), args.repeats
+            ),
+            "growth_exact_s": best_of(
+                lambda subspace=subspace, grad=grad: subspace.copy().grow(grad, 0.99), args.repeats
+            ),
             "a_subspace_agreement": agreement,
         }
         rows.append(row)
@@ -124,7 +131,8 @@ def main(argv: list[str] | None = None) -> None:
             totals[key] += count * row[key]
         print(
             f"{d_in:>5} × {d_out:<5} ×{count:>3} layers: A exact {row['a_exact_s'] * 1e3:7.1f} ms, auto "
-            f"{row['a_auto_s'] * 1e3:7.1f} ms (subspace agreement {agreement:.4f}); growth {row['growth_exact_s'] * 1e3:7.1f} ms"
+            f"{row['a_auto_s'] * 1e3:7.1f} ms (subspace agreement {agreement:.4f}); "
+            f"growth {row['growth_exact_s'] * 1e3:7.1f} ms"
         )
     print(
         f"total over the adapted layers: A exact {totals['a_exact_s']:.1f} s, auto {totals['a_auto_s']:.1f} s "

@@ -48,8 +48,9 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
         "# orthoskill-bench report",
         "",
         f"Command: `{command}` (preset `{cfg.preset}`); machine: {platform.machine()}, "
-        f"{extras.get('cpu_count')} CPU cores; this invocation took {result['seconds'] / 60:.1f} min (steps found in the cache "
-        f"are reused); lerobot-train time of all stages {extras.get('train_minutes', float('nan')):.1f} min.",
+        f"{extras.get('cpu_count')} CPU cores; this invocation took {result['seconds'] / 60:.1f} min "
+        "(steps found in the cache are reused); "
+        f"lerobot-train time of all stages {extras.get('train_minutes', float('nan')):.1f} min.",
         "",
         f"Observation: both cameras at {cfg.image_size}×{cfg.image_size} + "
         + (
@@ -57,25 +58,29 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
             if cfg.obs_type == "pixels_agent_pos_objects"
             else "proprio (`pixels_agent_pos`)"
         )
-        + f". Base: a {extras.get('base_parameters', '?'):,}-parameter LeRobot X-VLA warmed up {cfg.warmup_steps} steps on the warm-up tasks. "
-        f"Per skill: {cfg.episodes} training demos, {cfg.heldout_episodes} held-out demos, {cfg.stage_steps} lerobot-train steps "
-        f"(batch {cfg.batch_size}, lr {cfg.lr}, LoRA rank {cfg.lora_rank}); {cfg.eval_rollouts} sim rollouts per skill and stage "
-        f"(seeds {cfg.eval_seed}…); held-out error on {cfg.heldout_frames} frames per skill.",
+        + f". Base: a {extras.get('base_parameters', '?'):,}-parameter LeRobot X-VLA "
+        f"warmed up {cfg.warmup_steps} steps on the warm-up tasks. "
+        f"Per skill: {cfg.episodes} training demos, {cfg.heldout_episodes} held-out demos, "
+        f"{cfg.stage_steps} lerobot-train steps (batch {cfg.batch_size}, lr {cfg.lr}, LoRA rank {cfg.lora_rank}); "
+        f"{cfg.eval_rollouts} sim rollouts per skill and stage (seeds {cfg.eval_seed}…); "
+        f"held-out error on {cfg.heldout_frames} frames per skill.",
         f"Orderings: {', '.join(' → '.join(o) for o in cfg.orderings)}.",
         "",
         "## Main table (sim success; mean ± std over orderings)",
         "",
-        "| method | FWT ↑ | NBT ↓ | AUC ↑ | Final SR (%) ↑ | Final SR 95 % interval | final held-out FVU ↓ | FVU rise of old skills ↓ |",
+        "| method | FWT ↑ | NBT ↓ | AUC ↑ | Final SR (%) ↑ | Final SR 95 % interval | "
+        "final held-out FVU ↓ | FVU rise of old skills ↓ |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for name, entry in methods.items():
+    for entry in methods.values():
         if "metrics" in entry:
             m, r = entry["metrics"], entry["retention"]
             lines.append(
-                f"| {entry['label']} | {_pm(m['fwt'])} | {_pm(m['nbt'])} | {_pm(m['auc'])} | {_pm(m['final_sr'], True)} | "
-                f"{_ci(entry['final_sr_ci'])} | {r['final_fvu']['mean']:.3f} | {r['mean_increase']['mean']:+.3f} |"
+                f"| {entry['label']} | {_pm(m['fwt'])} | {_pm(m['nbt'])} | {_pm(m['auc'])} | "
+                f"{_pm(m['final_sr'], True)} | {_ci(entry['final_sr_ci'])} | "
+                f"{r['final_fvu']['mean']:.3f} | {r['mean_increase']['mean']:+.3f} |"
             )
-    for name, entry in methods.items():
+    for entry in methods.values():
         if "final_sr" in entry:
             lines.append(
                 f"| {entry['label']} | — | — | — | {100 * entry['final_sr']:.2f} | {_ci(entry['final_sr_ci'])} | "
@@ -109,7 +114,8 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
         for threshold, decoder, name in cells:
             m, r = methods[name]["metrics"], methods[name]["retention"]
             lines.append(
-                f"| {threshold} | {decoder} | {_pm(m['fwt'])} | {_pm(m['nbt'])} | {_pm(m['auc'])} | {_pm(m['final_sr'], True)} | {r['final_fvu']['mean']:.3f} |"
+                f"| {threshold} | {decoder} | {_pm(m['fwt'])} | {_pm(m['nbt'])} | {_pm(m['auc'])} | "
+                f"{_pm(m['final_sr'], True)} | {r['final_fvu']['mean']:.3f} |"
             )
         lines.append("")
     sor_rows = [(n, e) for n, e in methods.items() if e.get("sor_curves") and e["sor_curves"][0]]
@@ -123,12 +129,13 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
         for name, entry in sor_rows:
             method, curves = METHODS[name], entry["sor_curves"][0]
             lines.append(
-                f"| {entry['label']} | {method.eps_vlm} | {method.eps_head} | {100 * entry['metrics']['final_sr']['mean']:.2f} | "
+                f"| {entry['label']} | {method.eps_vlm} | {method.eps_head} | "
+                f"{100 * entry['metrics']['final_sr']['mean']:.2f} | "
                 f"{100 * curves.get('vlm', [NAN])[-1]:.2f} | {100 * curves.get('action_head', [NAN])[-1]:.2f} |"
             )
         lines.append("")
     lines += ["## Success and retention matrices (first ordering)", ""]
-    for name, entry in methods.items():
+    for entry in methods.values():
         if "success_matrices" in entry:
             order = entry["orderings"][0]
             lines += [
@@ -143,7 +150,7 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
                 *_matrix_table(entry["retention_matrices"][0], order, "{:.3f}"),
                 "",
             ]
-    for name, entry in methods.items():
+    for entry in methods.values():
         if "per_skill_sr" in entry:
             ci = entry["per_skill_ci95"]
             lines.append(
@@ -157,11 +164,11 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
     routed = [(n, e) for n, e in methods.items() if "routing_confusion" in e]
     if routed:
         lines += ["## Router", ""]
-        for name, entry in routed:
+        for _name, entry in routed:
             order = entry["orderings"][0]
             lines += [
-                f"**{entry['label']}**: share of decoder calls (all denoising steps) of each skill's episodes sent to each "
-                f"expert after the last skill; mean diagonal {entry['routing_accuracy']:.1%}. "
+                f"**{entry['label']}**: share of decoder calls (all denoising steps) of each skill's episodes "
+                f"sent to each expert after the last skill; mean diagonal {entry['routing_accuracy']:.1%}. "
                 f"Router Final SR {100 * entry['metrics']['final_sr']['mean']:.2f} % vs oracle routing "
                 f"{100 * entry['oracle_final_sr']['mean']:.2f} %.",
                 "",
@@ -173,18 +180,21 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
     foot = [(n, e) for n, e in methods.items() if "floats_per_skill" in e]
     if foot or "latency" in extras:
         lines += ["## Footprint and latency", ""]
-        for name, entry in foot:
+        for _name, entry in foot:
             lines.append(
                 f"- {entry['label']}: {entry['floats_per_skill']:,} floats added per skill at inference "
-                f"({entry['floats_per_skill'] / entry['base_parameters']:.2%} of the {entry['base_parameters']:,}-parameter base); "
-                f"subspace bases (training-time state, not needed at inference): {entry['subspace_basis_floats']:,} floats."
+                f"({entry['floats_per_skill'] / entry['base_parameters']:.2%} of the "
+                f"{entry['base_parameters']:,}-parameter base); "
+                "subspace bases (training-time state, not needed at inference): "
+                f"{entry['subspace_basis_floats']:,} floats."
             )
         if "latency" in extras:
             lat = extras["latency"]
             lines.append(
-                f"- `predict_action_chunk`, orthoskill checkpoint ({extras.get('latency_skills')} experts) vs its base, "
-                f"median of {lat['reps']} interleaved calls, batch 1: {lat['wrapped_ms']:.1f} ms vs {lat['base_ms']:.1f} ms "
-                f"(median per-pair ratio {lat['ratio']:.3f}; `benchmarks/perf/inference_overhead.py` measures it at K = 0–16)."
+                f"- `predict_action_chunk`, orthoskill checkpoint ({extras.get('latency_skills')} experts) "
+                f"vs its base, median of {lat['reps']} interleaved calls, batch 1: {lat['wrapped_ms']:.1f} ms vs "
+                f"{lat['base_ms']:.1f} ms (median per-pair ratio {lat['ratio']:.3f}; "
+                "`benchmarks/perf/inference_overhead.py` measures it at K = 0–16)."
             )
         lines.append("")
     if plots:

@@ -28,7 +28,7 @@ def plot_all(summary: dict[str, Any], out: Path) -> list[str]:
         ("retention", "retention_matrices", "magma_r", "{:.2f}"),
     ):
         fig, axes = plt.subplots(1, len(continual), figsize=(3.2 * len(continual), 3.2), squeeze=False)
-        for ax, (name, entry) in zip(axes[0], continual.items(), strict=True):
+        for ax, entry in zip(axes[0], continual.values(), strict=True):
             matrix = np.asarray(entry[key][0], dtype=float)
             ax.imshow(
                 np.ma.masked_invalid(matrix),
@@ -59,7 +59,7 @@ def plot_all(summary: dict[str, Any], out: Path) -> list[str]:
         plt.close(fig)
         written.append(path.name)
     fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.4))
-    for name, entry in continual.items():
+    for entry in continual.values():
         sr = np.asarray(entry["success_matrices"], dtype=float)  # orderings × K × K
         mse = np.asarray(entry["retention_matrices"], dtype=float)
         stages = range(1, sr.shape[1] + 1)
@@ -93,7 +93,7 @@ def plot_all(summary: dict[str, Any], out: Path) -> list[str]:
     routed = {name: e for name, e in continual.items() if "routing_confusion" in e}
     if routed:
         fig, axes = plt.subplots(1, len(routed), figsize=(3.4 * len(routed), 3.2), squeeze=False)
-        for ax, (name, entry) in zip(axes[0], routed.items(), strict=True):
+        for ax, entry in zip(axes[0], routed.values(), strict=True):
             matrix = np.asarray(entry["routing_confusion"][0])
             ax.imshow(matrix, cmap="Blues", vmin=0, vmax=1)
             for (i, j), v in np.ndenumerate(matrix):

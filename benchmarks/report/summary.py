@@ -186,22 +186,24 @@ def honesty_notes(summary: dict) -> list[str]:
             )
     ours = methods.get("orthoskill")
     if ours is not None and "metrics" in ours:
+
+        def verdict(d: float, what: str) -> str:
+            # means of equal counts can differ in the last float bit: below 1e-9 is a tie
+            return f"{'ties' if abs(d) < 1e-9 else 'beats' if d > 0 else 'does worse than'} it on {what}"
+
         for name, other in methods.items():
             if name == "orthoskill" or "metrics" not in other:
                 continue
             sr = ours["metrics"]["final_sr"]["mean"] - other["metrics"]["final_sr"]["mean"]
             mse = other["retention"]["final_fvu"]["mean"] - ours["retention"]["final_fvu"]["mean"]
             rise = other["retention"]["mean_increase"]["mean"] - ours["retention"]["mean_increase"]["mean"]
-            # means of equal counts can differ in the last float bit: below 1e-9 is a tie
-            verdict = lambda d, what: (
-                f"{'ties' if abs(d) < 1e-9 else 'beats' if d > 0 else 'does worse than'} it on {what}"
-            )
             (lo_a, hi_a), (lo_b, hi_b) = ours["final_sr_ci"]["ci95"], other["final_sr_ci"]["ci95"]
             separated = "outside" if lo_a > hi_b or lo_b > hi_a else "within"
             notes.append(
                 f"- OrthoSkill vs {other['label']}: {verdict(sr, 'Final SR')} ({sr * 100:+.1f} points, "
                 f"{separated} the 95 % intervals), "
-                f"{verdict(mse, 'final held-out FVU')} ({-mse:+.4g}), {verdict(rise, 'forgetting of old skills (FVU rise)')} ({-rise:+.4g})."
+                f"{verdict(mse, 'final held-out FVU')} ({-mse:+.4g}), "
+                f"{verdict(rise, 'forgetting of old skills (FVU rise)')} ({-rise:+.4g})."
             )
     return notes
 

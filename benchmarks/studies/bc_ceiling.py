@@ -1,6 +1,6 @@
 """Behaviour-cloning ceiling of the bundled skills: how many training samples does a cheap learner need?
 
-    MUJOCO_GL=egl python -m orthoskill_bench.studies.bc_ceiling                       # every experiment below, ~20 min on 2 cores
+    MUJOCO_GL=egl python -m orthoskill_bench.studies.bc_ceiling  # every experiment below, ~20 min on 2 cores
     MUJOCO_GL=egl python -m orthoskill_bench.studies.bc_ceiling --only budget_pick_3000x64 dart0.02_pick_3000x64
 
 A plain state MLP (38-dim state with the object poses → a chunk of 10 actions, 5 executed, MSE), trained on the

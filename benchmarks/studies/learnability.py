@@ -1,8 +1,8 @@
 """Learnability study: sim success against training steps for each bundled skill, learned alone or jointly.
 
     MUJOCO_GL=egl python -m orthoskill_bench.studies.learnability --experiments press_full_warm pick_full_warm
-    MUJOCO_GL=egl python -m orthoskill_bench.studies.learnability --warm-base         # the warm base on its own warm-up tasks
-    MUJOCO_GL=egl python -m orthoskill_bench.studies.learnability --report            # curves.png + summary.md from the JSONs
+    MUJOCO_GL=egl python -m orthoskill_bench.studies.learnability --warm-base   # the warm base on its own warm-up tasks
+    MUJOCO_GL=egl python -m orthoskill_bench.studies.learnability --report      # curves.png + summary.md from the JSONs
 
 Every experiment is one plain ``lerobot-train`` run from orthoskill-bench's own pieces (its demos and warm base,
 cached under ``--workdir``, the benchmark's default): full fine-tuning, LoRA at the benchmark's rank on the layers
@@ -311,7 +311,8 @@ def report(out: Path) -> None:
         "# Learnability study",
         "",
         "Sim success (95 % Wilson interval) against lerobot-train steps; "
-        "command: `MUJOCO_GL=egl python -m orthoskill_bench.studies.learnability --experiments <name>`, then `--report`.",
+        "command: `MUJOCO_GL=egl python -m orthoskill_bench.studies.learnability --experiments <name>`, "
+        "then `--report`.",
         "",
         "| experiment | skill | mode | init | settings | train s | " + " | ".join(ALL_SKILLS) + " |",
         "|---|---|---|---|---|---|" + "---|" * len(ALL_SKILLS),
@@ -339,7 +340,7 @@ def report(out: Path) -> None:
             f"| {r['experiment']} | {spec['skill']} | {spec['mode']} | {spec['init']} | {settings}, "
             f"{steps[-1] if steps else 0} steps | {r['train_seconds']:.0f} | " + " | ".join(cells) + " |"
         )
-    for ax, panel in zip(axes, panels):
+    for ax, panel in zip(axes, panels, strict=True):
         ax.set_title(panel)
         ax.set_xlabel("lerobot-train steps")
         ax.axhline(0.8, color="grey", linestyle=":", linewidth=1)

@@ -1,7 +1,7 @@
 """Router-only benchmark: how often each training-free routing rule picks the right skill's expert.
 
-    MUJOCO_GL=egl python -m orthoskill_bench.studies.routing                 # tiny + mid base, 6 skills, ~10 min on 2 cores
-    MUJOCO_GL=egl python -m orthoskill_bench.studies.routing --sizes tiny    # one base
+    MUJOCO_GL=egl python -m orthoskill_bench.studies.routing  # tiny + mid base, 6 skills, ~10 min on 2 cores
+    MUJOCO_GL=egl python -m orthoskill_bench.studies.routing --sizes tiny  # one base
 
 Real features: an orthoskill policy learns six skills in turn (orthoskill-bench's four skills on the default's
 data, then the warm-up tasks ``reach`` and ``touch`` as skills five and six, recorded here), through the plugin's
@@ -24,7 +24,8 @@ direction 10× stronger than the skill's own. The same candidates are scored on 
 plugin's affine rule reads by default (``plugin_affine``). Results: ``benchmarks/results/routing.json``.
 
 Held-out demo frames through untrained stages cannot show the decoder-input drift that later skills cause on the
-frames of earlier ones in closed loop; ``benchmarks/studies/routing_drift.py`` measures that on a bench run's checkpoints.
+frames of earlier ones in closed loop; ``benchmarks/studies/routing_drift.py`` measures that on a bench run's
+checkpoints.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Why the router reads frozen features: how far later skills move an old skill's decoder input, in closed loop.
 
-    MUJOCO_GL=egl python -m orthoskill_bench.studies.routing_drift            # the workdir's newest orthoskill run, ~4 min
+    MUJOCO_GL=egl python -m orthoskill_bench.studies.routing_drift  # the workdir's newest orthoskill run, ~4 min
 
 Reads a finished ``orthoskill-bench`` run (its OrthoSkill stage checkpoints, as the README's first command leaves
 them under ``outputs/orthoskill-bench/runs/<key>/orthoskill/order0``) and measures, with nothing trained here:
@@ -21,6 +21,7 @@ Results: ``benchmarks/results/routing_drift.json``.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import platform
 from pathlib import Path
@@ -152,12 +153,13 @@ def rollout_features(checkpoint: Path, task: str, expert: int, cfg, episodes: in
 def routed(
     calls: list[torch.Tensor], starts: list[int], first_calls: int, expert: int, means, bases
 ) -> dict[str, float]:
-    """Affine-rule accuracy over ``calls``, split into each episode batch's first chunk (``first_calls``) and the rest."""
+    """Affine-rule accuracy over ``calls``, split into each episode batch's first chunk (``first_calls``) and the
+    rest."""
     from lerobot_orthoskill.routing import affine_scores
 
     bounds = [*starts, len(calls)]
     first, rest = [], []
-    for begin, end in zip(bounds[:-1], bounds[1:]):
+    for begin, end in itertools.pairwise(bounds):
         for offset, x in enumerate(calls[begin:end]):
             hit = (affine_scores(x, means, bases).argmax(-1) == expert).float().mean().item()
             (first if offset < first_calls else rest).append(hit)
@@ -193,7 +195,7 @@ def main() -> None:
             batch = frames(own_policy, own_pre, *dataset_root(stages[skill]), args.frames, first_only)
             reference = training_features(own_policy, batch, k)
             if not first_only:  # the affine statistics a replay-free router has: own stage, own demos
-                for source, features in zip(("decoder", "probe"), reference):
+                for source, features in zip(("decoder", "probe"), reference, strict=True):
                     moments = FeatureMoments(features.shape[-1])
                     moments.add(features)
                     stats[source].append(moments.affine_subspace(min(args.rank, features.shape[-1])))
@@ -201,7 +203,7 @@ def main() -> None:
                 later: {
                     source: relative_drift(ref, now)
                     for source, ref, now in zip(
-                        ("decoder", "probe"), reference, training_features(policies[later][0], batch, k)
+                        ("decoder", "probe"), reference, training_features(policies[later][0], batch, k), strict=True
                     )
                 }
                 for later in skills[k + 1 :]

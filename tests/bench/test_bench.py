@@ -110,7 +110,8 @@ def test_config_presets_and_errors():
     with pytest.raises(ValueError, match="same skills"):
         BenchConfig(orderings=[["flip", "pick"], ["flip", "push"]])
     assert main(["--preset=huge"]) == 2
-    # the default runs every baseline of the paper's main table with 20 rollouts per cell; CI's smoke preset the same methods
+    # the default runs every baseline of the paper's main table with 20 rollouts per cell;
+    # CI's smoke preset the same methods
     assert {
         "orthoskill",
         "keeplora",

@@ -60,17 +60,17 @@ def learn(model, adapter, name, data):
 
 def test_discovery_by_role_and_size():
     layers = discover_layers(ToyVLA(), ROLE_MAP, min_dim=16)
-    assert [(l.name, l.role) for l in layers] == [
+    assert [(layer.name, layer.role) for layer in layers] == [
         ("vlm.0", Role.VLM),
         ("vlm.2", Role.VLM),
         ("vlm.4", Role.VLM),
         ("head.0", Role.ACTION_HEAD),
         ("head.2", Role.ACTION_HEAD),
     ]
-    assert {l.threshold for l in layers if l.role is Role.VLM} == {0.99}
-    assert {l.threshold for l in layers if l.role is Role.ACTION_HEAD} == {0.9999}
+    assert {layer.threshold for layer in layers if layer.role is Role.VLM} == {0.99}
+    assert {layer.threshold for layer in layers if layer.role is Role.ACTION_HEAD} == {0.9999}
     budget = BudgetConfig(overrides={"vlm.4": 0.5})
-    assert {l.name: l.threshold for l in discover_layers(ToyVLA(), ROLE_MAP, 16, budget)}["vlm.4"] == 0.5
+    assert {layer.name: layer.threshold for layer in discover_layers(ToyVLA(), ROLE_MAP, 16, budget)}["vlm.4"] == 0.5
 
 
 def test_bad_role_maps_name_the_problem():
@@ -101,7 +101,7 @@ def test_two_skills_protect_old_features_and_route():
     assert record_a.added_dims_by_role["vlm"] > 0 and record_a.routing_rank > 0
     assert all(not isinstance(m, OrthogonalLoraLinear) for m in model.modules())
     bases = {name: s.basis.clone() for name, s in adapter.subspaces.items()}
-    weights = {l.name: model.get_submodule(l.name).weight.detach().clone() for l in adapter.layers}
+    weights = {layer.name: model.get_submodule(layer.name).weight.detach().clone() for layer in adapter.layers}
 
     record_b = learn(model, adapter, "b", skill_data(1))
     # Every layer's update during skill b is orthogonal to the old subspace: (W_b − W_a) M_a = 0.

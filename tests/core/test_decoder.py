@@ -69,7 +69,7 @@ def test_router_picks_the_expert_whose_subspace_generated_x():
 
 
 def test_routing_is_per_sample_and_pools_energy_over_tokens():
-    bases = torch.stack([b for b in skill_subspaces(16, 2, 2)])
+    bases = torch.stack(list(skill_subspaces(16, 2, 2)))
     x = torch.stack([torch.randn(5, 2) @ bases[0].T, torch.randn(5, 2) @ bases[1].T])  # (2, 5, 16)
     assert route(x, bases).tolist() == [0, 1]
     energies = routing_energies(x, bases)

@@ -14,7 +14,17 @@ from gymnasium.utils.env_checker import check_env
 
 import lerobot_orthoskill_envs
 from lerobot_orthoskill_envs.experts import EXPERTS, make_expert, run_expert
-from lerobot_orthoskill_envs.robot import ACTION_HIGH, ACTION_LOW, ArmHand, rotation_from_6d, rotation_to_6d
+from lerobot_orthoskill_envs.robot import (
+    ACTION_HIGH,
+    ACTION_LOW,
+    DOWN,
+    HOME_GUESS,
+    HOME_KEY,
+    HOME_POSITION,
+    ArmHand,
+    rotation_from_6d,
+    rotation_to_6d,
+)
 from lerobot_orthoskill_envs.tasks import TASKS
 
 ALL_TASKS = sorted(TASKS)
@@ -44,6 +54,24 @@ def test_arm_kinematics_follow_the_published_dh_table():
     )
     masses = [model.body(f"link{i}").mass[0] for i in range(1, 8)]
     np.testing.assert_allclose(masses, [2.382, 1.869, 1.6383, 1.7269, 1.0, 1.3045, 0.17], rtol=1e-6)
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_the_home_keyframe_is_the_ik_solution_it_was_written_from(task):
+    """ArmHand reads the home posture from the ``home`` keyframe instead of solving for it at every construction: the
+    keyframe must still be what that solve gives (regenerate it from the printed values if the robot changes)."""
+    model = mujoco.MjModel.from_xml_path(str(TASKS[task]().scene))
+    robot = ArmHand(model)
+    solved = robot.solve_ik(HOME_GUESS, HOME_POSITION, DOWN, iterations=200, rest=HOME_GUESS)
+    np.testing.assert_allclose(
+        robot.home, solved, rtol=0, atol=1e-9, err_msg=f"home arm qpos: {' '.join(map(repr, solved.tolist()))}"
+    )
+    key = model.key(HOME_KEY)
+    assert np.array_equal(key.ctrl[robot.arm_actuators], robot.home)  # the servos hold the posture
+    assert not key.qpos[robot.hand_qpos].any() and not key.ctrl[robot.hand_actuators].any()  # hand open
+    position, rotation = robot.forward(robot.home)
+    np.testing.assert_allclose(position, HOME_POSITION, atol=1e-3)  # within a millimetre
+    np.testing.assert_allclose(rotation, DOWN, atol=1e-3)
 
 
 def test_check_env_and_render():
@@ -139,7 +167,7 @@ def test_run_expert_uses_the_expert_it_is_given():
 def test_every_task_has_an_expert_and_flip_stands_the_cup_up():
     assert set(EXPERTS) == set(ALL_TASKS) and set(EXPERT_TASKS) <= set(EXPERTS)
     env = make("flip")
-    success, steps = run_expert(env, 0)
+    success, _steps = run_expert(env, 0)
     assert success and env.unwrapped.task.upright(env.unwrapped.data) > 0.95
     assert isinstance(make_expert(env), EXPERTS["flip"])
     env.close()
@@ -270,7 +298,7 @@ def test_the_warm_up_primitives_are_not_the_skills():
     assert not success
     env.close()
     env = make("lift")
-    success, steps = run_expert(env, 0)
+    success, _steps = run_expert(env, 0)
     apple, plate = env.unwrapped.data.body("apple").xpos, env.unwrapped.data.body("plate").xpos
     assert success and apple[2] > 0.12 and np.linalg.norm(apple[:2] - plate[:2]) > 0.07  # lifted, not placed
     env.close()

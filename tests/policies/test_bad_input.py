@@ -108,7 +108,7 @@ def test_resume_with_another_skill_is_refused(world):
 
 
 def test_training_without_a_skill_name_is_refused(world):
-    with pytest.raises(ValueError, match="--policy.skill is required"):
+    with pytest.raises(ValueError, match=r"--policy.skill is required"):
         OrthoSkillPolicy(
             OrthoSkillConfig(base_path=str(world["base"]), **FAST), dataset_meta=meta(world["root"], "flip")
         )

@@ -6,6 +6,7 @@ import fnmatch
 import shutil
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -24,7 +25,7 @@ from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_da
 class TinyWristEnv(gym.Env):
     """A small gymnasium env with LeRobot's observation layout (``pixels`` dict + ``agent_pos``)."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self):
         self.observation_space = gym.spaces.Dict(

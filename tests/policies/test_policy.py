@@ -35,7 +35,7 @@ def test_policy_from_base_path_is_the_base(base_dir):
 
 def test_processors_are_the_bases(base_dir):
     config = OrthoSkillConfig(base_path=str(base_dir), device="cpu")
-    pre, post = make_orthoskill_pre_post_processors(config)
+    pre, _post = make_orthoskill_pre_post_processors(config)
     names = [type(s).__name__ for s in pre.steps]
     assert "TokenizerProcessorStep" in names and "XVLAAddDomainIdProcessorStep" in names
 
@@ -55,7 +55,7 @@ def test_checkpoint_is_self_contained(base_dir, tmp_path):
 
 
 def test_missing_base_and_unknown_base_are_clear_errors(tmp_path):
-    with pytest.raises(ValueError, match="--policy.base_path"):
+    with pytest.raises(ValueError, match=r"--policy.base_path"):
         OrthoSkillPolicy(OrthoSkillConfig(device="cpu"))
     with pytest.raises(ValueError, match="must be in"):
         OrthoSkillConfig(eps_head=1.5, device="cpu")

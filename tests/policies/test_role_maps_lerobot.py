@@ -34,10 +34,10 @@ def test_adapters_insert_and_wrapping_is_exact(tiny_bases, kind):
     bare = copy.deepcopy(policy)
     role_map, min_dims = resolve_roles(kind, policy)
     adapter = OrthoSkillAdapter.from_role_map(policy, role_map, min_dims, rank=4)
-    roles = {role: [l.name for l in adapter.layers if l.role is role] for role in Role}
+    roles = {role: [layer.name for layer in adapter.layers if layer.role is role] for role in Role}
     assert roles[Role.VLM] and roles[Role.ACTION_HEAD]
     assert all(n.startswith(role_map.vlm) for n in roles[Role.VLM])
-    assert not any("lm_head" in l.name for l in adapter.layers)
+    assert not any("lm_head" in layer.name for layer in adapter.layers)
     assert isinstance(policy.model.action_out_proj, FeatureAwareMoEDecoder)
     assert type(policy.model.action_out_proj.base) is nn.Linear
 
@@ -81,13 +81,14 @@ def test_real_size_pi_eligibility_on_meta(kind, build):
     role_map, min_dims = resolve_roles(kind, policy)
     assert min_dims == {Role.VLM: 2048, Role.ACTION_HEAD: 1024}
     layers = discover_layers(policy, role_map, min_dims)
-    vlm = [l for l in layers if l.role is Role.VLM]
-    head = [l for l in layers if l.role is Role.ACTION_HEAD]
+    vlm = [layer for layer in layers if layer.role is Role.VLM]
+    head = [layer for layer in layers if layer.role is Role.ACTION_HEAD]
     # Gemma-2B: 18 layers × (q, o, gate, up, down); k/v (2048→256) and SigLIP (1152 wide) are too narrow.
-    assert len(vlm) == 18 * 5 and not any("vision_tower" in l.name or "k_proj" in l.name for l in vlm)
+    assert len(vlm) == 18 * 5 and not any("vision_tower" in layer.name or "k_proj" in layer.name for layer in vlm)
     assert all(
-        l.name.startswith("model.paligemma_with_expert.gemma_expert") or l.name.startswith("model.") for l in head
+        layer.name.startswith("model.paligemma_with_expert.gemma_expert") or layer.name.startswith("model.")
+        for layer in head
     )
-    assert not any("lm_head" in l.name for l in layers)
+    assert not any("lm_head" in layer.name for layer in layers)
     decoder = policy.get_submodule(role_map.decoder)
     assert (decoder.in_features, decoder.out_features) == (1024, 32)

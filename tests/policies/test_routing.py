@@ -162,7 +162,7 @@ def test_the_post_skill_pass_measures_the_statistics_and_the_state_keeps_them():
     loss = lambda x: model(x).square().mean()  # noqa: E731
     adapter.begin_skill(
         "a",
-        lora_inits={k: v for k, v in adapter.lora_inits(adapter.learn_skill_gradients("pre", batches, loss)).items()},
+        lora_inits=dict(adapter.lora_inits(adapter.learn_skill_gradients("pre", batches, loss)).items()),
     )
     adapter.merge_adapters()
     gradients = adapter.learn_skill_gradients("post", batches, loss, progress=False)
@@ -209,7 +209,8 @@ def test_a_checkpoint_from_before_the_affine_rule_loads_and_keeps_the_paper_rule
     import shutil
 
     from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS
-    from lerobot_policy_orthoskill.modeling_orthoskill import MODEL_FILE, OrthoSkillPolicy
+    from lerobot_policy_orthoskill.checkpoint import MODEL_FILE
+    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
 
     old = tmp_path / "old"
     shutil.copytree(skill_checkpoint, old)
@@ -385,7 +386,7 @@ def test_external_features_are_decided_once_per_context_and_checked():
     assert decoder.last_decision.experts.tolist() == [2, 2, 1, 1, 0, 0]
     with pytest.raises(RuntimeError, match="batch of 6"):
         decoder(torch.randn(2, TOKENS, DIM))
-    with pytest.raises(ValueError, match="have 16 dims, the router.s statistics 19"):
+    with pytest.raises(ValueError, match=r"have 16 dims, the router.s statistics 19"):
         decoder.set_routing_context(torch.randn(2, DIM))
     compiled = torch.compile(decoder, fullgraph=True, backend="eager")
     x = torch.randn(6, TOKENS, DIM)

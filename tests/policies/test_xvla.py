@@ -26,7 +26,7 @@ def policy_loss(policy):
 
 def test_role_discovery_finds_the_expected_layers(tiny_xvla):
     adapter = adapter_for(tiny_xvla)
-    by_role = {role: [l.name for l in adapter.layers if l.role is role] for role in Role}
+    by_role = {role: [layer.name for layer in adapter.layers if layer.role is role] for role in Role}
     # Florence-2's BART encoder (d_model 64 = hidden) is VLM; the DaViT vision tower (width 32) is too narrow.
     assert by_role[Role.VLM] == [
         f"model.vlm.language_model.encoder.layers.0.{n}"
@@ -36,7 +36,7 @@ def test_role_discovery_finds_the_expected_layers(tiny_xvla):
         f"model.transformer.blocks.{i}.{n}" for i in range(2) for n in ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2")
     ]
     assert by_role[Role.ACTION_HEAD] == [*blocks, "model.transformer.vlm_proj", "model.transformer.aux_visual_proj"]
-    assert not any("action_decoder" in l.name or "vision_tower" in l.name for l in adapter.layers)
+    assert not any("action_decoder" in layer.name or "vision_tower" in layer.name for layer in adapter.layers)
     decoder = tiny_xvla.model.transformer.action_decoder
     assert isinstance(decoder, FeatureAwareMoEDecoder)
     assert type(decoder.base).__name__ == "DomainAwareLinear"
@@ -81,7 +81,9 @@ def test_one_sgd_step_on_b_moves_only_allowed_directions(tiny_xvla):
     bases = {name: s.basis.clone() for name, s in adapter.subspaces.items()}
     adapter.begin_skill("push", adapter.learn_skill_gradients("pre", data_b, loss, progress=False))
     old_expert = adapter.decoder.experts[0].detach().clone()
-    before = {l.name: tiny_xvla.get_submodule(l.name).base_layer.weight.detach().clone() for l in adapter.layers}
+    before = {
+        layer.name: tiny_xvla.get_submodule(layer.name).base_layer.weight.detach().clone() for layer in adapter.layers
+    }
     opt = torch.optim.SGD(adapter.trainable_parameters().values(), lr=0.05)
     opt.zero_grad()
     loss(data_b[0]).backward()

@@ -1,0 +1,151 @@
+"""The orthoskill checkpoint format: which files a skill checkpoint holds, and how they are read, verified and written.
+
+A checkpoint folder (``lerobot-train``'s ``checkpoints/<step>/pretrained_model`` or a hub repo) holds LeRobot's
+``config.json`` and ``model.safetensors`` (the wrapped base's weights, the decoder experts and the routing buffers),
+the processor files LeRobot writes beside them, and the OrthoSkill state (:mod:`lerobot_orthoskill.state`):
+``orthoskill_state.json`` and ``orthoskill_state.safetensors``. Every file of one save carries the same save id.
+
+Loading is one pass down and back: :func:`locate` the files, :func:`read` the state (format and save id checked),
+let the policy build its model, decode the state against that model (every tensor checked), :func:`load_weights`,
+then hand the adapter the complete snapshot (``OrthoSkillAdapter.restore``). Saving writes every file in full
+under temporary names, then renames them into place together (:class:`~lerobot_orthoskill.state.AtomicFileGroup`).
+Tied tensors are handled by safetensors' ``save_model`` / ``load_model`` and huggingface_hub's
+``save_torch_state_dict``, as LeRobot's own ``PreTrainedPolicy`` does.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import safetensors
+import safetensors.torch
+from huggingface_hub import save_torch_state_dict
+from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
+from torch import Tensor, nn
+
+from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, AtomicFileGroup, OrthoSkillStateError
+
+MODEL_FILE = SAFETENSORS_SINGLE_FILE
+#: The key of the save id in ``model.safetensors``' metadata (the state files carry it too).
+SAVE_ID_KEY = "orthoskill_save_id"
+#: The decoder's buffers of the affine router's statistics (absent from checkpoints written before it).
+ROUTING_STATS_BUFFERS = (".routing_means", ".routing_affine_bases", ".has_routing_stats")
+#: Prefix of the staging folder a save writes LeRobot's config into before it is renamed into place.
+STAGING_PREFIX = ".orthoskill-save-"
+
+
+@dataclass
+class CheckpointFiles:
+    """The three files of a checkpoint that this plugin reads, as local paths."""
+
+    model: str
+    state_json: str
+    state_tensors: str
+
+
+def locate(name_or_path: str | Path, **hub: Any) -> CheckpointFiles:
+    """The checkpoint's files: a local folder's, or downloaded from a hub repo (``hub``: hf_hub_download options)."""
+    names = (MODEL_FILE, STATE_JSON, STATE_TENSORS)
+    if os.path.isdir(name_or_path):
+        paths = [os.path.join(name_or_path, name) for name in names]
+    else:
+        from huggingface_hub import hf_hub_download
+
+        hub = {k: v for k, v in hub.items() if v is not None}
+        paths = [hf_hub_download(repo_id=str(name_or_path), filename=name, **hub) for name in names]
+    return CheckpointFiles(*paths)
+
+
+def read(files: CheckpointFiles) -> AdapterState:
+    """The OrthoSkill state, refused when its files are missing, corrupted, or from another save than the weights."""
+    state = AdapterState.read(files.state_json, files.state_tensors)
+    save_id = state.meta.get("save_id")
+    weights_save_id = _model_metadata(files.model).get(SAVE_ID_KEY)
+    if save_id is not None and weights_save_id != save_id:
+        raise OrthoSkillStateError(
+            f"{files.model} and {STATE_JSON} come from different saves (save id {weights_save_id} vs {save_id}): the "
+            "checkpoint was written partially; use the previous checkpoint (lerobot-train's checkpoints/ keeps one "
+            "folder per save)"
+        )
+    return state
+
+
+def load_weights(model: nn.Module, model_file: str) -> None:
+    """Load ``model.safetensors`` into ``model`` after checking that its keys and shapes are the model's."""
+    try:
+        with safetensors.safe_open(model_file, framework="pt") as handle:
+            shapes = {key: tuple(handle.get_slice(key).get_shape()) for key in handle.keys()}  # noqa: SIM118 (not a dict)
+    except (safetensors.SafetensorError, OSError) as err:
+        raise OrthoSkillStateError(f"{model_file} is corrupted ({err}); re-download or re-save the checkpoint") from err
+    own = model.state_dict(keep_vars=True)
+    # safetensors stores tied tensors once (X-VLA ties its token embeddings): a missing alias is fine when the
+    # tensor it shares storage with is in the file
+    stored = {own[key].data_ptr() for key in shapes if key in own}
+    missing = {key for key in set(own) - set(shapes) if own[key].data_ptr() not in stored}
+    # checkpoints written before the affine router lack its statistics (zero, unset: the policy falls back)
+    missing = {key for key in missing if not key.endswith(ROUTING_STATS_BUFFERS)}
+    unexpected = set(shapes) - set(own)
+    wrong_shape = [key for key in set(own) & set(shapes) if tuple(own[key].shape) != shapes[key]]
+    if missing or unexpected or wrong_shape:
+        raise OrthoSkillStateError(
+            f"{model_file} does not match the model built from config.json (missing {sorted(missing)[:3]}, "
+            f"unexpected {sorted(unexpected)[:3]}, wrong shape {sorted(wrong_shape)[:3]}): the weights come from "
+            "another base or the config was overridden; load the checkpoint with its own config.json"
+        )
+    try:
+        safetensors.torch.load_model(model, model_file, strict=False)
+    except (safetensors.SafetensorError, OSError) as err:
+        raise OrthoSkillStateError(f"{model_file} is corrupted ({err}); re-download or re-save the checkpoint") from err
+
+
+def write(
+    directory: Path,
+    config: Any,
+    model: nn.Module,
+    state: AdapterState,
+    state_dict: dict[str, Tensor] | None = None,
+) -> None:
+    """``config.json``, ``model.safetensors`` (``state_dict`` when the trainer gathered one, e.g. under FSDP, else
+    the model's own) and the OrthoSkill state, all under ``state``'s save id, every file replaced atomically."""
+    save_id = state.meta["save_id"]
+    metadata = {"format": "pt", SAVE_ID_KEY: save_id}
+    with AtomicFileGroup(directory) as files, _staging_dir(directory) as staging:
+        config._save_pretrained(staging)
+        os.replace(staging / "config.json", files.path("config.json"))
+        if state_dict is None:
+            safetensors.torch.save_model(model, str(files.path(MODEL_FILE)), metadata=metadata)
+        else:
+            total = sum(t.numel() * t.element_size() for t in state_dict.values())
+            save_torch_state_dict(state_dict, str(staging), max_shard_size=max(total, 1), metadata=metadata)
+            os.replace(staging / MODEL_FILE, files.path(MODEL_FILE))
+        state.write(files)
+
+
+def new_save_id() -> str:
+    return uuid.uuid4().hex
+
+
+def _model_metadata(model_file: str) -> dict[str, str]:
+    try:
+        with safetensors.safe_open(model_file, framework="pt") as handle:
+            return dict(handle.metadata() or {})
+    except (safetensors.SafetensorError, OSError) as err:
+        raise OrthoSkillStateError(f"{model_file} is corrupted ({err}); re-download or re-save the checkpoint") from err
+
+
+@contextlib.contextmanager
+def _staging_dir(directory: Path):
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=directory))
+    try:
+        yield staging
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
