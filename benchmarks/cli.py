@@ -10,6 +10,7 @@ Writes ``<report_dir>/report.md``, ``results.json``, PNG plots and ``rollouts.rr
 from __future__ import annotations
 
 import logging
+import math
 import os
 import sys
 import warnings
@@ -43,10 +44,10 @@ def main(argv: list[str] | None = None) -> int:
     result = Pipeline(cfg).run()
     summary = summarize(result)
     extras: dict = {"cpu_count": os.cpu_count(), "train_minutes": summary_train_minutes(result)}
-    from lerobot_policy_orthoskill.cli import _numel, _shapes
+    from lerobot_policy_orthoskill.cli import _shapes
 
     base = Path(result["base_checkpoint"])
-    extras["base_parameters"] = sum(_numel(s) for s in _shapes(base / "model.safetensors").values())
+    extras["base_parameters"] = sum(math.prod(s) for s in _shapes(base / "model.safetensors").values())
     chains = result["continual"].get("orthoskill")
     cfg.report_dir.mkdir(parents=True, exist_ok=True)
     if chains:

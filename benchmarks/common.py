@@ -1,4 +1,4 @@
-"""What the benchmark scripts share: the two X-VLA sizes they measure, interleaved timing and an atomic JSON write."""
+"""What the benchmark scripts share: the two X-VLA sizes they measure, interleaved timing and atomic file writes."""
 
 from __future__ import annotations
 
@@ -36,12 +36,29 @@ def start_stage(skill: str, meta, base: Path | None = None, previous: Path | Non
     return OrthoSkillPolicy.from_pretrained(previous, config=stage_config, dataset_meta=meta, resume=False)
 
 
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` whole or not at all: a temporary file beside it, renamed into place once
+    complete (the plugin's :class:`~lerobot_orthoskill.state.AtomicFileGroup`), so an interrupted write leaves the
+    previous file, or none, never half of one. Creates the parent folder."""
+    from lerobot_orthoskill.state import AtomicFileGroup
+
+    with AtomicFileGroup(path.parent) as files:
+        files.write_bytes(path.name, data)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """:func:`atomic_write_bytes` of ``text`` in UTF-8."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def dump_json(path: Path, payload: Any, default: Callable[[Any], Any] | None = None) -> None:
+    """Write ``payload`` as indented JSON to ``path``, atomically (``default``: as :func:`json.dumps`'s)."""
+    atomic_write_text(path, json.dumps(payload, indent=2, default=default))
+
+
 def write_json(path: Path, payload: Any) -> None:
-    """Write ``payload`` to ``path`` whole or not at all, and say where."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(payload, indent=2))
-    tmp.replace(path)
+    """Write ``payload`` to ``path`` whole or not at all (:func:`dump_json`), and say where."""
+    dump_json(path, payload)
     print(f"wrote {path}")
 
 

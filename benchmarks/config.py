@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from lerobot_orthoskill_envs.spec import ObsType
 from lerobot_orthoskill_envs.tasks import SKILLS, WARMUP_TASKS
 
 from .methods import METHODS, resolve
@@ -19,6 +21,14 @@ from .methods import METHODS, resolve
 #: Three orderings of the four skills for ``full`` (the paper's real-world order first; the others put a
 #: different skill first and last, as the paper's three simulated orderings do for its three skills).
 ORDERINGS = (("flip", "pick", "push", "press"), ("press", "push", "pick", "flip"), ("pick", "flip", "press", "push"))
+
+#: The observation types a run can use (``--obs_type``), each with the one its demos are recorded with: the
+#: recorder always stores ``observation.environment_state`` (the policy reads ``observation.state`` only), so a
+#: ``pixels_agent_pos`` run records ``pixels_agent_pos_env_state``, whose ``observation.state`` is the same.
+RECORDED_OBS_TYPE: dict[ObsType, ObsType] = {
+    ObsType.PIXELS_AGENT_POS_OBJECTS: ObsType.PIXELS_AGENT_POS_OBJECTS,
+    ObsType.PIXELS_AGENT_POS: ObsType.PIXELS_AGENT_POS_ENV_STATE,
+}
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The CPU default, sized from the learnability study (docs/results/learnability/) for one cold run on 2 CPU
@@ -37,7 +47,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "single",
             "base",
         ],
-        "obs_type": "pixels_agent_pos_objects",
+        "obs_type": ObsType.PIXELS_AGENT_POS_OBJECTS,
         "spread": 0.5,
         # DART demos (learnability study, third pass): LoRA 600 steps, press 10 → 20 of 20, pick 3 → 6 of 20
         "action_noise": 0.01,
@@ -63,7 +73,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "smoke": {
         "orderings": [["press", "push"]],
         "methods": None,  # the default's (filled in below)
-        "obs_type": "pixels_agent_pos_objects",
+        "obs_type": ObsType.PIXELS_AGENT_POS_OBJECTS,
         "spread": 0.5,
         "action_noise": 0.01,
         "image_size": 32,
@@ -87,7 +97,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "full": {
         "orderings": [list(o) for o in ORDERINGS],
         "methods": sorted(METHODS),
-        "obs_type": "pixels_agent_pos_objects",
+        "obs_type": ObsType.PIXELS_AGENT_POS_OBJECTS,
         "spread": 1.0,
         "action_noise": 0.01,
         "image_size": 64,
@@ -124,7 +134,9 @@ class BenchConfig:
     orderings: list[list[str]] | None = None
     # "pixels_agent_pos_objects": both cameras + proprio with the object poses appended (X-VLA reads only
     # observation.state); "pixels_agent_pos": both cameras + proprio only.
-    obs_type: str | None = None
+    obs_type: ObsType | None = field(
+        default=None, metadata={"custom_args": {"choices": [o.value for o in RECORDED_OBS_TYPE]}}
+    )
     image_size: int | None = None
     # share of each skill's initial-state ranges used, about their centres (the envs' --env.spread); warm-up
     # tasks always use their full ranges
@@ -148,6 +160,9 @@ class BenchConfig:
     eval_rollouts: int | None = None  # sim episodes per (stage, skill)
     heldout_frames: int | None = None
     grad_max_batches: int | None = None  # orthoskill's gradient passes
+    # frames per batch of orthoskill's gradient passes and of EWC's Fisher: both read the same frames
+    # (lerobot_orthoskill.gradients.gradient_batches with this size, the seed and grad_max_batches)
+    grad_batch_size: int = 8
     seed: int = 0
     eval_seed: int = 100_000  # first sim seed of the evaluation (disjoint from the demo seeds)
     device: str = "cpu"
@@ -188,8 +203,10 @@ class BenchConfig:
             )
         if self.n_action_steps > self.chunk_size:
             raise ValueError(f"--n_action_steps ({self.n_action_steps}) cannot exceed --chunk_size ({self.chunk_size})")
-        if self.obs_type not in ("pixels_agent_pos_objects", "pixels_agent_pos"):
-            raise ValueError(f"--obs_type must be pixels_agent_pos_objects or pixels_agent_pos, got {self.obs_type!r}")
+        if self.obs_type not in tuple(RECORDED_OBS_TYPE):  # (an ObsType from the command line, a str from Python)
+            got = self.obs_type.value if isinstance(self.obs_type, ObsType) else self.obs_type
+            raise ValueError(f"--obs_type must be pixels_agent_pos_objects or pixels_agent_pos, got {got!r}")
+        self.obs_type = ObsType(self.obs_type)
         positive = (
             "threads",
             "jobs",
@@ -207,6 +224,7 @@ class BenchConfig:
             "eval_rollouts",
             "heldout_frames",
             "grad_max_batches",
+            "grad_batch_size",
         )
         bad = [k for k in positive if getattr(self, k) <= 0]
         if bad:
@@ -220,9 +238,14 @@ class BenchConfig:
     def skills(self) -> list[str]:
         return list(self.orderings[0])
 
+    @property
+    def recorded_obs_type(self) -> ObsType:
+        """What the demos of this run are recorded with (:data:`RECORDED_OBS_TYPE`)."""
+        return RECORDED_OBS_TYPE[self.obs_type]
+
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
-        return {k: str(v) if isinstance(v, Path) else v for k, v in data.items()}
+        return {k: str(v) if isinstance(v, Path | StrEnum) else v for k, v in data.items()}
 
 
 def config_hash(payload: Any) -> str:
@@ -289,6 +312,7 @@ def training_key(cfg: BenchConfig) -> dict[str, Any]:
         "rank": cfg.lora_rank,
         "n_basis": cfg.n_basis,
         "grad_max_batches": cfg.grad_max_batches,
+        "grad_batch_size": cfg.grad_batch_size,
         "seed": cfg.seed,
         "threads": cfg.threads,
     }

@@ -14,6 +14,8 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from lerobot_orthoskill_envs.spec import ObsType
+
 from .config import BenchConfig, config_hash, data_key, warmup_data_key
 
 
@@ -50,7 +52,7 @@ def _record_skill(
     heldout: int,
     image_size: int,
     seed: int,
-    obs_type: str,
+    obs_type: ObsType,
     spread: float,
     action_noise: float = 0.0,
 ) -> None:
@@ -83,7 +85,7 @@ def _record_skill(
 
 
 def _record_warmup(
-    root: Path, repo_id: str, tasks: list[str], episodes: int, image_size: int, seed: int, obs_type: str
+    root: Path, repo_id: str, tasks: list[str], episodes: int, image_size: int, seed: int, obs_type: ObsType
 ) -> None:
     from lerobot_orthoskill_envs.record import record_dataset
 
@@ -121,9 +123,7 @@ def prepare_data(cfg: BenchConfig, progress: bool = True, part: str = "all", wor
         raise ValueError(f"part must be warmup, skills or all, got {part!r}")
     data = bench_data(cfg)
     data.root.mkdir(parents=True, exist_ok=True)
-    obs_type = (
-        "pixels_agent_pos_objects" if cfg.obs_type == "pixels_agent_pos_objects" else "pixels_agent_pos_env_state"
-    )
+    obs_type = cfg.recorded_obs_type
     work = []
     if part != "warmup":
         work += [

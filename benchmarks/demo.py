@@ -17,7 +17,6 @@ measured by this run.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import tempfile
 import time
@@ -25,6 +24,8 @@ from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
+
+from .common import write_json
 
 SKILLS = (
     ("flip", "flip the cup upright", (1.0, 0.2, 0.2)),
@@ -177,10 +178,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     print(format_report(result))
     if args.json is not None:
-        tmp = args.json.with_suffix(args.json.suffix + ".tmp")
-        tmp.write_text(json.dumps(result, indent=2))
-        tmp.replace(args.json)  # atomic: no half-written file on interruption
-        print(f"wrote {args.json}")
+        write_json(args.json, result)  # atomic: no half-written file on interruption
 
 
 if __name__ == "__main__":

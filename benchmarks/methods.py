@@ -25,6 +25,22 @@ steps, batch, learning-rate schedule, LoRA rank and adapted layers. Only the rec
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
+
+
+class Regularizer(StrEnum):
+    """The penalty a regularized baseline adds to the training loss (see :mod:`.regularizers`)."""
+
+    EWC = "ewc"
+    OLORA = "olora"
+
+
+def parse_regularizer(kind: str) -> Regularizer:
+    """``kind`` as a :class:`Regularizer`, else a ValueError that lists them."""
+    try:
+        return Regularizer(kind)
+    except ValueError:
+        raise ValueError(f"unknown regularizer {kind!r} ({' or '.join(Regularizer)})") from None
 
 
 @dataclass(frozen=True)
@@ -37,7 +53,7 @@ class Method:
     decoder: str | None = None  # orthoskill: "moe" | "frozen"
     peft_type: str | None = None  # peft: "LORA" | "OSF"
     fresh_adapter_per_skill: bool = False  # IncLoRA: merge after each skill, start a new adapter
-    regularizer: str | None = None  # "ewc" | "olora" (see .regularizers)
+    regularizer: Regularizer | None = None
     reg_lambda: float | None = None
 
     @property
@@ -55,14 +71,14 @@ METHODS: dict[str, Method] = {
         Method("seqlora", "SeqLoRA (peft LORA)", "peft", peft_type="LORA"),
         Method("inclora", "IncLoRA (fresh LoRA per skill)", "peft", peft_type="LORA", fresh_adapter_per_skill=True),
         Method("peft_osf", "peft OSF", "peft", peft_type="OSF"),
-        Method("ewc", "EWC (on SeqLoRA)", "peft", peft_type="LORA", regularizer="ewc", reg_lambda=30_000.0),
+        Method("ewc", "EWC (on SeqLoRA)", "peft", peft_type="LORA", regularizer=Regularizer.EWC, reg_lambda=30_000.0),
         Method(
             "olora",
             "O-LoRA (on IncLoRA)",
             "peft",
             peft_type="LORA",
             fresh_adapter_per_skill=True,
-            regularizer="olora",
+            regularizer=Regularizer.OLORA,
             reg_lambda=100.0,
         ),
         Method("joint", "Joint multi-task (upper bound)", "joint", peft_type="LORA"),

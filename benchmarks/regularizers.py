@@ -23,7 +23,10 @@ import re
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
+
+from .common import atomic_write_bytes
+from .methods import Regularizer, parse_regularizer
 
 STATE_FILE = "regularizer.safetensors"
 ENV_KIND, ENV_STATE, ENV_LAMBDA = (
@@ -47,19 +50,18 @@ def lora_parameters(model: torch.nn.Module, trainable_only: bool = True) -> dict
 
 def penalty(kind: str, params: dict[str, torch.Tensor], state: dict[str, torch.Tensor], lam: float) -> torch.Tensor:
     """The method's penalty on the current LoRA parameters (0 when there is no past skill)."""
+    kind = parse_regularizer(kind)
     total = next(iter(params.values())).new_zeros(())
-    if kind == "ewc":
+    if kind is Regularizer.EWC:
         for key, value in params.items():
             if f"fisher/{key}" in state:
                 anchor = state[f"anchor/{key}"].to(value)
                 total = total + (state[f"fisher/{key}"].to(value) * (value - anchor).square()).sum()
         return 0.5 * lam * total
-    if kind == "olora":
-        for key, value in params.items():
-            if key.endswith("lora_A.weight") and f"past_A/{key}" in state:
-                total = total + (state[f"past_A/{key}"].to(value) @ value.T).square().sum()
-        return lam * total
-    raise ValueError(f"unknown regularizer {kind!r} (ewc or olora)")
+    for key, value in params.items():  # O-LoRA
+        if key.endswith("lora_A.weight") and f"past_A/{key}" in state:
+            total = total + (state[f"past_A/{key}"].to(value) @ value.T).square().sum()
+    return lam * total
 
 
 def read_state(path: str | Path | None) -> dict[str, torch.Tensor]:
@@ -67,9 +69,7 @@ def read_state(path: str | Path | None) -> dict[str, torch.Tensor]:
 
 
 def write_state(path: Path, tensors: dict[str, torch.Tensor]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.detach().to("cpu", torch.float32).contiguous() for k, v in tensors.items()}, str(tmp))
-    tmp.replace(path)
+    atomic_write_bytes(path, save({k: v.detach().to("cpu", torch.float32).contiguous() for k, v in tensors.items()}))
 
 
 def olora_state(previous: dict[str, torch.Tensor], checkpoint: Path) -> dict[str, torch.Tensor]:
@@ -121,9 +121,9 @@ def ewc_state(
 
 def install_penalty() -> None:
     """Add the configured penalty to every training forward of a PEFT-wrapped policy in this process."""
-    kind = os.environ.get(ENV_KIND)
-    if not kind:
+    if not os.environ.get(ENV_KIND):
         return
+    kind = parse_regularizer(os.environ[ENV_KIND])  # checked before the run, not at its first step
     from peft import PeftModel
 
     state = read_state(os.environ.get(ENV_STATE))

@@ -22,18 +22,13 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from . import regularizers
+from .common import dump_json
 from .config import BenchConfig, base_key, config_hash, training_key
 from .data import BenchData, prepare_data
-from .methods import METHODS, Method, resolve
+from .methods import METHODS, Method, Regularizer, parse_regularizer, resolve
 from .train import adapted_layer_regex, common_args, merge_peft_checkpoint, stage_args, train_stage
 
 logger = logging.getLogger(__name__)
-
-
-def _write_json(path: Path, payload: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2, default=float))
-    tmp.replace(path)
 
 
 def base_features(cfg: BenchConfig):
@@ -106,19 +101,19 @@ def evaluate_checkpoint(
             result["sim"][skill] = sim_success(
                 checkpoint, skill, rollouts=cfg.eval_rollouts, start_seed=cfg.eval_seed, **common
             )
-            _write_json(cache, result)
+            dump_json(cache, result, default=float)
         if skill not in result["heldout_fvu"]:
             repo_id, root = data.heldout(skill)
             result["heldout_fvu"][skill] = heldout_action_error(
                 checkpoint, root, repo_id, task=skill, frames=cfg.heldout_frames, **common
             )
-            _write_json(cache, result)
+            dump_json(cache, result, default=float)
     for skill, expert in (oracle_experts or {}).items():
         if skill not in result["oracle"]:
             result["oracle"][skill] = sim_success(
                 checkpoint, skill, rollouts=cfg.eval_rollouts, start_seed=cfg.eval_seed, oracle_expert=expert, **common
             )
-            _write_json(cache, result)
+            dump_json(cache, result, default=float)
     return result
 
 
@@ -135,8 +130,9 @@ def update_regularizer(
     cfg: BenchConfig, data: BenchData, kind: str, past: Path | None, checkpoint: Path, skill: str, out: Path
 ) -> None:
     """Write the EWC / O-LoRA state after a stage (the next stage's penalty reads it)."""
+    kind = parse_regularizer(kind)
     previous = regularizers.read_state(past)
-    if kind == "olora":
+    if kind is Regularizer.OLORA:
         regularizers.write_state(out, regularizers.olora_state(previous, checkpoint))
         return
     from .evaluate import env_config, load_policy
@@ -357,9 +353,8 @@ class Pipeline:
 
 
 def stage_batches(cfg: BenchConfig, checkpoint: Path, dataset: tuple[str, Path], preprocessor) -> list[dict]:
-    """``grad_max_batches`` preprocessed training batches of a stage's dataset (fixed frames from the seed),
-    the data orthoskill's gradient passes read too."""
-    import torch
+    """The preprocessed batches of a stage's dataset that orthoskill's gradient passes read too (the same frames:
+    :func:`lerobot_orthoskill.gradients.gradient_batches` with the same size, seed and cap)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
@@ -369,10 +364,10 @@ def stage_batches(cfg: BenchConfig, checkpoint: Path, dataset: tuple[str, Path],
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     policy_cfg = PreTrainedConfig.from_pretrained(checkpoint)
     frames = LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(policy_cfg, meta))
-    order = torch.randperm(len(frames), generator=torch.Generator().manual_seed(cfg.seed)).tolist()
-    size = max(1, min(cfg.batch_size, len(frames)))
-    count = max(1, min(cfg.grad_max_batches, len(frames) // size))
-    return [preprocessor(default_collate([frames[i] for i in order[b * size : (b + 1) * size]])) for b in range(count)]
+    from lerobot_orthoskill.gradients import gradient_batches
+
+    batches = gradient_batches(len(frames), cfg.grad_batch_size, cfg.seed, max_batches=cfg.grad_max_batches)
+    return [preprocessor(default_collate([frames[i] for i in batch])) for batch in batches]
 
 
 def _orthoskill_info(checkpoint: Path) -> dict[str, Any] | None:

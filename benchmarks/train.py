@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+from .common import dump_json
 from .config import BenchConfig
 from .methods import Method
 
@@ -88,6 +89,8 @@ def stage_args(
                 f"--policy.eps_head={method.eps_head}",
                 f"--policy.decoder={method.decoder}",
                 f"--policy.grad_max_batches={cfg.grad_max_batches}",
+                f"--policy.grad_batch_size={cfg.grad_batch_size}",
+                f"--policy.grad_seed={cfg.seed}",
             ]
         return [f"--policy.path={previous}", f"--policy.skill={skill}"]
     peft = [f"--peft.method_type={method.peft_type}", f"--peft.target_modules={targets}"]
@@ -133,9 +136,7 @@ def train_stage(
         "seconds": time.perf_counter() - started,
         "checkpoint": str(last_checkpoint(folder / "run")),
     }
-    tmp = marker.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(marker)
+    dump_json(marker, record)
     return record
 
 

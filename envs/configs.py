@@ -15,7 +15,17 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from .spec import CAMERAS, CONTROL_MODES, ENV_STATE_DIM, OBS_TYPES, TASK_NAMES, action_dim, state_dim
+from .spec import (
+    CAMERAS,
+    ENV_STATE_DIM,
+    ControlMode,
+    ObsType,
+    action_dim,
+    check_spread,
+    check_task,
+    choice,
+    state_dim,
+)
 
 
 @EnvConfig.register_subclass("orthoskill")
@@ -24,23 +34,21 @@ class OrthoSkillEnv(EnvConfig):
     task: str | None = "flip"
     fps: int = 10
     episode_length: int | None = None  # None: the task's own limit
-    obs_type: str = "pixels_agent_pos"  # or "pixels_agent_pos_env_state", "pixels_agent_pos_objects" (see env.py)
+    # pixels_agent_pos, pixels_agent_pos_env_state or pixels_agent_pos_objects (see env.py)
+    obs_type: ObsType = ObsType.PIXELS_AGENT_POS
     image_size: int = 64
-    control_mode: str = "ee"  # "ee" (15-dim end-effector pose + hand) or "joint" (13-dim joint targets + hand)
+    # ee (15-dim end-effector pose + hand) or joint (13-dim joint targets + hand)
+    control_mode: ControlMode = ControlMode.EE
     spread: float = 1.0  # share of each initial-state range used, about its centre (see tasks.Task.spread)
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.task not in TASK_NAMES:
-            raise ValueError(f"--env.task={self.task!r} is not a bundled task; choose one of {sorted(TASK_NAMES)}")
-        if self.control_mode not in CONTROL_MODES:
-            raise ValueError(f"--env.control_mode must be one of {CONTROL_MODES}, got {self.control_mode!r}")
-        if self.obs_type not in OBS_TYPES:
-            raise ValueError(f"--env.obs_type must be one of {OBS_TYPES}, got {self.obs_type!r}")
-        if not 0.0 <= self.spread <= 1.0:
-            raise ValueError(f"--env.spread must be in [0, 1] (share of each initial-state range), got {self.spread}")
+        check_task(self.task, "--env.task")
+        self.control_mode = choice(ControlMode, self.control_mode, "--env.control_mode")
+        self.obs_type = choice(ObsType, self.obs_type, "--env.obs_type")
+        check_spread(self.spread, "--env.spread")
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim(self.control_mode),)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim(self.obs_type),)),
@@ -54,7 +62,7 @@ class OrthoSkillEnv(EnvConfig):
             "agent_pos": OBS_STATE,
             **{f"pixels/{c}": f"{OBS_IMAGES}.{c}" for c in CAMERAS},
         }
-        if self.obs_type == "pixels_agent_pos_env_state":
+        if self.obs_type is ObsType.PIXELS_AGENT_POS_ENV_STATE:
             self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(ENV_STATE_DIM,))
             self.features_map["environment_state"] = OBS_ENV_STATE
 

@@ -29,7 +29,7 @@ from gymnasium import spaces
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
 from .robot import ACTION_HIGH, ACTION_LOW, ArmHand, rotation_from_6d
-from .spec import CAMERAS, CONTROL_MODES, ENV_STATE_DIM, OBS_TYPES, state_dim
+from .spec import CAMERAS, ENV_STATE_DIM, ControlMode, ObsType, choice, state_dim
 from .tasks import make_task
 
 
@@ -46,10 +46,8 @@ class XArmHandEnv(MujocoEnv):
         render_size: int = 256,
         spread: float = 1.0,
     ) -> None:
-        if obs_type not in OBS_TYPES:
-            raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
-        if control_mode not in CONTROL_MODES:
-            raise ValueError(f"control_mode must be one of {CONTROL_MODES}, got {control_mode!r}")
+        obs_type = choice(ObsType, obs_type, "obs_type")
+        control_mode = choice(ControlMode, control_mode, "control_mode")
         if image_size < 16:
             raise ValueError(f"image_size must be at least 16 pixels, got {image_size}")
         self.task = make_task(task, spread)
@@ -60,7 +58,7 @@ class XArmHandEnv(MujocoEnv):
             "pixels": spaces.Dict(dict.fromkeys(CAMERAS, image)),
             "agent_pos": spaces.Box(-np.inf, np.inf, (state_dim(obs_type),), np.float32),
         }
-        if obs_type == "pixels_agent_pos_env_state":
+        if obs_type is ObsType.PIXELS_AGENT_POS_ENV_STATE:
             observation["environment_state"] = spaces.Box(-np.inf, np.inf, (ENV_STATE_DIM,), np.float32)
         _require_gl()
         super().__init__(
@@ -74,7 +72,7 @@ class XArmHandEnv(MujocoEnv):
         )
         self.robot = ArmHand(self.model)
         self.control_mode = control_mode
-        low, high = (ACTION_LOW, ACTION_HIGH) if control_mode == "ee" else self.robot.joint_action_bounds
+        low, high = (ACTION_LOW, ACTION_HIGH) if control_mode is ControlMode.EE else self.robot.joint_action_bounds
         self.action_space = spaces.Box(low, high, dtype=np.float32)
         self._cameras = None
         self._q_command = self.robot.home.copy()
@@ -100,7 +98,7 @@ class XArmHandEnv(MujocoEnv):
 
     def step(self, action):
         action = self.robot.check_action(action, self.action_space.low, self.action_space.high)
-        if self.control_mode == "ee":
+        if self.control_mode is ControlMode.EE:
             self._q_command = self.robot.solve_ik(self._q_command, action[:3], rotation_from_6d(action[3:9]))
         else:
             self._q_command = action[:7].copy()
@@ -134,9 +132,9 @@ class XArmHandEnv(MujocoEnv):
             self._cameras.update_scene(self.data, camera=name)
             pixels[name] = self._cameras.render().copy()
         observation = {"pixels": pixels, "agent_pos": self.robot.state(self.data)}
-        if self.obs_type == "pixels_agent_pos_env_state":
+        if self.obs_type is ObsType.PIXELS_AGENT_POS_ENV_STATE:
             observation["environment_state"] = self.task.environment_state(self.model, self.data)
-        elif self.obs_type == "pixels_agent_pos_objects":
+        elif self.obs_type is ObsType.PIXELS_AGENT_POS_OBJECTS:
             objects = self.task.environment_state(self.model, self.data)
             observation["agent_pos"] = np.concatenate([observation["agent_pos"], objects]).astype(np.float32)
         return observation

@@ -8,7 +8,9 @@ a deterministic function of the seed.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -357,14 +359,44 @@ def make_expert(env) -> WaypointExpert:
     return EXPERTS[task](env)
 
 
-def run_expert(env, seed: int, expert: WaypointExpert | None = None) -> tuple[bool, int]:
-    """One expert episode; returns (success, steps)."""
-    env.reset(seed=seed)
+class ExpertStep(NamedTuple):
+    """One env step of an expert episode: the ``observation`` the expert acted from, its clean ``action``, and what
+    ``env.step`` returned for the action executed."""
+
+    observation: dict
+    action: np.ndarray
+    reward: float
+    terminated: bool
+    truncated: bool
+    info: dict
+
+
+def expert_rollout(
+    env, seed: int, expert: WaypointExpert | None = None, action_noise: float = 0.0
+) -> Iterator[ExpertStep]:
+    """One expert episode from ``env.reset(seed=seed)``, an :class:`ExpertStep` per env step, until the episode
+    terminates or truncates or the task's step limit runs out.
+
+    ``action_noise`` σ > 0 executes :func:`noisy_execution` of each action (DART), with noise drawn from the seed
+    alone; the yielded action stays the expert's clean one. ``expert``: the task's own (:func:`make_expert`) unless
+    given; it plans after the reset."""
+    observation, _ = env.reset(seed=seed)
     expert = make_expert(env) if expert is None else expert  # not `or`: an unplanned expert has len 0
     expert.reset()
-    limit = env.unwrapped.task.max_steps
-    for step in range(limit):
-        _, _, terminated, truncated, info = env.step(expert.act(step))
+    noise = np.random.default_rng([seed, 0xDA27])  # the episode's noise depends on its seed only
+    for step in range(env.unwrapped.task.max_steps):
+        action = expert.act(step)
+        following, reward, terminated, truncated, info = env.step(noisy_execution(action, noise, action_noise))
+        yield ExpertStep(observation, action, reward, terminated, truncated, info)
         if terminated or truncated:
-            return bool(info["is_success"]), step + 1
-    return bool(env.unwrapped.success()), limit
+            return
+        observation = following
+
+
+def run_expert(env, seed: int, expert: WaypointExpert | None = None) -> tuple[bool, int]:
+    """One expert episode; returns (success, steps)."""
+    steps = 0
+    for steps, step in enumerate(expert_rollout(env, seed, expert), start=1):
+        if step.terminated or step.truncated:
+            return bool(step.info["is_success"]), steps
+    return bool(env.unwrapped.success()), steps

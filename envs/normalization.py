@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .spec import ACTION_DIM, ENV_STATE_DIM
+from .spec import ACTION_DIM, ENV_STATE_DIM, JOINT_ACTION_DIM, STATE_DIM
 
 try:  # LeRobot is a dependency of the distribution, but the envs themselves run without it
     from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
@@ -63,16 +63,22 @@ def embodiment_stats(state_dim: int, action_dim: int = ACTION_DIM) -> dict[str, 
     action (position 3, rot6d 6, closure 6); 13 the joint-space one (joints 7, closure 6).
     """
     proprio = [(_HOME_JOINTS, np.full(7, _JOINT_SCALE)), _closure(), _tcp(), _rot6d()]
-    if state_dim == 22 + ENV_STATE_DIM:
+    if state_dim == STATE_DIM + ENV_STATE_DIM:
         proprio += [_object_slot(), _object_slot(), (np.full(2, 0.5), np.full(2, 0.5))]
-    elif state_dim != 22:
-        raise ValueError(f"no embodiment normalization for a {state_dim}-dim state (the env's are 22 and 38)")
+    elif state_dim != STATE_DIM:
+        raise ValueError(
+            f"no embodiment normalization for a {state_dim}-dim state "
+            f"(the env's are {STATE_DIM} and {STATE_DIM + ENV_STATE_DIM})"
+        )
     if action_dim == ACTION_DIM:
         action = [_tcp(), _rot6d(), _closure()]
-    elif action_dim == 13:
+    elif action_dim == JOINT_ACTION_DIM:
         action = [(_HOME_JOINTS, np.full(7, _JOINT_SCALE)), _closure()]
     else:
-        raise ValueError(f"no embodiment normalization for a {action_dim}-dim action (the env's are 15 and 13)")
+        raise ValueError(
+            f"no embodiment normalization for a {action_dim}-dim action "
+            f"(the env's are {ACTION_DIM} and {JOINT_ACTION_DIM})"
+        )
 
     def stack(parts):
         return {

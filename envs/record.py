@@ -31,8 +31,9 @@ from tqdm.auto import tqdm
 import lerobot_orthoskill_envs
 
 from .env import CAMERAS, state_dim
-from .experts import EXPERTS, make_expert, noisy_execution
+from .experts import EXPERTS, expert_rollout
 from .robot import ACTION_DIM
+from .spec import RECORD_OBS_TYPES, ObsType, choice
 from .tasks import ENV_STATE_DIM, SKILLS, TASKS, WARMUP_TASKS
 
 
@@ -76,8 +77,7 @@ def record_dataset(
         raise ValueError(f"no scripted expert for {missing} yet; tasks with experts: {sorted(EXPERTS)}")
     if root.exists():
         raise FileExistsError(f"{root} already exists; remove it or choose another --root")
-    if obs_type not in ("pixels_agent_pos_env_state", "pixels_agent_pos_objects"):
-        raise ValueError(f"obs_type must be pixels_agent_pos_env_state or pixels_agent_pos_objects, got {obs_type!r}")
+    obs_type = choice(ObsType, obs_type, "obs_type", allowed=RECORD_OBS_TYPES)
     if episodes_per_task <= 0:
         raise ValueError(f"--episodes must be positive, got {episodes_per_task}")
     if not 0.0 <= action_noise < 0.05:
@@ -126,14 +126,9 @@ def record_dataset(
 
 
 def _record_episode(env, dataset, seed: int, action_noise: float = 0.0) -> bool:
-    observation, _ = env.reset(seed=seed)
-    noise = np.random.default_rng([seed, 0xDA27])  # the episode's noise depends on its seed only
-    expert = make_expert(env)
-    expert.reset()
     instruction = env.unwrapped.task.instruction
     success = False
-    for step in range(env.unwrapped.task.max_steps):
-        action = expert.act(step)
+    for observation, action, _, terminated, truncated, info in expert_rollout(env, seed, action_noise=action_noise):
         dataset.add_frame(
             {
                 **{f"observation.images.{c}": observation["pixels"][c] for c in CAMERAS},
@@ -145,10 +140,8 @@ def _record_episode(env, dataset, seed: int, action_noise: float = 0.0) -> bool:
                 "task": instruction,
             }
         )
-        observation, _, terminated, truncated, info = env.step(noisy_execution(action, noise, action_noise))
         if terminated or truncated:
             success = bool(info["is_success"])
-            break
     if success:
         dataset.save_episode()
     else:
@@ -169,8 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-attempts", type=int, default=None)
     parser.add_argument(
         "--obs-type",
-        default="pixels_agent_pos_env_state",
-        choices=["pixels_agent_pos_env_state", "pixels_agent_pos_objects"],
+        default=ObsType.PIXELS_AGENT_POS_ENV_STATE.value,
+        choices=[o.value for o in RECORD_OBS_TYPES],
         help=(
             "pixels_agent_pos_objects: observation.state = proprio + object poses (38), "
             "as the env's obs type of that name"

@@ -38,6 +38,24 @@ class ControlMode(StrEnum):
 
 OBS_TYPES = tuple(o.value for o in ObsType)
 CONTROL_MODES = tuple(c.value for c in ControlMode)
+#: The observation types ``orthoskill-record`` writes: every dataset carries ``observation.environment_state``.
+RECORD_OBS_TYPES = (ObsType.PIXELS_AGENT_POS_ENV_STATE, ObsType.PIXELS_AGENT_POS_OBJECTS)
+
+
+def choice[E: StrEnum](enum: type[E], value: str, what: str, allowed: tuple[E, ...] | None = None) -> E:
+    """``value`` as a member of ``enum`` (of ``allowed``, if given), or a ValueError that names ``what`` and the
+    allowed values (as :func:`lerobot_orthoskill.options.choice`, which the envs do not import)."""
+    members = tuple(enum) if allowed is None else allowed
+    try:
+        member = enum(value)
+    except ValueError:
+        member = None
+    if member not in members:
+        names = [f"'{m.value}'" for m in members]
+        listing = f"{', '.join(names[:-1])} or {names[-1]}" if len(names) > 1 else names[0]
+        raise ValueError(f"{what} must be one of {listing}, got {value!r}") from None
+    return member
+
 
 #: Episode limit (env steps at 10 Hz) of every bundled task: the four skills, then the warm-ups.
 EPISODE_LIMITS: dict[str, int] = {
@@ -70,16 +88,24 @@ TASK_NAMES = tuple(EPISODE_LIMITS)
 
 def state_dim(obs_type: str) -> int:
     """Size of ``agent_pos`` (``observation.state``) for an observation type."""
-    return STATE_DIM + ENV_STATE_DIM if ObsType(obs_type) is ObsType.PIXELS_AGENT_POS_OBJECTS else STATE_DIM
+    objects = choice(ObsType, obs_type, "obs_type") is ObsType.PIXELS_AGENT_POS_OBJECTS
+    return STATE_DIM + ENV_STATE_DIM if objects else STATE_DIM
 
 
 def action_dim(control_mode: str) -> int:
     """Size of the action for a control mode."""
-    return ACTION_DIM if ControlMode(control_mode) is ControlMode.EE else JOINT_ACTION_DIM
+    return ACTION_DIM if choice(ControlMode, control_mode, "control_mode") is ControlMode.EE else JOINT_ACTION_DIM
 
 
-def check_task(name: str) -> str:
-    """``name`` if it is a bundled task, else a ValueError that lists them."""
+def check_task(name: str, what: str = "task") -> str:
+    """``name`` if it is a bundled task, else a ValueError that names ``what`` and lists the tasks."""
     if name not in EPISODE_LIMITS:
-        raise ValueError(f"unknown task {name!r}; the bundled tasks are {sorted(EPISODE_LIMITS)}")
+        raise ValueError(f"{what}={name!r} is not a bundled task; choose one of {sorted(EPISODE_LIMITS)}")
     return name
+
+
+def check_spread(spread: float, what: str = "spread") -> float:
+    """``spread`` if it is in [0, 1] (the share of each initial-state range used), else a ValueError."""
+    if not 0.0 <= spread <= 1.0:
+        raise ValueError(f"{what} must be in [0, 1] (the share of each initial-state range used), got {spread}")
+    return spread

@@ -16,7 +16,15 @@ import mujoco
 import numpy as np
 
 from .robot import quat_to_matrix
-from .spec import ENV_STATE_DIM, EPISODE_LIMITS, INSTRUCTIONS, SKILLS, WARMUP_TASKS, check_task  # noqa: F401 (re-exported)
+from .spec import (  # noqa: F401 (re-exported)
+    ENV_STATE_DIM,
+    EPISODE_LIMITS,
+    INSTRUCTIONS,
+    SKILLS,
+    WARMUP_TASKS,
+    check_spread,
+    check_task,
+)
 
 SCENES = Path(__file__).parent / "assets" / "scenes"
 
@@ -290,7 +298,4 @@ if set(TASKS) != set(EPISODE_LIMITS):  # the env ids are registered from spec.py
 
 
 def make_task(name: str, spread: float = 1.0) -> Task:
-    check_task(name)
-    if not 0.0 <= spread <= 1.0:
-        raise ValueError(f"spread must be in [0, 1] (the share of each initial-state range used), got {spread}")
-    return TASKS[name](spread=spread)
+    return TASKS[check_task(name)](spread=check_spread(spread))

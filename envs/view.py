@@ -41,24 +41,19 @@ def rollout_frames(task: str, seed: int, image_size: int) -> Iterator[dict]:
     import gymnasium as gym
 
     import lerobot_orthoskill_envs
-    from lerobot_orthoskill_envs.experts import make_expert
+    from lerobot_orthoskill_envs.experts import expert_rollout
 
     env = gym.make(lerobot_orthoskill_envs.gym_id(task), image_size=image_size)
-    observation, _ = env.reset(seed=seed)
-    expert = make_expert(env)
-    expert.reset()
-    for step in range(env.unwrapped.task.max_steps):
-        action = expert.act(step)
-        yield {
-            "images": observation["pixels"],
-            "state": observation["agent_pos"],
-            "action": action,
-            "task": env.unwrapped.task.instruction,
-        }
-        observation, _, terminated, truncated, _ = env.step(action)
-        if terminated or truncated:
-            break
-    env.close()
+    try:
+        for observation, action, *_ in expert_rollout(env, seed):
+            yield {
+                "images": observation["pixels"],
+                "state": observation["agent_pos"],
+                "action": action,
+                "task": env.unwrapped.task.instruction,
+            }
+    finally:
+        env.close()
 
 
 def log_episode(frames: Iterator[dict], recording) -> int:

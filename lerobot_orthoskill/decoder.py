@@ -76,11 +76,15 @@ def routing_energies(features: Tensor, bases: Tensor) -> Tensor:
     ``features``: ``(B, d)`` or ``(B, T, d)``; ``bases``: ``(K, d, n)`` (zero columns add nothing).
     """
     num_experts, dim, n = bases.shape
-    x = features.to(torch.float32)
-    if x.ndim == 2:
-        x = x.unsqueeze(1)
-    projections = x @ bases.permute(1, 0, 2).reshape(dim, num_experts * n)  # (B, T, K·n), one matmul
-    return projections.view(*x.shape[:2], num_experts, n).square().sum(dim=(-1, 1))
+    return _energies(features, bases.to(torch.float32).permute(1, 0, 2).reshape(dim, num_experts * n), n)
+
+
+def _energies(features: Tensor, side_by_side: Tensor, n_basis: int) -> Tensor:
+    """``Σ_t ‖x_t U_i‖²`` → ``(B, K)`` from the bases side by side, ``(d, K·n)``: one matmul for every expert.
+    ``features``: ``(B, d)`` (one token) or ``(B, T, d)``."""
+    batch = features.shape[0]
+    projections = features.reshape(batch, -1, side_by_side.shape[0]).to(torch.float32) @ side_by_side
+    return projections.view(batch, projections.shape[1], -1, n_basis).square().sum(dim=(1, 3))
 
 
 def route(features: Tensor, bases: Tensor) -> Tensor:
@@ -310,9 +314,7 @@ class FeatureAwareMoEDecoder(nn.Module):
             if self.feature_source == "external":
                 self._context_decision = decision
             return decision
-        # one matmul against all bound bases side by side: (B, T, d) @ (d, K·n); (B, d) is a chunk of T = 1
-        projections = features.reshape(batch, -1, self.in_features).to(torch.float32) @ flat
-        energies = projections.view(batch, -1, bound.numel(), self.n_basis).square().sum(dim=(1, 3))
+        energies = _energies(features, flat, self.n_basis)  # against the bound bases only
         winners = energies.argmax(dim=-1)
         # with every expert bound (the usual case) the argmax already is the expert index: skip the gather
         return RoutingDecision(winners if every_expert_bound else bound[winners], energies, forced=False)
@@ -320,7 +322,7 @@ class FeatureAwareMoEDecoder(nn.Module):
     def _select_traceable(self, features: Tensor) -> RoutingDecision:
         """The router without data-dependent shapes or host syncs, for ``torch.compile(fullgraph=True)``: every
         expert's basis in the matmul, unbound ones masked out of the argmax (same choice as the eager path)."""
-        num_experts, batch = self.num_experts, features.shape[0]
+        num_experts = self.num_experts
         if self.rule == "affine":
             terms = affine_terms(self.routing_means, self.routing_affine_bases)
             scores = affine_scores_from_terms(self._routing_features(features), terms)
@@ -329,9 +331,7 @@ class FeatureAwareMoEDecoder(nn.Module):
         flat = (
             self.routing_bases.to(torch.float32).permute(1, 0, 2).reshape(self.in_features, num_experts * self.n_basis)
         )
-        projections = features.reshape(batch, -1, self.in_features).to(torch.float32) @ flat
-        energies = projections.view(batch, -1, num_experts, self.n_basis).square().sum(dim=(1, 3))
-        energies = energies.masked_fill(~self.has_routing_basis, float("-inf"))
+        energies = _energies(features, flat, self.n_basis).masked_fill(~self.has_routing_basis, float("-inf"))
         return RoutingDecision(energies.argmax(dim=-1), energies, forced=False)
 
     def _routing_features(self, features: Tensor) -> Tensor:

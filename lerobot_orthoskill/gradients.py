@@ -57,6 +57,30 @@ def _num_batches(batches: Iterable, max_batches: int | None, fraction: float | N
     return limit
 
 
+def gradient_batches(
+    size: int, batch_size: int, seed: int, *, max_batches: int | None = None, fraction: float | None = None
+) -> list[list[int]]:
+    """Which frames each gradient batch reads: a permutation of ``range(size)`` seeded with ``seed``, cut into full
+    batches of ``batch_size`` (the last partial one dropped), at most ``max_batches`` of them or
+    ``ceil(fraction · available)``. The one selection behind every pass over a skill's data: the policy's G′ and
+    G_k, and the benchmark's EWC Fisher."""
+    if size <= 0:
+        raise ValueError("a gradient pass needs at least one frame")
+    batch_size = max(1, min(batch_size, size))
+    available = size // batch_size
+    count = available
+    if fraction is not None:
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"data fraction must be in (0, 1], got {fraction}")
+        count = min(count, max(1, math.ceil(fraction * available)))
+    if max_batches is not None:
+        if max_batches <= 0:
+            raise ValueError(f"max_batches must be positive, got {max_batches}")
+        count = min(count, max_batches)
+    order = torch.randperm(size, generator=torch.Generator().manual_seed(seed)).tolist()
+    return [order[i * batch_size : (i + 1) * batch_size] for i in range(count)]
+
+
 def accumulate_gradients(
     model: nn.Module,
     params: Mapping[str, nn.Parameter],

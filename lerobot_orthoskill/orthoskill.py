@@ -260,7 +260,7 @@ class OrthoSkillAdapter:
         inits = self.lora_inits(gradients) if lora_inits is None else lora_inits
         self.install_adapters(inits)
         index = self.decoder.add_expert() if self.decoder_experts else None
-        self.activate_stage(name, index)
+        self.reopen_skill(name, index)
 
     def install_adapters(self, lora_inits: Mapping[str, Tensor]) -> None:
         """Wrap every adapted layer in an :class:`OrthogonalLoraLinear` with the given ``A`` (frozen)."""
@@ -298,13 +298,13 @@ class OrthoSkillAdapter:
         stage = snapshot.stage
         if stage is None:
             return None
-        self.activate_stage(stage.skill, stage.expert_index)
+        self.reopen_skill(stage.skill, stage.expert_index)
         if keep_stage_open:
             return None
         self.merge_adapters()
         return self.apply_consolidation(stage.consolidation)
 
-    def activate_stage(self, name: str, expert_index: int | None) -> None:
+    def reopen_skill(self, name: str, expert_index: int | None) -> None:
         """Mark skill ``name`` as being learned with decoder expert ``expert_index`` (trainable; None: no expert)."""
         self.decoder.active_expert = expert_index
         for expert in self.decoder.experts:

@@ -42,6 +42,15 @@ STATE_TENSORS = "orthoskill_state.safetensors"
 FORMAT_VERSION = 1
 
 
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()  # read once, at import: os.umask can only be read by setting it
+
+
 class OrthoSkillStateError(ValueError):
     """An OrthoSkill state file is missing, corrupted, or belongs to another model."""
 
@@ -62,6 +71,7 @@ class AtomicFileGroup:
     def path(self, name: str) -> Path:
         fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=self.directory)
         os.close(fd)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; the files are to be shared like any other
         self._pending[self.directory / name] = Path(tmp)
         return Path(tmp)
 
@@ -70,12 +80,15 @@ class AtomicFileGroup:
             handle.write(data)
 
     def commit(self) -> None:
-        for tmp in self._pending.values():
-            with open(tmp, "rb") as handle:
-                os.fsync(handle.fileno())
-        for target, tmp in self._pending.items():
-            os.replace(tmp, target)
-        self._pending.clear()
+        try:
+            for tmp in self._pending.values():
+                with open(tmp, "rb") as handle:
+                    os.fsync(handle.fileno())
+            for target, tmp in list(self._pending.items()):
+                os.replace(tmp, target)
+                del self._pending[target]
+        finally:
+            self.abort()  # whatever could not be renamed (a failed fsync or rename) is not left behind
 
     def abort(self) -> None:
         for tmp in self._pending.values():

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import sys
 from pathlib import Path
@@ -25,13 +26,6 @@ from .checkpoint import MODEL_FILE
 def _shapes(path: Path) -> dict[str, tuple[int, ...]]:
     with safe_open(str(path), framework="pt") as handle:
         return {key: tuple(handle.get_slice(key).get_shape()) for key in handle.keys()}  # noqa: SIM118
-
-
-def _numel(shape: tuple[int, ...]) -> int:
-    n = 1
-    for d in shape:
-        n *= d
-    return n
 
 
 def checkpoint_summary(checkpoint: str | Path) -> dict:
@@ -49,16 +43,16 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     counts = {"base": 0, "experts": 0, "routing": 0, "lora": 0}
     for key, shape in shapes.items():
         if ".experts." in key:
-            counts["experts"] += _numel(shape)
+            counts["experts"] += math.prod(shape)
         elif key.endswith(("routing_bases", "routing_means", "routing_affine_bases")):
-            counts["routing"] += _numel(shape)
+            counts["routing"] += math.prod(shape)
         elif key.endswith(("has_routing_basis", "has_routing_stats")):
             continue
         elif ".lora_" in key:
-            counts["lora"] += _numel(shape)
+            counts["lora"] += math.prod(shape)
         else:
-            counts["base"] += _numel(shape)
-    bases = sum(_numel(t.shape) for k, t in saved.tensors.items() if k.startswith("subspace/"))
+            counts["base"] += math.prod(shape)
+    bases = sum(math.prod(t.shape) for k, t in saved.tensors.items() if k.startswith("subspace/"))
     skills = [dict(r, status="learned") for r in meta["skills"]]
     if saved.stage:
         skills.append(

@@ -38,10 +38,8 @@ from typing import Any
 
 import torch
 from lerobot.configs import PreTrainedConfig
-from lerobot.configs.types import FeatureType
 from lerobot.policies.factory import get_policy_class
 from lerobot.policies.pretrained import PreTrainedPolicy, T
-from lerobot.utils.feature_utils import dataset_to_policy_features
 from torch import Tensor
 
 from lerobot_orthoskill import OrthoSkillAdapter, SubspaceCapacityWarning, distributed
@@ -52,7 +50,13 @@ from lerobot_orthoskill.state import AdapterState
 from . import checkpoint
 from .configuration_orthoskill import DecoderMode, OrthoSkillConfig, Routing
 from .role_maps import resolve_roles
-from .stage import StageData, dataset_identity, require_non_empty
+from .stage import (
+    GradientPassData,
+    check_dataset_fits,
+    dataset_identity,
+    require_non_empty,
+    warn_about_normalization,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -61,11 +65,11 @@ SKILL_INDEX_KEY = "skill_index"
 
 
 @dataclass
-class _Stage:
-    """The skill this run is learning."""
+class StageProgress:
+    """The stage this run is (one ``lerobot-train`` run learning one skill): its skill, data, steps and costs."""
 
     skill: str
-    data: StageData | None
+    data: GradientPassData | None
     steps: int = 0
     # Wall seconds of this run's bookkeeping (gradient passes, SVDs) and of its training loop, recorded in the
     # skill's metadata so the cost of the method is visible per checkpoint (benchmarks/perf/bookkeeping.py reads it).
@@ -124,7 +128,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             routing_probe=config.routing_probe,
         )
         self.base.requires_grad_(False)
-        self._stage: _Stage | None = None
+        self._stage: StageProgress | None = None
         self._version = 0  # bumped by every optimizer step (update()); keys the consolidation cache
         self._consolidation: tuple[int, Consolidation] | None = None
         self.to(config.device)
@@ -224,7 +228,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             )
         require_non_empty(dataset_meta)
         learned = saved.skill_names if saved is not None else []
-        self._check_dataset_fits(dataset_meta, has_skills=bool(learned))
+        check_dataset_fits(dataset_meta, self._saved_features, self.adapter.decoder.out_features, bool(learned))
         open_stage = saved.stage if saved is not None else None
         if resume:
             if open_stage is None or open_stage.skill != skill:
@@ -235,7 +239,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                     "--policy.path=<checkpoint> (without --resume)"
                 )
             self.adapter.restore(saved, keep_stage_open=True)
-            self._stage = _Stage(skill, StageData(config, dataset_meta), steps=open_stage.steps)
+            self._stage = StageProgress(skill, GradientPassData(config, dataset_meta), steps=open_stage.steps)
             logger.info("resuming skill %r at stage step %d (A kept, no pre-skill pass)", skill, self._stage.steps)
             return
         if skill in learned and not config.overwrite_skill:
@@ -244,16 +248,16 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                 f"--policy.skill for this dataset, continue that skill's run with --resume=true, or pass "
                 "--policy.overwrite_skill=true to learn it again as a new expert"
             )
-        data = StageData(config, dataset_meta)
+        data = GradientPassData(config, dataset_meta)
         if learned:
-            self._warn_about_normalization()
+            warn_about_normalization(self.config)
         if saved is not None:
             self.adapter.restore(saved, keep_stage_open=False)
         if skill in learned:
             self._retire_skill(skill)
         self._begin_skill(skill, data)
 
-    def _begin_skill(self, skill: str, data: StageData) -> None:
+    def _begin_skill(self, skill: str, data: GradientPassData) -> None:
         logger.info("skill %r: pre-skill gradient pass over %s", skill, data.meta.repo_id)
         started = time.perf_counter()
         gradients = self._gradient_pass("pre", data, shard=True)
@@ -262,7 +266,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         device = next(self.base.parameters()).device
         self.adapter.begin_skill(skill, lora_inits={k: v.to(device) for k, v in inits.items()})
         self.adapter.decoder.to(device)
-        self._stage = _Stage(skill, data)
+        self._stage = StageProgress(skill, data)
         self._stage.add_time("pre_gradient_pass", passed - started)
         self._stage.add_time("pre_svd", time.perf_counter() - passed)
         self._consolidation = None
@@ -278,7 +282,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                     "skill %r is learned again; the old one is kept as %r, out of routing", skill, record.name
                 )
 
-    def _gradient_pass(self, phase: str, data: StageData, *, shard: bool) -> dict[str, Tensor]:
+    def _gradient_pass(self, phase: str, data: GradientPassData, *, shard: bool) -> dict[str, Tensor]:
         devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
         with torch.random.fork_rng(devices=devices):  # flow-matching noise here must not shift training's RNG
             torch.manual_seed(self.config.grad_seed)
@@ -328,46 +332,6 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                 )
         self._consolidation = (self._version, result)
         return result
-
-    def _warn_about_normalization(self) -> None:
-        from lerobot.configs.types import NormalizationMode
-
-        modes = {k: v for k, v in self.config.normalization_mapping.items() if v is not NormalizationMode.IDENTITY}
-        if modes:
-            warnings.warn(
-                f"the {self.config.base.type} base normalizes {sorted(modes)} with dataset statistics, and "
-                "lerobot-train replaces the checkpoint's statistics with this dataset's when a new stage starts: "
-                "earlier skills then see differently scaled inputs/actions. Keep one set of statistics for all "
-                "skills (e.g. pass the first stage's stats, or use a base with IDENTITY normalization such as xvla)",
-                stacklevel=2,
-            )
-
-    def _check_dataset_fits(self, meta: Any, has_skills: bool) -> None:
-        """A continual stage keeps the robot's I/O: same action and state shapes as earlier skills."""
-        features = dataset_to_policy_features(meta.features)
-        problems = []
-        decoder_out = self.adapter.decoder.out_features
-        for key, feature in features.items():
-            if feature.type is FeatureType.ACTION and feature.shape and feature.shape[-1] > decoder_out:
-                problems.append(f"{key} has {feature.shape[-1]} dims but the base's decoder outputs {decoder_out}")
-        if has_skills:
-            for key, saved in self._saved_features.items():
-                if saved.type not in (FeatureType.ACTION, FeatureType.STATE):
-                    continue
-                if key not in features:
-                    problems.append(f"{key} {tuple(saved.shape)} is missing from the dataset")
-                elif tuple(features[key].shape) != tuple(saved.shape):
-                    problems.append(
-                        f"{key} is {tuple(features[key].shape)} in the dataset but {tuple(saved.shape)} in the "
-                        "checkpoint"
-                    )
-        if problems:
-            raise ValueError(
-                f"dataset {meta.repo_id!r} does not fit this policy: "
-                + "; ".join(problems)
-                + ". Every skill of one orthoskill policy must share the robot's action and state spaces; record the "
-                "dataset with the same features (or use --rename_map for differently named keys)"
-            )
 
     # ------------------------------------------------------------------ LeRobot policy API
     def update(self) -> None:

@@ -1,4 +1,5 @@
-"""The data side of one continual stage: the skill's own dataset, read for the gradient passes.
+"""The data side of one continual stage (one ``lerobot-train`` run, one skill): the skill's own dataset, as the
+gradient passes read it (:class:`GradientPassData`), and the checks a stage's dataset must pass.
 
 Replay-free by construction: a stage only ever sees the dataset ``lerobot-train`` was given
 (``make_policy`` hands its metadata to the policy); nothing of earlier skills' data is stored or read.
@@ -20,16 +21,19 @@ was measured on, starting the workers cost more than they saved (benchmarks/perf
 
 from __future__ import annotations
 
-import math
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from lerobot_orthoskill import distributed
+from lerobot_orthoskill.gradients import gradient_batches
 
 from .configuration_orthoskill import OrthoSkillConfig
 from .processor_orthoskill import make_training_preprocessor
@@ -56,8 +60,48 @@ def require_non_empty(meta: Any) -> None:
         )
 
 
+def check_dataset_fits(meta: Any, saved_features: dict[str, Any], decoder_out: int, has_skills: bool) -> None:
+    """A continual stage keeps the robot's I/O: actions fit the base's decoder and, once skills are learned, the
+    action and state shapes are the checkpoint's (``saved_features``)."""
+    features = dataset_to_policy_features(meta.features)
+    problems = []
+    for key, feature in features.items():
+        if feature.type is FeatureType.ACTION and feature.shape and feature.shape[-1] > decoder_out:
+            problems.append(f"{key} has {feature.shape[-1]} dims but the base's decoder outputs {decoder_out}")
+    if has_skills:
+        for key, saved in saved_features.items():
+            if saved.type not in (FeatureType.ACTION, FeatureType.STATE):
+                continue
+            if key not in features:
+                problems.append(f"{key} {tuple(saved.shape)} is missing from the dataset")
+            elif tuple(features[key].shape) != tuple(saved.shape):
+                problems.append(
+                    f"{key} is {tuple(features[key].shape)} in the dataset but {tuple(saved.shape)} in the checkpoint"
+                )
+    if problems:
+        raise ValueError(
+            f"dataset {meta.repo_id!r} does not fit this policy: "
+            + "; ".join(problems)
+            + ". Every skill of one orthoskill policy must share the robot's action and state spaces; record the "
+            "dataset with the same features (or use --rename_map for differently named keys)"
+        )
+
+
+def warn_about_normalization(config: OrthoSkillConfig) -> None:
+    """A later stage of a base that normalizes with dataset statistics sees them replaced by its own dataset's."""
+    modes = {k: v for k, v in config.normalization_mapping.items() if v is not NormalizationMode.IDENTITY}
+    if modes:
+        warnings.warn(
+            f"the {config.base.type} base normalizes {sorted(modes)} with dataset statistics, and "
+            "lerobot-train replaces the checkpoint's statistics with this dataset's when a new stage starts: "
+            "earlier skills then see differently scaled inputs/actions. Keep one set of statistics for all "
+            "skills (e.g. pass the first stage's stats, or use a base with IDENTITY normalization such as xvla)",
+            stacklevel=3,
+        )
+
+
 @dataclass
-class StageData:
+class GradientPassData:
     """Lazy access to a stage's dataset and preprocessor for the gradient passes."""
 
     config: OrthoSkillConfig
@@ -95,16 +139,13 @@ class StageData:
 
     def batch_indices(self) -> list[list[int]]:
         """The frames of every gradient batch (deterministic from ``grad_seed``)."""
-        size = len(self.dataset)
-        batch_size = max(1, min(self.config.grad_batch_size, size))
-        available = size // batch_size
-        count = available
-        if self.config.grad_data_fraction is not None:
-            count = min(count, max(1, math.ceil(self.config.grad_data_fraction * available)))
-        if self.config.grad_max_batches is not None:
-            count = min(count, self.config.grad_max_batches)
-        order = torch.randperm(size, generator=torch.Generator().manual_seed(self.config.grad_seed)).tolist()
-        return [order[i * batch_size : (i + 1) * batch_size] for i in range(count)]
+        return gradient_batches(
+            len(self.dataset),
+            self.config.grad_batch_size,
+            self.config.grad_seed,
+            max_batches=self.config.grad_max_batches,
+            fraction=self.config.grad_data_fraction,
+        )
 
     def read(self, numbered: list[tuple[int, list[int]]]) -> Iterator[tuple[int, dict[str, Any]]]:
         """``(number, collated batch)`` for each ``(number, frames)``, in order: from the cache, else read —
@@ -158,7 +199,7 @@ class _Batches:
     process count handles it: the pass is a function of data and seed only.
     """
 
-    data: StageData
+    data: GradientPassData
     indices: list[tuple[int, list[int]]]
 
     def __len__(self) -> int:

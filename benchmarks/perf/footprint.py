@@ -15,6 +15,7 @@ what a skill adds does not depend on how long it trained. After each skill the c
 from __future__ import annotations
 
 import argparse
+import math
 import platform
 import tempfile
 from pathlib import Path
@@ -31,11 +32,7 @@ def tensor_floats(path: Path, prefix: str = "") -> int:
         total = 0
         for key in handle.keys():  # noqa: SIM118
             if key.startswith(prefix):
-                shape = handle.get_slice(key).get_shape()
-                n = 1
-                for d in shape:
-                    n *= d
-                total += n
+                total += math.prod(handle.get_slice(key).get_shape())
         return total
 
 

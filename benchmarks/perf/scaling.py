@@ -33,7 +33,7 @@ def worker(base: Path, data: Path, out: Path, batches: int, repeats: int) -> Non
 
     from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
     from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-    from lerobot_policy_orthoskill.stage import StageData
+    from lerobot_policy_orthoskill.stage import GradientPassData
 
     dist.init_process_group("gloo")
     rank, world = dist.get_rank(), dist.get_world_size()
@@ -41,7 +41,7 @@ def worker(base: Path, data: Path, out: Path, batches: int, repeats: int) -> Non
     # grad_cache_mb=0: every pass reads its frames, as the pre-skill pass does
     config = OrthoSkillConfig(base_path=str(base), lora_rank=8, grad_max_batches=batches, grad_cache_mb=0, device="cpu")
     policy = OrthoSkillPolicy(config)
-    stage = StageData(policy.config, meta)
+    stage = GradientPassData(policy.config, meta)
     policy._gradient_pass("pre", stage, shard=True)  # warm-up: dataset open, first-call allocations
     seconds = []
     for _ in range(repeats):

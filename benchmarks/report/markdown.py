@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-import json
 import math
 import platform
 from pathlib import Path
 from typing import Any
 
+from lerobot_orthoskill_envs.spec import ObsType
+
+from ..common import atomic_write_text, dump_json
 from ..config import BenchConfig
 from ..methods import ABLATION_CELLS, METHODS
 from .plots import plot_all
@@ -55,7 +57,7 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
         f"Observation: both cameras at {cfg.image_size}×{cfg.image_size} + "
         + (
             "proprio with the object poses appended (`pixels_agent_pos_objects`)"
-            if cfg.obs_type == "pixels_agent_pos_objects"
+            if cfg.obs_type is ObsType.PIXELS_AGENT_POS_OBJECTS
             else "proprio (`pixels_agent_pos`)"
         )
         + f". Base: a {extras.get('base_parameters', '?'):,}-parameter LeRobot X-VLA "
@@ -206,13 +208,7 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
         ]
     lines += ["## Reading this report", "", *extras.get("notes", []), ""]
     report = out / "report.md"
-    tmp = report.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(lines))
-    tmp.replace(report)
-    results = out / "results.json"
-    results.write_text(
-        json.dumps(
-            {"config": cfg.to_dict(), "summary": summary, "extras": extras, "raw": result}, indent=2, default=float
-        )
-    )
+    atomic_write_text(report, "\n".join(lines))
+    payload = {"config": cfg.to_dict(), "summary": summary, "extras": extras, "raw": result}
+    dump_json(out / "results.json", payload, default=float)
     return report

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import fcntl
+import io
 import os
 import platform
 import time
@@ -30,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from orthoskill_bench.common import write_json
+from orthoskill_bench.common import atomic_write_bytes, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 SKILLS = ("flip", "pick", "push", "press")
@@ -116,10 +117,9 @@ def record(
         "action": np.array(actions, np.float32),
         "episode": np.array(index),
     }
-    workdir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".partial.npz")
-    np.savez(tmp, **arrays)
-    tmp.replace(path)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
     return arrays
 
 

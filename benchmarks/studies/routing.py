@@ -190,7 +190,7 @@ def extra_datasets(workdir: Path, cfg) -> dict[str, dict[str, tuple[str, Path]]]
                     image_size=cfg.image_size,
                     seed=seed,
                     progress=False,
-                    obs_type=cfg.obs_type,
+                    obs_type=cfg.recorded_obs_type,
                 )
             paths[split] = (repo_id, root)
         out[task] = paths
@@ -331,7 +331,7 @@ def real(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sizes", nargs="*", default=["tiny", "mid"], choices=["tiny", "mid"])
+    parser.add_argument("--sizes", nargs="*", default=list(SIZES), choices=list(SIZES))
     parser.add_argument("--workdir", type=Path, default=REPO / "outputs" / "orthoskill-bench")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "routing.json")
     parser.add_argument("--train-frames", type=int, default=128)

@@ -247,3 +247,44 @@ def test_wilson_intervals_and_separated_pairs():
         "c": {"final_sr_ci": {"ci95": [0.3, 0.7]}},
     }
     assert separated_pairs(methods) == [("a", "b")]
+
+
+def test_obs_type_is_an_enum_checked_once_and_keys_the_caches_as_a_string_did():
+    import draccus
+
+    from lerobot_orthoskill_envs.spec import ObsType
+    from orthoskill_bench.config import config_hash, data_key, warmup_data_key
+
+    with draccus.config_type("yaml"):
+        cfg = draccus.parse(BenchConfig, args=["--obs_type=pixels_agent_pos"])
+    assert cfg.obs_type is ObsType.PIXELS_AGENT_POS and cfg.recorded_obs_type is ObsType.PIXELS_AGENT_POS_ENV_STATE
+    assert BenchConfig(obs_type="pixels_agent_pos").obs_type is ObsType.PIXELS_AGENT_POS  # from Python too
+    assert BenchConfig().recorded_obs_type is ObsType.PIXELS_AGENT_POS_OBJECTS
+    assert json.dumps(cfg.to_dict()["obs_type"]) == '"pixels_agent_pos"'
+    with pytest.raises(ValueError, match="--obs_type"):
+        BenchConfig(obs_type="pixels_agent_pos_env_state")  # an env observation, but not one a run can use
+    with pytest.raises(SystemExit), draccus.config_type("yaml"):  # argparse: "invalid choice ... (choose from ...)"
+        draccus.parse(BenchConfig, args=["--obs_type=bogus"])
+    # the hashes of the settings name the cached demos: the same as when obs_type was a str
+    smoke = BenchConfig(preset="smoke")
+    assert (config_hash(data_key(smoke)), config_hash(warmup_data_key(smoke))) == ("186290dc5815", "c0ae7cbafc19")
+
+
+def test_atomic_writes_leave_the_previous_file_and_no_temporaries_on_error(tmp_path, monkeypatch):
+    from lerobot_orthoskill.state import AtomicFileGroup
+    from orthoskill_bench.common import atomic_write_text, dump_json
+
+    target = tmp_path / "sub" / "result.json"
+    dump_json(target, {"x": np.float32(0.5)}, default=float)
+    assert target.read_text() == json.dumps({"x": 0.5}, indent=2)
+
+    def half_written(self, name: str, data: bytes) -> None:
+        with open(self.path(name), "wb") as handle:
+            handle.write(data[:1])
+        raise OSError("disk full")
+
+    monkeypatch.setattr(AtomicFileGroup, "write_bytes", half_written)
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write_text(target, "new")
+    assert target.read_text() == json.dumps({"x": 0.5}, indent=2)
+    assert [p.name for p in target.parent.iterdir()] == ["result.json"]

@@ -76,3 +76,17 @@ def test_a_stale_training_gradient_neither_leaks_in_nor_gets_lost():
     again = accumulate_gradients(model, {"w": model.weight}, batches, loss, progress=False)["w"]
     torch.testing.assert_close(again, clean)
     assert torch.equal(model.weight.grad, stale)
+
+
+def test_gradient_batches_are_full_seeded_and_capped():
+    from lerobot_orthoskill.gradients import gradient_batches
+
+    batches = gradient_batches(50, 8, seed=3)
+    assert len(batches) == 6 and all(len(b) == 8 for b in batches)  # the partial last batch is dropped
+    assert len({i for b in batches for i in b}) == 48 and all(0 <= i < 50 for b in batches for i in b)
+    assert batches == gradient_batches(50, 8, seed=3) and batches != gradient_batches(50, 8, seed=4)
+    assert gradient_batches(50, 8, seed=3, max_batches=2) == batches[:2]
+    assert len(gradient_batches(50, 8, seed=3, fraction=0.25)) == 2  # ceil(0.25 · 6)
+    assert gradient_batches(5, 8, seed=0) == [gradient_batches(5, 5, seed=0)[0]]  # a batch is at most the data
+    with pytest.raises(ValueError, match="fraction"):
+        gradient_batches(50, 8, seed=0, fraction=0.0)

@@ -324,3 +324,54 @@ def test_spread_narrows_the_initial_layouts_about_their_centres():
     with pytest.raises(ValueError, match=r"too narrow for 'pick'.*spread >= 0\.\d\d"):
         tight.reset(seed=0)
     tight.close()
+
+
+def test_expert_rollout_is_the_one_loop_behind_run_expert():
+    """Each step carries the observation the expert acted from and its action; run_expert counts the same steps."""
+    from lerobot_orthoskill_envs.experts import expert_rollout
+
+    env = make("reach", obs_type="pixels_agent_pos_env_state")
+    first, _ = env.reset(seed=2)
+    expert = make_expert(env)
+    expert.reset()
+    planned = [expert.act(step) for step in range(len(expert))]
+    steps = list(expert_rollout(env, 2))
+    assert np.array_equal(steps[0].observation["agent_pos"], first["agent_pos"])
+    assert all(np.array_equal(s.action, a) for s, a in zip(steps, planned, strict=False))
+    assert steps[-1].terminated and steps[-1].info["is_success"] and steps[-1].reward == 1.0
+    assert not any(s.terminated or s.truncated for s in steps[:-1])
+    observation, action, *_ = steps[1]  # a tuple too
+    assert np.array_equal(action, planned[1]) and observation is steps[1].observation
+    assert run_expert(env, 2) == (True, len(steps))
+    noisy = list(expert_rollout(env, 2, action_noise=0.01))
+    assert np.array_equal(noisy[0].action, steps[0].action)  # labels stay clean; the executed pose moves
+    assert not np.array_equal(noisy[1].observation["agent_pos"], steps[1].observation["agent_pos"])
+    env.close()
+
+
+def test_options_are_checked_once_with_the_allowed_values():
+    from lerobot_orthoskill_envs.configs import OrthoSkillEnv
+    from lerobot_orthoskill_envs.env import XArmHandEnv
+    from lerobot_orthoskill_envs.spec import ControlMode, ObsType, action_dim, state_dim
+    from lerobot_orthoskill_envs.tasks import make_task
+
+    listing = "'pixels_agent_pos', 'pixels_agent_pos_env_state' or 'pixels_agent_pos_objects', got 'pixels'"
+    with pytest.raises(ValueError, match=rf"^obs_type must be one of {listing}$"):
+        XArmHandEnv("reach", obs_type="pixels")
+    with pytest.raises(ValueError, match=r"^control_mode must be one of 'ee' or 'joint', got 'cartesian'$"):
+        XArmHandEnv("reach", control_mode="cartesian")
+    with pytest.raises(ValueError, match=rf"^--env\.obs_type must be one of {listing}$"):
+        OrthoSkillEnv(task="reach", obs_type="pixels")
+    with pytest.raises(ValueError, match=r"^--env\.control_mode must be one of 'ee' or 'joint'"):
+        OrthoSkillEnv(task="reach", control_mode="cartesian")
+    with pytest.raises(ValueError, match=r"^--env\.spread must be in"):
+        OrthoSkillEnv(task="reach", spread=2.0)
+    with pytest.raises(ValueError, match=r"^task='juggle' is not a bundled task"):
+        make_task("juggle")
+    with pytest.raises(ValueError, match="obs_type must be one of"):
+        state_dim("pixels")
+    with pytest.raises(ValueError, match="control_mode must be one of"):
+        action_dim("cartesian")
+    config = OrthoSkillEnv(task="reach", obs_type="pixels_agent_pos_objects", control_mode="joint")
+    assert config.obs_type is ObsType.PIXELS_AGENT_POS_OBJECTS and config.control_mode is ControlMode.JOINT
+    assert config.gym_kwargs["obs_type"] == "pixels_agent_pos_objects"  # a StrEnum is its own string

@@ -114,3 +114,10 @@ def test_view_writes_a_rerun_recording_of_an_episode(recorded, tmp_path, capsys)
     assert f"logged {episode_length} frames" in capsys.readouterr().out
     assert (tmp_path / "press.rrd").stat().st_size > 10_000
     assert view(["--task", "reach", "--image-size", "32", "--out", str(tmp_path / "reach.rrd")]) == 0
+
+
+def test_record_takes_only_the_obs_types_with_an_environment_state(tmp_path):
+    allowed = "'pixels_agent_pos_env_state' or 'pixels_agent_pos_objects'"
+    with pytest.raises(ValueError, match=f"obs_type must be one of {allowed}, got 'pixels_agent_pos'$"):
+        record_dataset(tmp_path / "r", "orthoskill/r", ["reach"], 1, SIZE, progress=False, obs_type="pixels_agent_pos")
+    assert not list(tmp_path.iterdir())

@@ -15,7 +15,7 @@ from safetensors.torch import save_file
 from lerobot_orthoskill.lora import OrthogonalLoraLinear
 from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-from lerobot_policy_orthoskill.stage import StageData
+from lerobot_policy_orthoskill.stage import GradientPassData
 
 
 def main() -> None:
@@ -31,7 +31,7 @@ def main() -> None:
 
     torch.manual_seed(100 + rank)  # ranks differ in RNG, as they may in a real launch; results must not
     plain = OrthoSkillPolicy(config())
-    gradients = plain._gradient_pass("pre", StageData(plain.config, meta), shard=True)
+    gradients = plain._gradient_pass("pre", GradientPassData(plain.config, meta), shard=True)
     policy = OrthoSkillPolicy(config(), dataset_meta=meta)
     tensors = {f"grad/{k}": v.contiguous() for k, v in gradients.items()}
     for name, module in policy.named_modules():

@@ -16,7 +16,7 @@ from train_cli import COMMON, ORTHOSKILL
 
 from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-from lerobot_policy_orthoskill.stage import StageData
+from lerobot_policy_orthoskill.stage import GradientPassData
 from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
 
 HERE = Path(__file__).parent
@@ -58,7 +58,7 @@ def test_two_ranks_sum_gradients_and_share_one_svd(world):
     config = OrthoSkillConfig(base_path=str(world["base"]), lora_rank=4, n_basis=4, grad_max_batches=6, device="cpu")
     single = OrthoSkillPolicy(config)
     meta = LeRobotDatasetMetadata("orthoskill/flip", root=world["data"])
-    reference = single._gradient_pass("pre", StageData(single.config, meta), shard=False)
+    reference = single._gradient_pass("pre", GradientPassData(single.config, meta), shard=False)
     for name, grad in reference.items():
         torch.testing.assert_close(rank0[f"grad/{name}"], grad, rtol=1e-4, atol=1e-7)
     inits = single.adapter.lora_inits(reference)

@@ -16,7 +16,7 @@ from train_cli import ORTHOSKILL, copy_checkpoint_for_resume, dataset_args, last
 
 from lerobot_orthoskill.lora import OrthogonalLoraLinear
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-from lerobot_policy_orthoskill.stage import StageData
+from lerobot_policy_orthoskill.stage import GradientPassData
 from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
 
 STAGE_STEPS = 40
@@ -81,7 +81,7 @@ def _meta(runs, skill):
 
 
 def _batches(policy, runs, skill, n=4):
-    stage = StageData(policy.config, _meta(runs, skill))
+    stage = GradientPassData(policy.config, _meta(runs, skill))
     return list(stage.batches(shard=False))[:n]
 
 

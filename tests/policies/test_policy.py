@@ -118,13 +118,13 @@ def test_frozen_decoder_checkpoints_close_and_continue_without_experts(base_dir,
 def test_gradient_passes_read_only_the_given_episodes(tmp_path, base_dir):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-    from lerobot_policy_orthoskill.stage import StageData
+    from lerobot_policy_orthoskill.stage import GradientPassData
     from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset
 
     write_skill_dataset(tmp_path / "flip", "flip", episodes=3, frames=10)
     meta = LeRobotDatasetMetadata("orthoskill/flip", root=tmp_path / "flip")
-    every = StageData(OrthoSkillConfig(base_path=str(base_dir), device="cpu"), meta)
-    one = StageData(OrthoSkillConfig(base_path=str(base_dir), device="cpu", grad_episodes=[1]), meta)
+    every = GradientPassData(OrthoSkillConfig(base_path=str(base_dir), device="cpu"), meta)
+    one = GradientPassData(OrthoSkillConfig(base_path=str(base_dir), device="cpu", grad_episodes=[1]), meta)
     assert len(every.dataset) == 30 and len(one.dataset) == 10
     assert {int(one.dataset[i]["episode_index"]) for i in range(len(one.dataset))} == {1}
 
@@ -142,9 +142,9 @@ def test_worker_read_and_cached_passes_equal_the_plain_in_process_pass(tmp_path,
     plain = OrthoSkillPolicy(OrthoSkillConfig(**common, grad_num_workers=0, grad_cache_mb=0))
     fast = OrthoSkillPolicy(OrthoSkillConfig(**common, grad_num_workers=2))
     fast.load_state_dict(plain.state_dict())
-    from lerobot_policy_orthoskill.stage import StageData
+    from lerobot_policy_orthoskill.stage import GradientPassData
 
-    plain_data, fast_data = StageData(plain.config, meta), StageData(fast.config, meta)
+    plain_data, fast_data = GradientPassData(plain.config, meta), GradientPassData(fast.config, meta)
     reference = plain._gradient_pass("pre", plain_data, shard=False)
     assert plain_data._read == {}  # grad_cache_mb=0 keeps nothing
     read_by_workers = fast._gradient_pass("pre", fast_data, shard=False)
@@ -176,7 +176,7 @@ def test_gradient_passes_use_the_training_pipeline_with_the_bases_custom_steps(t
     G′, G_k and the router's statistics must see them too, for a first stage and for a stage from a checkpoint."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-    from lerobot_policy_orthoskill.stage import StageData
+    from lerobot_policy_orthoskill.stage import GradientPassData
     from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset
 
     base = write_xvla_base(build_tiny_xvla(tmp_path, state_dim=22), tmp_path / "base", embodiment_normalization=True)
@@ -184,7 +184,7 @@ def test_gradient_passes_use_the_training_pipeline_with_the_bases_custom_steps(t
     meta = LeRobotDatasetMetadata("orthoskill/flip", root=tmp_path / "flip")
     config = OrthoSkillConfig(base_path=str(base), skill="flip", lora_rank=4, grad_max_batches=1, device="cpu")
     training, _ = make_orthoskill_pre_post_processors(config, dataset_stats=meta.stats)
-    steps = [type(s).__name__ for s in StageData(config, meta).preprocessor.steps]
+    steps = [type(s).__name__ for s in GradientPassData(config, meta).preprocessor.steps]
     assert "EmbodimentNormalizerStep" in steps and steps == [type(s).__name__ for s in training.steps]
     # a later stage: the checkpoint's saved pipeline (what lerobot-train --policy.path loads)
     folder = tmp_path / "ckpt"
@@ -196,4 +196,4 @@ def test_gradient_passes_use_the_training_pipeline_with_the_bases_custom_steps(t
     later.base_path = str(
         tmp_path / "moved"
     )  # the base folder is gone: the checkpoint's pipeline still holds the steps
-    assert "EmbodimentNormalizerStep" in [type(s).__name__ for s in StageData(later, meta).preprocessor.steps]
+    assert "EmbodimentNormalizerStep" in [type(s).__name__ for s in GradientPassData(later, meta).preprocessor.steps]
