@@ -62,3 +62,24 @@ def copy_checkpoint_for_resume(source_run: Path, step: str, target_run: Path) ->
     shutil.copytree(source_run / "checkpoints" / step, target_run / "checkpoints" / step)
     (target_run / "checkpoints" / "last").symlink_to(step)
     return target_run / "checkpoints" / step / "pretrained_model" / "train_config.json"
+
+
+def train_two_stages(base: Path, data: Path, out: Path, *steps: str) -> tuple[subprocess.CompletedProcess, ...]:
+    """Stage 1 (flip, from ``base``) and stage 2 (pick, from stage 1's last checkpoint), as a user runs them."""
+    stage1 = run_train(
+        "--policy.type=orthoskill",
+        f"--policy.base_path={base}",
+        "--policy.skill=flip",
+        *ORTHOSKILL,
+        *dataset_args(data, "flip"),
+        f"--output_dir={out / 'flip'}",
+        *steps,
+    )
+    stage2 = run_train(
+        f"--policy.path={last_checkpoint(out / 'flip')}",
+        "--policy.skill=pick",
+        *dataset_args(data, "pick"),
+        f"--output_dir={out / 'pick'}",
+        *steps,
+    )
+    return stage1, stage2

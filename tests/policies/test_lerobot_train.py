@@ -12,7 +12,15 @@ import copy
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-from train_cli import ORTHOSKILL, copy_checkpoint_for_resume, dataset_args, last_checkpoint, run_train, state, weights
+from train_cli import (
+    copy_checkpoint_for_resume,
+    dataset_args,
+    last_checkpoint,
+    run_train,
+    state,
+    train_two_stages,
+    weights,
+)
 
 from lerobot_orthoskill.lora import OrthogonalLoraLinear
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
@@ -31,22 +39,7 @@ def runs(tmp_path_factory):
     data = root / "data"
     out = root / "out"
     steps = [f"--steps={STAGE_STEPS}", f"--save_freq={STAGE_STEPS // 2}"]
-    stage1 = run_train(
-        "--policy.type=orthoskill",
-        f"--policy.base_path={base}",
-        "--policy.skill=flip",
-        *ORTHOSKILL,
-        *dataset_args(data, "flip"),
-        f"--output_dir={out / 'flip'}",
-        *steps,
-    )
-    stage2 = run_train(
-        f"--policy.path={last_checkpoint(out / 'flip')}",
-        "--policy.skill=pick",
-        *dataset_args(data, "pick"),
-        f"--output_dir={out / 'pick'}",
-        *steps,
-    )
+    stage1, stage2 = train_two_stages(base, data, out, *steps)
     half = f"{STAGE_STEPS // 2:06d}"
     resumed = run_train(
         "--resume=true",

@@ -10,7 +10,7 @@ from __future__ import annotations
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-from train_cli import ORTHOSKILL, dataset_args, last_checkpoint, run_train, state, weights
+from train_cli import last_checkpoint, state, train_two_stages, weights
 
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
 from lerobot_policy_orthoskill.stage import GradientPassData
@@ -36,22 +36,7 @@ def runs(tmp_path_factory):
         write_skill_dataset(data / skill, skill, episodes=4, frames=16, state_dim=STATE_DIM, action_dim=ACTION_DIM)
     out = root / "out"
     steps = [f"--steps={STAGE_STEPS}", f"--save_freq={STAGE_STEPS}"]
-    run_train(
-        "--policy.type=orthoskill",
-        f"--policy.base_path={base}",
-        "--policy.skill=flip",
-        *ORTHOSKILL,
-        *dataset_args(data, "flip"),
-        f"--output_dir={out / 'flip'}",
-        *steps,
-    )
-    stage2 = run_train(
-        f"--policy.path={last_checkpoint(out / 'flip')}",
-        "--policy.skill=pick",
-        *dataset_args(data, "pick"),
-        f"--output_dir={out / 'pick'}",
-        *steps,
-    )
+    _, stage2 = train_two_stages(base, data, out, *steps)
     return {"data": data, "out": out, "stage2_log": stage2.stderr}
 
 
