@@ -150,7 +150,9 @@ class OrthoSkillAdapter:
         first adapted layer, in module order), read once per forward pass. Everything before the first adapted
         layer is frozen, so a skill's routing features are the same after any later skill as when its
         statistics were taken: later skills' updates, which reach the decoder's input for old skills' frames
-        too (imperfect protection, states the demos never covered), cannot move them."""
+        too (imperfect protection, states the demos never covered), cannot move them. A probe further in (a role
+        map's ``routing_probe``, e.g. SmolVLA's first text layer, after its adapted vision connector) sees the
+        earlier adapters' updates, which the subspace projection keeps off old skills' features (x·ΔW ≈ 0)."""
         if rank <= 0:
             raise ValueError(f"LoRA rank must be positive, got {rank}")
         too_small = [layer.name for layer in layers if layer.in_features < rank]
@@ -205,6 +207,9 @@ class OrthoSkillAdapter:
                 f"role map {role_map.name!r} selects no linear layer with in/out ≥ {min_dim}: lower the hidden-size "
                 "threshold (min_dim) or fix the role patterns"
             )
+        frozen = kwargs.get("routing_features", RoutingFeatures.DECODER) == RoutingFeatures.FROZEN
+        if frozen and kwargs.get("routing_probe") is None and role_map.routing_probe is not None:
+            kwargs["routing_probe"] = role_map.routing_probe
         return cls(model, layers, role_map.decoder, **kwargs)
 
     # ------------------------------------------------------------------ lifecycle

@@ -43,6 +43,10 @@ class RoleMap:
     name: str = "custom"
     #: Patterns of linear layers never adapted although they sit inside a role (e.g. unused LM heads).
     exclude: tuple[str, ...] = ()
+    #: The layer whose input the frozen router reads when none is asked for (None: the first adapted layer). A base
+    #: whose first adapted layer sees only the images (SmolVLA's vision connector) names one after the instruction's
+    #: tokens join, so that skills sharing a scene are told apart by what they are asked to do.
+    routing_probe: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "vlm", tuple(self.vlm))

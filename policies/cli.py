@@ -28,6 +28,24 @@ def _shapes(path: Path) -> dict[str, tuple[int, ...]]:
         return {key: tuple(handle.get_slice(key).get_shape()) for key in handle.keys()}  # noqa: SIM118
 
 
+#: LeRobot's processor pipelines a deployable checkpoint carries (``make_pre_post_processors`` loads them by name).
+PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
+
+
+def _base_and_processors(checkpoint: Path) -> tuple[dict, dict[str, list[str] | None]]:
+    """The base the checkpoint wraps (``config.json``) and the steps of each LeRobot processor pipeline (None: the
+    file is missing, so LeRobot cannot rebuild the checkpoint's normalization and tokenization from it)."""
+    config_file = checkpoint / "config.json"
+    config = json.loads(config_file.read_text()) if config_file.is_file() else {}
+    base = {"type": (config.get("base_config") or {}).get("type"), "path": config.get("base_path")}
+    processors: dict[str, list[str] | None] = {}
+    for name in PROCESSOR_FILES:
+        file = checkpoint / name
+        steps = json.loads(file.read_text()).get("steps", []) if file.is_file() else None
+        processors[name] = None if steps is None else [s.get("registry_name") or s.get("class") for s in steps]
+    return base, processors
+
+
 def checkpoint_summary(checkpoint: str | Path) -> dict:
     """Everything ``orthoskill info`` prints, as a dict."""
     checkpoint = Path(checkpoint)
@@ -70,8 +88,11 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     # a frozen decoder (--policy.decoder=frozen) adds nothing per skill
     per_skill = d_in * (d_out + n_basis) + (d_route * (1 + routing_rank) if affine else 0)
     per_skill = per_skill if meta["fingerprint"].get("decoder_experts", True) else 0
+    base, processors = _base_and_processors(checkpoint)
     return {
         "checkpoint": str(checkpoint),
+        "base": base,
+        "processors": processors,
         "skills": skills,
         "open_stage": saved.stage["skill"] if saved.stage else None,
         "expert_bank": {
@@ -96,6 +117,12 @@ def _print_info(summary: dict) -> None:
     bank = summary["expert_bank"]
     params = summary["parameters"]
     print(f"checkpoint: {summary['checkpoint']}")
+    print(f"base: {summary['base']['type']} from {summary['base']['path']}")
+    for name, steps in summary["processors"].items():
+        print(
+            f"{name}: "
+            + ("MISSING: LeRobot cannot rebuild this checkpoint's processors" if steps is None else ", ".join(steps))
+        )
     print(f"skills ({len(summary['skills'])}):")
     for record in summary["skills"]:
         data = record.get("metadata", {}).get("dataset") or {}

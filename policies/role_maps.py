@@ -10,7 +10,8 @@ offline and checks the names). Module names are those of ``policy.named_modules(
   ``model.vlm_with_expert.lm_expert`` plus ``model.state_proj``, ``model.action_in_proj``,
   ``model.action_time_mlp_in/out`` → ActionHead; ``model.action_out_proj`` → decoder. The expert is
   narrower than the VLM (``expert_width_multiplier``), so each role is compared to its own hidden size.
-  The VLM's unused ``lm_head`` is excluded.
+  The VLM's unused ``lm_head`` is excluded. The router reads the input of the text model's first query
+  projection: the first adapted layer is the vision connector, which never sees the instruction.
 * **pi0** (``pi0``): ``model.paligemma_with_expert.paligemma`` → VLM; ``...gemma_expert`` plus the
   same four projections → ActionHead; ``model.action_out_proj`` → decoder. Hidden sizes 2048 / 1024.
   Both unused ``lm_head`` layers (hidden → 257152 vocab) are excluded.
@@ -88,6 +89,9 @@ BUILTIN_ROLES: dict[str, BaseRoles] = {
             decoder="model.action_out_proj",
             exclude=("*.lm_head",),
             name="smolvla",
+            # The first adapted layer is the vision connector (images only); layer 0's query reads every prefix
+            # token: images, the instruction and the state.
+            routing_probe="model.vlm_with_expert.vlm.model.text_model.layers.0.self_attn.q_proj",
         ),
         _smolvla_hidden,
     ),

@@ -1,4 +1,7 @@
-"""Run the real ``lerobot-train`` CLI in a subprocess (offline, CPU) for the end-to-end tests."""
+"""Run the real ``lerobot-train`` / ``lerobot-eval`` CLIs in a subprocess (offline, CPU) for the end-to-end tests.
+
+``kind`` names the tiny base (:data:`orthoskill_bench.fixtures.bases.BASES`): pi0 and pi0.5 run through
+``orthoskill_bench.fixtures.tiny_pi_cli``, which only shrinks their hard-coded sizes before LeRobot's own main."""
 
 from __future__ import annotations
 
@@ -6,12 +9,12 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 from safetensors.torch import load_file
 
-LEROBOT_TRAIN = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+from orthoskill_bench.fixtures.bases import lerobot_command
+
 COMMON = [
     "--policy.device=cpu",
     "--policy.push_to_hub=false",
@@ -30,14 +33,22 @@ ORTHOSKILL = [
 ]
 
 
-def run_train(*args: str, check: bool = True, cwd: Path | None = None) -> subprocess.CompletedProcess:
+def run_lerobot(
+    command: str, *args: str, kind: str = "xvla", check: bool = True, cwd: Path | None = None
+) -> subprocess.CompletedProcess:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     result = subprocess.run(
-        [*LEROBOT_TRAIN, *COMMON, *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=600
+        [*lerobot_command(kind, command), *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=600
     )
     if check and result.returncode != 0:
-        raise AssertionError(f"lerobot-train failed ({result.returncode}):\n{result.stderr[-6000:]}")
+        raise AssertionError(f"lerobot-{command} failed ({result.returncode}):\n{result.stderr[-6000:]}")
     return result
+
+
+def run_train(
+    *args: str, kind: str = "xvla", check: bool = True, cwd: Path | None = None
+) -> subprocess.CompletedProcess:
+    return run_lerobot("train", *COMMON, *args, kind=kind, check=check, cwd=cwd)
 
 
 def dataset_args(root: Path, skill: str) -> list[str]:
@@ -64,7 +75,9 @@ def copy_checkpoint_for_resume(source_run: Path, step: str, target_run: Path) ->
     return target_run / "checkpoints" / step / "pretrained_model" / "train_config.json"
 
 
-def train_two_stages(base: Path, data: Path, out: Path, *steps: str) -> tuple[subprocess.CompletedProcess, ...]:
+def train_two_stages(
+    base: Path, data: Path, out: Path, *steps: str, kind: str = "xvla"
+) -> tuple[subprocess.CompletedProcess, ...]:
     """Stage 1 (flip, from ``base``) and stage 2 (pick, from stage 1's last checkpoint), as a user runs them."""
     stage1 = run_train(
         "--policy.type=orthoskill",
@@ -74,6 +87,7 @@ def train_two_stages(base: Path, data: Path, out: Path, *steps: str) -> tuple[su
         *dataset_args(data, "flip"),
         f"--output_dir={out / 'flip'}",
         *steps,
+        kind=kind,
     )
     stage2 = run_train(
         f"--policy.path={last_checkpoint(out / 'flip')}",
@@ -81,5 +95,6 @@ def train_two_stages(base: Path, data: Path, out: Path, *steps: str) -> tuple[su
         *dataset_args(data, "pick"),
         f"--output_dir={out / 'pick'}",
         *steps,
+        kind=kind,
     )
     return stage1, stage2

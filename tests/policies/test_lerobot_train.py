@@ -1,21 +1,29 @@
-"""Two continual stages through the real ``lerobot-train`` CLI, on a tiny X-VLA and two tiny datasets.
+"""Two continual stages through the real ``lerobot-train`` CLI on each base with a role map: xvla, smolvla, pi0, pi05.
 
-The module's fixture runs: stage 1 (flip, from ``--policy.base_path``), stage 2 (pick, from the
-stage-1 checkpoint), a resume of stage 1 from its mid-stage checkpoint, and the same resume with the
-plain X-VLA base (LeRobot's own resume, the reference for exactness).
+Per base (tiny, random-init, offline: ``orthoskill_bench.fixtures.bases``), with the bundled env's robot I/O so that
+the result deploys there, the module's fixture runs: stage 1 (flip, from ``--policy.base_path``), stage 2 (pick, from
+the stage-1 checkpoint), a resume of stage 1 from its mid-stage checkpoint, the same resume of the plain base
+(LeRobot's own resume, the reference for exactness), ``lerobot-eval`` of the stage-2 checkpoint in the bundled env and
+``orthoskill info`` of it. The tests then check each run's files and behaviour.
 """
 
 from __future__ import annotations
 
 import copy
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
+from lerobot.configs import NormalizationMode
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from train_cli import (
     copy_checkpoint_for_resume,
     dataset_args,
     last_checkpoint,
+    run_lerobot,
     run_train,
     state,
     train_two_stages,
@@ -23,50 +31,96 @@ from train_cli import (
 )
 
 from lerobot_orthoskill.lora import OrthogonalLoraLinear
+from lerobot_orthoskill_envs import spec
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
 from lerobot_policy_orthoskill.stage import GradientPassData
-from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
+from orthoskill_bench.fixtures.bases import BASES, building, write_tiny_base
+from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset
 
 STAGE_STEPS = 40
+IMAGE_SIZE = 32
+#: How far below sequential LoRA's old-skill drift orthoskill's must stay. pi0.5 is the exception, measured: its action
+#: expert reads noisy actions and the flow time only (state and instruction reach it through the VLM's keys/values),
+#: so its layers' inputs are alike for every skill and the input-space protection leaves part of skill 1 exposed. At
+#: this test's settings orthoskill drifts 0.027 vs sequential LoRA's 0.061; leaving out the time-only layers (0.023 vs
+#: 0.067) or the whole VLM (0.023 vs 0.059) does not change it, so the exposure is in the expert (README, "Bases").
+DRIFT_RATIO = {"xvla": 0.25, "smolvla": 0.25, "pi0": 0.25, "pi05": 0.6}
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("continual")
-    base = write_xvla_base(build_tiny_xvla(root), root / "base")
-    for skill in ("flip", "pick"):
-        write_skill_dataset(root / "data" / skill, skill, episodes=4, frames=16)
+@pytest.fixture(scope="module", params=BASES)
+def runs(request, tmp_path_factory):
+    kind = request.param
+    root = tmp_path_factory.mktemp(kind)
+    base = write_tiny_base(kind, root, image_size=IMAGE_SIZE)
     data = root / "data"
+    for skill in ("flip", "pick"):
+        write_skill_dataset(
+            data / skill,
+            skill,
+            episodes=4,
+            frames=16,
+            image_size=IMAGE_SIZE,
+            state_dim=spec.STATE_DIM,
+            action_dim=spec.ACTION_DIM,
+            cameras=spec.CAMERAS,
+        )
     out = root / "out"
     steps = [f"--steps={STAGE_STEPS}", f"--save_freq={STAGE_STEPS // 2}"]
-    stage1, stage2 = train_two_stages(base, data, out, *steps)
+    stage1, stage2 = train_two_stages(base, data, out, *steps, kind=kind)
     half = f"{STAGE_STEPS // 2:06d}"
     resumed = run_train(
         "--resume=true",
         f"--config_path={copy_checkpoint_for_resume(out / 'flip', half, out / 'flip_resumed')}",
         f"--output_dir={out / 'flip_resumed'}",
+        kind=kind,
     )
     # LeRobot's own resume of the plain base on the same data: the exactness reference.
     run_train(
         f"--policy.path={base}",
         "--policy.optimizer_lr=1e-3",
         *dataset_args(data, "flip"),
-        f"--output_dir={out / 'xvla'}",
+        f"--output_dir={out / 'plain'}",
         *steps,
+        kind=kind,
     )
     run_train(
         "--resume=true",
-        f"--config_path={copy_checkpoint_for_resume(out / 'xvla', half, out / 'xvla_resumed')}",
-        f"--output_dir={out / 'xvla_resumed'}",
+        f"--config_path={copy_checkpoint_for_resume(out / 'plain', half, out / 'plain_resumed')}",
+        f"--output_dir={out / 'plain_resumed'}",
+        kind=kind,
+    )
+    evaluated = run_lerobot(
+        "eval",
+        f"--policy.path={last_checkpoint(out / 'pick')}",
+        "--env.type=orthoskill",
+        "--env.task=press",
+        f"--env.image_size={IMAGE_SIZE}",
+        "--env.episode_length=5",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        "--policy.device=cpu",
+        f"--output_dir={out / 'eval'}",
+        kind=kind,
+    )
+    orthoskill = Path(sys.executable).with_name("orthoskill")
+    info = subprocess.run(
+        [str(orthoskill), "info", "--json", str(last_checkpoint(out / "pick"))], capture_output=True, text=True
     )
     return {
-        "root": root,
+        "kind": kind,
         "base": base,
         "data": data,
         "out": out,
         "half": half,
         "logs": {"stage1": stage1.stderr, "stage2": stage2.stderr, "resumed": resumed.stderr},
+        "eval": evaluated,
+        "info": info,
     }
+
+
+def _load(runs, checkpoint: Path) -> OrthoSkillPolicy:
+    with building(runs["kind"]):
+        return OrthoSkillPolicy.from_pretrained(checkpoint)
 
 
 def _meta(runs, skill):
@@ -108,11 +162,16 @@ def test_each_stage_leaves_a_consolidated_skill_checkpoint(runs):
     for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "orthoskill_state.safetensors"):
         assert (pick / name).is_file()
     # Loaded for inference the stage is closed: merged, both skills routable, nothing trainable.
-    policy = OrthoSkillPolicy.from_pretrained(pick)
+    policy = _load(runs, pick)
+    assert policy.config.base.type == runs["kind"]
     assert [r.name for r in policy.adapter.skills] == ["flip", "pick"] and not policy.adapter.in_skill
     assert bool(policy.adapter.decoder.has_routing_basis.all())
     assert not any(isinstance(m, OrthogonalLoraLinear) for m in policy.modules())
     assert "pre-skill gradient pass" in runs["logs"]["stage2"]
+    # A base that normalizes with dataset statistics gets them replaced at every later stage: the run says so.
+    normalizes = any(mode is not NormalizationMode.IDENTITY for mode in policy.config.normalization_mapping.values())
+    said = "normalizes" in runs["logs"]["stage2"] and "dataset statistics" in runs["logs"]["stage2"]
+    assert said == normalizes
 
 
 def test_stage_one_expert_is_bit_identical_after_stage_two(runs):
@@ -126,8 +185,8 @@ def test_stage_one_expert_is_bit_identical_after_stage_two(runs):
 
 
 def test_old_skill_features_drift_far_less_than_with_sequential_lora(runs):
-    after_flip = OrthoSkillPolicy.from_pretrained(last_checkpoint(runs["out"] / "flip"))
-    after_pick = OrthoSkillPolicy.from_pretrained(last_checkpoint(runs["out"] / "pick"))
+    after_flip = _load(runs, last_checkpoint(runs["out"] / "flip"))
+    after_pick = _load(runs, last_checkpoint(runs["out"] / "pick"))
     flip_batches = _batches(after_flip, runs, "flip")
     reference = _decoder_inputs(after_flip, flip_batches)
     ortho_drift = (_decoder_inputs(after_pick, flip_batches) - reference).norm() / reference.norm()
@@ -152,13 +211,13 @@ def test_old_skill_features_drift_far_less_than_with_sequential_lora(runs):
     seq.eval()
     seq_drift = (_decoder_inputs(seq, flip_batches) - reference).norm() / reference.norm()
     assert seq_drift > 0.02, f"the baseline barely trained (drift {seq_drift:.4f}); the comparison would be void"
-    assert ortho_drift < 0.25 * seq_drift, f"orthoskill drift {ortho_drift:.4f} vs sequential LoRA {seq_drift:.4f}"
+    limit = DRIFT_RATIO[runs["kind"]]
+    assert ortho_drift < limit * seq_drift, f"orthoskill drift {ortho_drift:.4f} vs sequential LoRA {seq_drift:.4f}"
 
 
 def test_router_sends_each_skill_to_its_own_expert(runs):
-    policy = OrthoSkillPolicy.from_pretrained(last_checkpoint(runs["out"] / "pick"))
+    policy = _load(runs, last_checkpoint(runs["out"] / "pick"))
     for expert, skill in enumerate(("flip", "pick")):
-        decisions = []
         with policy.record_routing() as log:
             for batch in _batches(policy, runs, skill):
                 policy.predict_action_chunk({k: v for k, v in batch.items() if k != "action"})
@@ -168,12 +227,12 @@ def test_router_sends_each_skill_to_its_own_expert(runs):
 
 
 def test_checkpoint_reloads_and_predicts_the_same_actions(runs, tmp_path):
-    policy = OrthoSkillPolicy.from_pretrained(last_checkpoint(runs["out"] / "pick"))
+    policy = _load(runs, last_checkpoint(runs["out"] / "pick"))
     batch = {k: v for k, v in _batches(policy, runs, "flip", n=1)[0].items() if k != "action"}
     torch.manual_seed(0)
     expected = policy.predict_action_chunk(batch)
     policy.save_pretrained(tmp_path / "again")
-    reloaded = OrthoSkillPolicy.from_pretrained(tmp_path / "again")
+    reloaded = _load(runs, tmp_path / "again")
     torch.manual_seed(0)
     assert torch.equal(reloaded.predict_action_chunk(batch), expected)
 
@@ -196,8 +255,22 @@ def test_resume_continues_the_stage_as_exactly_as_lerobot_resumes_its_own_polici
     ours = gap(resumed, straight)
     # LeRobot restores the RNG before it builds the dataloader iterator, which draws from it, so no
     # resume of a flow-matching policy (noise sampled in forward) is bit-exact; ours must be no worse.
-    lerobot = gap(weights(last_checkpoint(out / "xvla_resumed")), weights(last_checkpoint(out / "xvla")))
+    lerobot = gap(weights(last_checkpoint(out / "plain_resumed")), weights(last_checkpoint(out / "plain")))
     assert moved > 0
     assert ours <= max(2 * lerobot, 1e-6), (
         f"resume gap {ours:.2e} vs LeRobot's own {lerobot:.2e} (training moved {moved:.2e})"
     )
+
+
+def test_lerobot_eval_runs_the_stage_two_checkpoint_in_the_bundled_env(runs):
+    info = json.loads((runs["out"] / "eval" / "eval_info.json").read_text())
+    overall = info.get("overall", info)
+    assert overall["n_episodes"] == 1 and 0.0 <= overall["pc_success"] <= 100.0
+
+
+def test_orthoskill_info_describes_the_stage_two_checkpoint(runs):
+    assert runs["info"].returncode == 0, runs["info"].stderr
+    summary = json.loads(runs["info"].stdout)
+    assert [s["name"] for s in summary["skills"]] == ["flip", "pick"]
+    assert summary["base"]["type"] == runs["kind"]
+    assert all(steps and "device_processor" in steps for steps in summary["processors"].values())

@@ -1,0 +1,272 @@
+"""Real sizes on CPU: a SmolVLA at ``lerobot/smolvla_base``'s shapes (~450 M, random init, built offline) through
+``lerobot-train --policy.type=orthoskill`` on bundled MuJoCo datasets, against plain ``--peft.method_type=LORA`` on
+the same layers; plus pi0 / pi0.5 / X-VLA-0.9B on the ``meta`` device for the adapted-layer counts and footprint.
+
+    python -m orthoskill_bench.perf.real_size --out benchmarks/results/real_size.json
+
+What runs, each as its own ``lerobot-train`` process (peak RSS from ``wait4``, the process's own high-water mark):
+
+1. ``orthoskill`` stage 1 (skill ``press``) from the base: pre-skill gradient pass, SVDs, ``--steps`` steps, the
+   post-skill pass at the save;
+2. ``peft_lora``: ``--policy.path=<base> --peft.method_type=LORA`` on exactly the layers orthoskill adapted, same
+   rank, steps, batch and data (``--peft.full_training_modules=[]``: LoRA only, as orthoskill trains LoRA B only);
+3. ``orthoskill`` stage 2 (skill ``reach``) from stage 1's checkpoint: the second skill's start (pre-skill pass
+   against the stage-1 bases, SVDs), ``--steps`` steps and its save.
+
+The pass and SVD seconds are the runs' own records (``orthoskill_state.json``); checkpoint bytes are the files on
+disk against the base's ``model.safetensors``. Images are rendered at 64 px and resized by SmolVLA to its 512 px.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from orthoskill_bench.common import write_json
+
+FIRST, SECOND = "press", "reach"
+
+#: Florence-2-large, X-VLA-0.9B's VLM (its DaViT vision tower and BART-large text model); with XVLAConfig's
+#: defaults (hidden 1024, depth 24) the policy has X-VLA-0.9B's shapes.
+FLORENCE2_LARGE = {
+    "vision_config": {
+        "embed_dim": [256, 512, 1024, 2048],
+        "depths": [1, 1, 9, 1],
+        "num_heads": [8, 16, 32, 64],
+        "num_groups": [8, 16, 32, 64],
+        "projection_dim": 1024,
+        "max_position_embeddings": 50,
+        "max_temporal_embeddings": 100,
+    },
+    "text_config": {
+        "d_model": 1024,
+        "encoder_layers": 12,
+        "decoder_layers": 12,
+        "encoder_attention_heads": 16,
+        "decoder_attention_heads": 16,
+        "encoder_ffn_dim": 4096,
+        "decoder_ffn_dim": 4096,
+        "vocab_size": 51289,
+    },
+}
+
+
+def run_measured(args: list[str], log: Path) -> dict:
+    """Run one command; its wall seconds and peak RSS (GiB), from the kernel's accounting of that child."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "WANDB_MODE": "disabled"}
+    start = time.perf_counter()
+    with log.open("w") as out:
+        child = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, env=env)
+        _, status, usage = os.wait4(child.pid, 0)
+    child.returncode = os.waitstatus_to_exitcode(status)
+    wall = time.perf_counter() - start
+    if child.returncode != 0:
+        raise RuntimeError(f"{' '.join(args[:4])} … failed ({child.returncode}); its log: {log}")
+    return {"wall_s": round(wall, 1), "peak_rss_gib": round(usage.ru_maxrss * 1024 / 2**30, 2)}
+
+
+def _bytes(directory: Path) -> int:
+    return sum(f.stat().st_size for f in directory.iterdir() if f.is_file())
+
+
+def _train(*args: str) -> list[str]:
+    return [sys.executable, "-m", "lerobot.scripts.lerobot_train", *args]
+
+
+def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, rank: int) -> dict:
+    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+
+    from lerobot_orthoskill_envs.record import record_dataset
+    from orthoskill_bench.fixtures.bases import env_features
+    from orthoskill_bench.fixtures.other_bases import build_real_size_smolvla
+
+    data = {skill: workdir / "data" / skill for skill in (FIRST, SECOND)}
+    for skill, root in data.items():
+        record_dataset(root, f"orthoskill/{skill}", [skill], episodes_per_task=2, image_size=64, progress=False)
+    inputs, outputs = env_features(64)
+    policy = build_real_size_smolvla(workdir, inputs, outputs)
+    base = workdir / "base"
+    policy.save_pretrained(base)
+    for pipeline in make_smolvla_pre_post_processors(policy.config):
+        pipeline.save_pretrained(base)
+    parameters = sum(p.numel() for p in policy.parameters())
+    del policy
+
+    def common(skill: str, out: str) -> list[str]:
+        return [
+            f"--dataset.repo_id=orthoskill/{skill}",
+            f"--dataset.root={data[skill]}",
+            f"--output_dir={workdir / out}",
+            f"--steps={steps}",
+            f"--save_freq={steps}",
+            f"--batch_size={batch_size}",
+            "--num_workers=0",
+            "--log_freq=1",
+            "--wandb.enable=false",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+        ]
+
+    runs = {}
+    runs["orthoskill_stage1"] = run_measured(
+        _train(
+            "--policy.type=orthoskill",
+            f"--policy.base_path={base}",
+            f"--policy.skill={FIRST}",
+            f"--policy.lora_rank={rank}",
+            f"--policy.grad_max_batches={grad_batches}",
+            f"--policy.grad_batch_size={batch_size}",
+            *common(FIRST, "orthoskill_1"),
+        ),
+        workdir / "orthoskill_1.log",
+    )
+    stage1 = workdir / "orthoskill_1" / "checkpoints" / "last" / "pretrained_model"
+    state1 = json.loads((stage1 / "orthoskill_state.json").read_text())
+    layers = state1["fingerprint"]["layers"]
+    regex = "^(" + "|".join(re.escape(name) for name, *_ in layers) + ")$"
+    runs["peft_lora"] = run_measured(
+        _train(
+            f"--policy.path={base}",
+            "--peft.method_type=LORA",
+            f"--peft.target_modules={regex}",
+            "--peft.full_training_modules=[]",
+            f"--peft.r={rank}",
+            f"--peft.lora_alpha={rank}",
+            *common(FIRST, "peft_lora"),
+        ),
+        workdir / "peft_lora.log",
+    )
+    runs["orthoskill_stage2"] = run_measured(
+        _train(f"--policy.path={stage1}", f"--policy.skill={SECOND}", *common(SECOND, "orthoskill_2")),
+        workdir / "orthoskill_2.log",
+    )
+    stage2 = workdir / "orthoskill_2" / "checkpoints" / "last" / "pretrained_model"
+    state2 = json.loads((stage2 / "orthoskill_state.json").read_text())
+    peft_ckpt = workdir / "peft_lora" / "checkpoints" / "last" / "pretrained_model"
+
+    by_role: dict[str, int] = {}
+    for _, role, *_ in layers:
+        by_role[role] = by_role.get(role, 0) + 1
+    base_bytes = (base / "model.safetensors").stat().st_size
+    return {
+        "base": "SmolVLA at lerobot/smolvla_base's shapes (SmolVLM2-500M config, 16 VLM layers), random init",
+        "parameters": parameters,
+        "settings": {
+            "steps": steps,
+            "batch_size": batch_size,
+            "grad_max_batches": grad_batches,
+            "grad_batch_size": batch_size,
+            "lora_rank": rank,
+            "datasets": dict.fromkeys(data, "bundled MuJoCo demos, 2 episodes, 64 px"),
+        },
+        "adapted_layers": {"total": len(layers), "by_role": by_role},
+        "runs": runs,
+        "peak_rss_ratio_stage1_vs_peft_lora": round(
+            runs["orthoskill_stage1"]["peak_rss_gib"] / runs["peft_lora"]["peak_rss_gib"], 3
+        ),
+        "stage1_timing_s": state2["skills"][0]["metadata"]["timing_s"],
+        "stage2_start_timing_s": {
+            k: v for k, v in state2["stage"]["record"]["metadata"]["timing_s"].items() if k.startswith("pre_")
+        },
+        "added_dims_by_role": state2["skills"][0]["added_dims_by_role"],
+        "checkpoint_bytes": {
+            "base_model_safetensors": base_bytes,
+            "orthoskill_stage1": _bytes(stage1),
+            "orthoskill_stage2": _bytes(stage2),
+            "peft_lora": _bytes(peft_ckpt),
+            "orthoskill_stage2_vs_base": round(_bytes(stage2) / base_bytes, 4),
+        },
+    }
+
+
+def meta_counts(n_basis: int | None = None) -> dict:
+    """Adapted layers per role, LoRA and per-skill inference floats of the real-size bases, built on ``meta``."""
+    import torch
+
+    from lerobot_orthoskill.decoder import linear_dims
+    from lerobot_orthoskill.roles import discover_layers
+    from lerobot_policy_orthoskill.role_maps import resolve_roles
+    from orthoskill_bench.fixtures.bases import env_features
+    from orthoskill_bench.fixtures.other_bases import build_pi0, build_pi05
+
+    inputs, outputs = env_features(224)
+
+    def xvla_09b():
+        from lerobot.policies.xvla.configuration_xvla import XVLAConfig
+        from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+        with torch.device("meta"):
+            config = XVLAConfig(
+                device="cpu", florence_config=FLORENCE2_LARGE, input_features=inputs, output_features=outputs
+            )
+            return XVLAPolicy(config)
+
+    builders = {
+        "pi0": lambda: build_pi0("meta", input_features=inputs, output_features=outputs),
+        "pi05": lambda: build_pi05("meta", input_features=inputs, output_features=outputs),
+        "xvla": xvla_09b,
+    }
+    result = {}
+    for kind, build in builders.items():
+        policy = build()
+        role_map, min_dims = resolve_roles(kind, policy)
+        layers = discover_layers(policy, role_map, min_dim=min_dims)
+        d_h, d_a = linear_dims(policy.get_submodule(role_map.decoder))
+        basis = n_basis or d_a
+        by_role: dict[str, int] = {}
+        for layer in layers:
+            by_role[layer.role.value] = by_role.get(layer.role.value, 0) + 1
+        result[kind] = {
+            "parameters": sum(p.numel() for p in policy.parameters()),
+            "adapted_layers": {"total": len(layers), "by_role": by_role},
+            "adapted_weight_floats": sum(layer.in_features * layer.out_features for layer in layers),
+            "lora_floats_rank_64": sum(64 * (layer.in_features + layer.out_features) for layer in layers),
+            "decoder": {"name": role_map.decoder, "d_in": d_h, "d_out": d_a},
+            # one expert d_h x d_a and the paper router's d_h x n_basis basis per skill (affine router's stats apart)
+            "floats_per_skill_expert_and_basis": d_h * (d_a + basis),
+        }
+        del policy
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/real_size.json"))
+    parser.add_argument("--steps", type=int, default=2)
+    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--grad-batches", type=int, default=2)
+    parser.add_argument("--rank", type=int, default=64)
+    parser.add_argument("--workdir", type=Path, default=None, help="keep the runs here (default: a temp dir)")
+    parser.add_argument("--meta-only", action="store_true", help="only the meta-device counts (seconds, no training)")
+    args = parser.parse_args(argv)
+    import torch
+
+    result = {
+        "machine": {
+            "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
+            "python": platform.python_version(),
+        },
+        "command": "python -m orthoskill_bench.perf.real_size " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "meta": meta_counts(),
+    }
+    if not args.meta_only:
+        with tempfile.TemporaryDirectory(prefix="real_size_") as tmp:
+            workdir = args.workdir or Path(tmp)
+            workdir.mkdir(parents=True, exist_ok=True)
+            result["smolvla_cpu"] = smolvla_runs(workdir, args.steps, args.batch_size, args.grad_batches, args.rank)
+    write_json(args.out, result)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
