@@ -43,7 +43,8 @@ IMAGE_SIZE = 32
 #: expert reads noisy actions and the flow time only (state and instruction reach it through the VLM's keys/values),
 #: so its layers' inputs are alike for every skill and the input-space protection leaves part of skill 1 exposed. At
 #: this test's settings orthoskill drifts 0.027 vs sequential LoRA's 0.061; leaving out the time-only layers (0.023 vs
-#: 0.067) or the whole VLM (0.023 vs 0.059) does not change it, so the exposure is in the expert (README, "Bases").
+#: 0.067) or the whole VLM (0.023 vs 0.059) does not change it, so the exposure is in the expert (README, "Bases";
+#: `python -m orthoskill_bench.studies.base_protection --ablations` measures all of it).
 DRIFT_RATIO = {"xvla": 0.25, "smolvla": 0.25, "pi0": 0.25, "pi05": 0.6}
 
 
