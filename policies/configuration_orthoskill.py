@@ -31,6 +31,13 @@ class Routing(StrEnum):
         return cls.PAPER if value == "router" else None
 
 
+class NormalizationStats(StrEnum):
+    """``--policy.normalization_stats``: whose statistics a later stage normalizes with (bases that use them)."""
+
+    CHECKPOINT = "checkpoint"  # the checkpoint's (the first stage's dataset): every skill sees the same scaling
+    DATASET = "dataset"  # this stage's dataset's, as lerobot-train does for any policy: earlier skills are rescaled
+
+
 class DecoderMode(StrEnum):
     """``--policy.decoder``: one expert and routing basis per skill (the method), or the base decoder untouched."""
 
@@ -138,6 +145,10 @@ class OrthoSkillConfig(PreTrainedConfig):
     grad_cache_mb: float = 1024.0
     # Warn when a role's subspace occupancy (SOR) passes this after a skill: later skills are running out of room.
     sor_warn_limit: float = 0.9
+    # A base that normalizes state/action with dataset statistics (SmolVLA, pi0, pi0.5): a stage started from an
+    # orthoskill checkpoint keeps the checkpoint's statistics ("checkpoint"), or takes its own dataset's ("dataset",
+    # lerobot-train's behaviour for other policies, which rescales every earlier skill's inputs and actions).
+    normalization_stats: NormalizationStats = NormalizationStats.CHECKPOINT
 
     # ---- optimizer preset (paper: AdamW, peak 5e-5, 1000 warm-up steps, cosine)
     optimizer_lr: float = 5e-5
@@ -165,6 +176,7 @@ class OrthoSkillConfig(PreTrainedConfig):
         # The one place the string options are checked (draccus decodes them from the CLI; Python callers may
         # pass plain strings, which become the enum members here).
         self.decoder = choice(DecoderMode, self.decoder, "--policy.decoder")
+        self.normalization_stats = choice(NormalizationStats, self.normalization_stats, "--policy.normalization_stats")
         self.lora_init_svd = choice(LoraInitSvd, self.lora_init_svd, "--policy.lora_init_svd")
         self.routing = choice(Routing, self.routing, "--policy.routing")
         self.routing_features = choice(RoutingFeatures, self.routing_features, "--policy.routing_features")

@@ -54,8 +54,8 @@ from .stage import (
     GradientPassData,
     check_dataset_fits,
     dataset_identity,
+    keep_checkpoint_statistics,
     require_non_empty,
-    warn_about_normalization,
 )
 
 logger = logging.getLogger(__name__)
@@ -217,6 +217,63 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         state = AdapterState.capture(self.adapter, consolidation, stage_info, checkpoint.new_save_id())
         checkpoint.write(save_directory, self.config, self, state, state_dict)
 
+    def skill_summary(self) -> list[dict[str, Any]]:
+        """Every skill this policy holds, in order (the open stage's last): name, dataset, steps, m_k per role."""
+        rows = [
+            {
+                "name": record.name,
+                "dataset": (record.metadata.get("dataset") or {}).get("repo_id"),
+                "steps": record.metadata.get("steps"),
+                "added_dims_by_role": dict(record.added_dims_by_role),
+            }
+            for record in self.adapter.skills
+        ]
+        if self._stage is not None and self.adapter.in_skill:
+            dataset = self._stage.data.meta.repo_id if self._stage.data else None
+            rows.append({"name": self._stage.skill, "dataset": dataset, "steps": self._stage.steps})
+        return rows
+
+    def generate_model_card(self, dataset_repo_id: str, model_type: str, license, tags, cfg=None, dataset_meta=None):
+        """LeRobot's card, plus what it cannot know: the base, every skill with its dataset, and the commands that
+        continue and deploy an orthoskill checkpoint (LeRobot's template shows ``--policy.type`` only)."""
+        skills = self.skill_summary()
+        datasets = list(dict.fromkeys([s["dataset"] for s in skills if s["dataset"]] + [dataset_repo_id]))
+        card = super().generate_model_card(datasets[-1], model_type, license, tags, cfg, dataset_meta)
+        base = self.config.base
+        base_path = str(self.config.base_path) if self.config.base_path else None
+        local = base_path is not None and Path(base_path).exists()
+        card.data.datasets = datasets
+        card.data.base_model = None if local or not base_path else base_path
+        card.data.tags = sorted(set(card.data.tags or []) | {"continual-learning", base.type})
+        repo = getattr(self.config, "repo_id", None) or "<this repo>"
+        lines = [
+            "",
+            "## OrthoSkill: skills in this checkpoint",
+            "",
+            f"A `{base.type}` base (`{base_path if not local else 'a local folder'}`) wrapped by "
+            "[lerobot-policy-orthoskill](https://pypi.org/project/lerobot-policy-orthoskill/): orthogonal LoRA "
+            "adapters per skill and one decoder expert per skill, picked by the router (no skill id at inference).",
+            "",
+            "| # | skill | dataset | steps | basis directions added (VLM / ActionHead) |",
+            "|---|---|---|---|---|",
+        ]
+        for i, row in enumerate(skills):
+            dims = row.get("added_dims_by_role")
+            added = f"{dims.get('vlm', 0)} / {dims.get('action_head', 0)}" if dims else "consolidated on load"
+            lines.append(f"| {i} | {row['name']} | {row['dataset']} | {row['steps']} | {added} |")
+        lines += [
+            "",
+            "Continue with the next skill (its dataset only), or deploy:",
+            "",
+            "```bash",
+            f"lerobot-train --policy.path={repo} --policy.skill=<next skill> --dataset.repo_id=<its dataset> …",
+            f"lerobot-eval --policy.path={repo} --env.type=<env> …",
+            f"orthoskill info <local copy of {repo}>",
+            "```",
+        ]
+        card.text = card.text + "\n".join(lines) + "\n"
+        return card
+
     # ------------------------------------------------------------------ the continual stage
     def _start_training(self, dataset_meta: Any, saved: AdapterSnapshot | None, resume: bool) -> None:
         config = self.config
@@ -239,6 +296,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                     "--policy.path=<checkpoint> (without --resume)"
                 )
             self.adapter.restore(saved, keep_stage_open=True)
+            # LeRobot's resume keeps the checkpoint's processors; the gradient passes read the same statistics.
+            self._keep_statistics(dataset_meta)
             self._stage = StageProgress(skill, GradientPassData(config, dataset_meta), steps=open_stage.steps)
             logger.info("resuming skill %r at stage step %d (A kept, no pre-skill pass)", skill, self._stage.steps)
             return
@@ -248,14 +307,24 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                 f"--policy.skill for this dataset, continue that skill's run with --resume=true, or pass "
                 "--policy.overwrite_skill=true to learn it again as a new expert"
             )
+        if saved is not None:
+            self._keep_statistics(dataset_meta)
         data = GradientPassData(config, dataset_meta)
-        if learned:
-            warn_about_normalization(self.config)
         if saved is not None:
             self.adapter.restore(saved, keep_stage_open=False)
         if skill in learned:
             self._retire_skill(skill)
         self._begin_skill(skill, data)
+
+    def _keep_statistics(self, dataset_meta: Any) -> None:
+        kept = keep_checkpoint_statistics(self.config, dataset_meta)
+        if kept:
+            logger.info(
+                "keeping the checkpoint's normalization statistics for %s (not %s's): every skill keeps the scaling "
+                "it was trained with (--policy.normalization_stats=dataset to use this dataset's)",
+                kept,
+                dataset_meta.repo_id,
+            )
 
     def _begin_skill(self, skill: str, data: GradientPassData) -> None:
         logger.info("skill %r: pre-skill gradient pass over %s", skill, data.meta.repo_id)

@@ -4,8 +4,9 @@ OrthoSkill changes no input or output of the base (same features, normalization,
 a pretrained folder with saved pipelines (``policy_preprocessor.json`` / ``policy_postprocessor.json``), those
 are loaded as they are, custom steps included, and the dataset's statistics replace LeRobot's normalizer
 statistics exactly as ``lerobot-train`` does for any ``--policy.path`` run; so a stage started with
-``--policy.base_path`` sees the same processing as the base fine-tuned directly. A base without saved
-pipelines (a bare config, a hub id) gets the ones its own factory builds. Every LeRobot path (train, eval,
+``--policy.base_path`` sees the same processing as the base fine-tuned directly. The folder may be a hub repo id
+(e.g. ``lerobot/smolvla_base``), whose saved pipelines are fetched the same way. A base without saved
+pipelines (a bare config) gets the ones its own factory builds. Every LeRobot path (train, eval,
 rollout, async inference) keeps working unchanged.
 """
 
@@ -19,21 +20,35 @@ from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PR
 
 from .configuration_orthoskill import OrthoSkillConfig
 
-
-def saved_base_pipelines(config: OrthoSkillConfig) -> Path | None:
-    """The base folder holding saved pre/post pipelines, or None (hub id, or no saved pipelines)."""
-    if config.base_path is None:
-        return None
-    folder = Path(config.base_path)
-    names = (f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json", f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json")
-    return folder if folder.is_dir() and all((folder / n).is_file() for n in names) else None
+PIPELINE_FILES = (f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json", f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json")
 
 
-def _has_saved_pipelines(folder: str | Path | None) -> bool:
-    if folder is None or not Path(folder).is_dir():
+def _has_saved_pipelines(location: str | Path | None, revision: str | None = None) -> bool:
+    """Whether a local folder or a hub repo holds LeRobot's saved pre/post pipelines (a hub repo's JSONs are
+    fetched into the hub cache, which LeRobot's loader reads next)."""
+    if location is None:
         return False
-    names = (f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json", f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json")
-    return all((Path(folder) / n).is_file() for n in names)
+    if Path(location).is_dir():
+        return all((Path(location) / name).is_file() for name in PIPELINE_FILES)
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import (
+        EntryNotFoundError,
+        HFValidationError,
+        LocalEntryNotFoundError,
+        RepositoryNotFoundError,
+    )
+
+    try:
+        for name in PIPELINE_FILES:
+            hf_hub_download(str(location), name, revision=revision)
+    except (EntryNotFoundError, HFValidationError, LocalEntryNotFoundError, RepositoryNotFoundError):
+        return False  # a wrong revision (RevisionNotFoundError) is the caller's error and propagates
+    return True
+
+
+def saved_base_pipelines(config: OrthoSkillConfig) -> str | None:
+    """Where the base's saved pre/post pipelines are (its folder or hub id), or None (a base without them)."""
+    return str(config.base_path) if _has_saved_pipelines(config.base_path) else None
 
 
 def make_training_preprocessor(config: OrthoSkillConfig, dataset_stats: dict[str, dict[str, Any]] | None = None):
@@ -42,7 +57,7 @@ def make_training_preprocessor(config: OrthoSkillConfig, dataset_stats: dict[str
     the base's (:func:`make_orthoskill_pre_post_processors`); both take this dataset's statistics, as
     ``lerobot-train`` does outside ``--resume``."""
     base = config.require_base()
-    if _has_saved_pipelines(config.pretrained_path):
+    if _has_saved_pipelines(config.pretrained_path, getattr(config, "pretrained_revision", None)):
         normalizer: dict[str, Any] = {
             "features": {**base.input_features, **base.output_features},
             "norm_map": base.normalization_mapping,
@@ -52,6 +67,7 @@ def make_training_preprocessor(config: OrthoSkillConfig, dataset_stats: dict[str
         preprocessor, _ = make_pre_post_processors(
             config,
             pretrained_path=str(config.pretrained_path),
+            pretrained_revision=getattr(config, "pretrained_revision", None),
             preprocessor_overrides={
                 "device_processor": {"device": base.device or "cpu"},
                 "normalizer_processor": normalizer,

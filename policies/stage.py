@@ -24,6 +24,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -35,7 +36,7 @@ from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot_orthoskill import distributed
 from lerobot_orthoskill.gradients import gradient_batches
 
-from .configuration_orthoskill import OrthoSkillConfig
+from .configuration_orthoskill import NormalizationStats, OrthoSkillConfig
 from .processor_orthoskill import make_training_preprocessor
 
 
@@ -87,17 +88,68 @@ def check_dataset_fits(meta: Any, saved_features: dict[str, Any], decoder_out: i
         )
 
 
-def warn_about_normalization(config: OrthoSkillConfig) -> None:
-    """A later stage of a base that normalizes with dataset statistics sees them replaced by its own dataset's."""
-    modes = {k: v for k, v in config.normalization_mapping.items() if v is not NormalizationMode.IDENTITY}
-    if modes:
+def normalized_features(config: OrthoSkillConfig) -> list[str]:
+    """The features the base normalizes with dataset statistics (its normalization mode is not IDENTITY)."""
+    modes = config.normalization_mapping
+    features = {**dict(config.input_features or {}), **dict(config.output_features or {})}
+    return sorted(
+        key
+        for key, feature in features.items()
+        if modes.get(feature.type.value, NormalizationMode.IDENTITY) is not NormalizationMode.IDENTITY
+    )
+
+
+def checkpoint_statistics(pretrained_path: str | Path, revision: str | None = None) -> dict[str, dict[str, Any]]:
+    """The normalization statistics the checkpoint's saved preprocessor holds (a folder or hub id; LeRobot's own
+    loader)."""
+    from lerobot.processor import PolicyProcessorPipeline
+    from lerobot.processor.normalize_processor import NormalizerProcessorStep
+
+    pipeline = PolicyProcessorPipeline.from_pretrained(
+        str(pretrained_path), config_filename="policy_preprocessor.json", revision=revision
+    )
+    stats: dict[str, dict[str, Any]] = {}
+    for step in pipeline.steps:
+        if isinstance(step, NormalizerProcessorStep):
+            for flat, tensor in step.state_dict().items():  # "<feature>.<stat>" -> tensor
+                key, stat = flat.rsplit(".", 1)
+                stats.setdefault(key, {})[stat] = tensor.numpy()
+            break
+    return stats
+
+
+def keep_checkpoint_statistics(config: OrthoSkillConfig, meta: Any) -> list[str]:
+    """A later stage of a base that normalizes with dataset statistics: give the stage the checkpoint's.
+
+    ``lerobot-train`` hands ``make_policy`` the dataset's metadata and then builds the stage's processors from
+    ``dataset.meta.stats`` (the same object), replacing the checkpoint's statistics with this dataset's: every earlier
+    skill would then see its state and actions scaled differently than it was trained with. With
+    ``normalization_stats=checkpoint`` the normalized features' entries of ``meta.stats`` become the checkpoint's, so
+    the stage's processors, its gradient passes and its checkpoint keep one scaling for all skills. Returns the
+    features changed (none for an IDENTITY base)."""
+    features = normalized_features(config)
+    if not features:
+        return []
+    if config.normalization_stats is NormalizationStats.DATASET:
         warnings.warn(
-            f"the {config.base.type} base normalizes {sorted(modes)} with dataset statistics, and "
-            "lerobot-train replaces the checkpoint's statistics with this dataset's when a new stage starts: "
-            "earlier skills then see differently scaled inputs/actions. Keep one set of statistics for all "
-            "skills (e.g. pass the first stage's stats, or use a base with IDENTITY normalization such as xvla)",
+            f"the {config.base.type} base normalizes {features} with dataset statistics, and "
+            "--policy.normalization_stats=dataset replaces the checkpoint's statistics with this dataset's: earlier "
+            "skills then see differently scaled inputs/actions. The default (checkpoint) keeps one set for all skills",
             stacklevel=3,
         )
+        return []
+    saved = checkpoint_statistics(config.pretrained_path, getattr(config, "pretrained_revision", None))
+    missing = [key for key in features if key not in saved]
+    if missing:
+        raise ValueError(
+            f"{config.pretrained_path} holds no normalization statistics for {missing} in its policy_preprocessor: "
+            "it cannot keep them for this stage. Pass --policy.normalization_stats=dataset to use this dataset's"
+        )
+    if meta.stats is None:
+        meta.stats = {}
+    for key in features:
+        meta.stats[key] = saved[key]
+    return features
 
 
 @dataclass

@@ -73,7 +73,7 @@ def measure(kind: str, workdir: Path, role_map: dict | None = None) -> dict:
 
     from lerobot_orthoskill_envs import spec
     from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-    from lerobot_policy_orthoskill.stage import GradientPassData
+    from lerobot_policy_orthoskill.stage import GradientPassData, keep_checkpoint_statistics
     from orthoskill_bench.fixtures.bases import building, write_tiny_base
     from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset
 
@@ -106,8 +106,10 @@ def measure(kind: str, workdir: Path, role_map: dict | None = None) -> dict:
         after_flip = OrthoSkillPolicy.from_pretrained(checkpoint("flip"))
         after_pick = OrthoSkillPolicy.from_pretrained(checkpoint("pick"))
 
-    def batches(policy, skill, n=4):
+    def batches(policy, skill, n=4, as_trained=False):
         meta = LeRobotDatasetMetadata(f"orthoskill/{skill}", root=data / skill)
+        if as_trained:  # normalized as a stage started from policy's checkpoint reads it (normalization_stats)
+            keep_checkpoint_statistics(policy.config, meta)
         return list(GradientPassData(policy.config, meta).batches(shard=False))[:n]
 
     def features(policy, frames):
@@ -123,7 +125,7 @@ def measure(kind: str, workdir: Path, role_map: dict | None = None) -> dict:
     def change(x, reference):
         return ((x - reference).norm() / reference.norm()).item()
 
-    old_frames, new_frames = batches(after_flip, "flip"), batches(after_flip, "pick")
+    old_frames, new_frames = batches(after_flip, "flip"), batches(after_flip, "pick", as_trained=True)
     old_ref, new_ref = features(after_flip, old_frames), features(after_flip, new_frames)
     ortho = {"old": change(features(after_pick, old_frames), old_ref)}
     ortho["new"] = change(features(after_pick, new_frames), new_ref)
@@ -133,7 +135,7 @@ def measure(kind: str, workdir: Path, role_map: dict | None = None) -> dict:
     inject_adapter_in_model(LoraConfig(r=4, lora_alpha=4, target_modules=targets, lora_dropout=0.0), sequential.base)
     params = [p for n, p in sequential.base.named_parameters() if "lora_" in n]
     optimizer = torch.optim.AdamW(params, lr=1e-3, weight_decay=0.0)
-    train_frames = batches(sequential, "pick", n=32)
+    train_frames = batches(sequential, "pick", n=32, as_trained=True)  # what orthoskill's stage 2 trained on
     sequential.train()
     torch.manual_seed(0)
     for step in range(STEPS):

@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from lerobot.configs import NormalizationMode
@@ -33,7 +34,12 @@ from train_cli import (
 from lerobot_orthoskill.lora import OrthogonalLoraLinear
 from lerobot_orthoskill_envs import spec
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-from lerobot_policy_orthoskill.stage import GradientPassData
+from lerobot_policy_orthoskill.stage import (
+    GradientPassData,
+    checkpoint_statistics,
+    keep_checkpoint_statistics,
+    normalized_features,
+)
 from orthoskill_bench.fixtures.bases import BASES, building, write_tiny_base
 from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset
 
@@ -42,10 +48,10 @@ IMAGE_SIZE = 32
 #: How far below sequential LoRA's old-skill drift orthoskill's must stay. pi0.5 is the exception, measured: its action
 #: expert reads noisy actions and the flow time only (state and instruction reach it through the VLM's keys/values),
 #: so its layers' inputs are alike for every skill and the input-space protection leaves part of skill 1 exposed. At
-#: this test's settings orthoskill drifts 0.027 vs sequential LoRA's 0.061; leaving out the time-only layers (0.023 vs
-#: 0.067) or the whole VLM (0.023 vs 0.059) does not change it, so the exposure is in the expert (README, "Bases";
-#: `python -m orthoskill_bench.studies.base_protection --ablations` measures all of it).
-DRIFT_RATIO = {"xvla": 0.25, "smolvla": 0.25, "pi0": 0.25, "pi05": 0.6}
+#: this test's settings orthoskill drifts 0.34x sequential LoRA's on pi0.5 (0.02-0.08x on the others); leaving out the
+#: time-only layers (0.37x) or the whole VLM (0.28x) does not close it, so the exposure is in the expert (README,
+#: "Bases"; `python -m orthoskill_bench.studies.base_protection --ablations` measures all of it).
+DRIFT_RATIO = {"xvla": 0.25, "smolvla": 0.25, "pi0": 0.25, "pi05": 0.5}
 
 
 @pytest.fixture(scope="module", params=BASES)
@@ -128,9 +134,13 @@ def _meta(runs, skill):
     return LeRobotDatasetMetadata(f"orthoskill/{skill}", root=runs["data"] / skill)
 
 
-def _batches(policy, runs, skill, n=4):
-    stage = GradientPassData(policy.config, _meta(runs, skill))
-    return list(stage.batches(shard=False))[:n]
+def _batches(policy, runs, skill, n=4, as_trained=False):
+    """Batches of ``skill`` through the policy's preprocessor: with the skill's own statistics, or ``as_trained``, as
+    a stage started from ``policy``'s checkpoint reads them (its statistics kept, ``normalization_stats``)."""
+    meta = _meta(runs, skill)
+    if as_trained:
+        keep_checkpoint_statistics(policy.config, meta)
+    return list(GradientPassData(policy.config, meta).batches(shard=False))[:n]
 
 
 def _decoder_inputs(policy, batches):
@@ -169,10 +179,15 @@ def test_each_stage_leaves_a_consolidated_skill_checkpoint(runs):
     assert bool(policy.adapter.decoder.has_routing_basis.all())
     assert not any(isinstance(m, OrthogonalLoraLinear) for m in policy.modules())
     assert "pre-skill gradient pass" in runs["logs"]["stage2"]
-    # A base that normalizes with dataset statistics gets them replaced at every later stage: the run says so.
+    # A base that normalizes with dataset statistics keeps the checkpoint's (stage 1's) at stage 2: the run says so,
+    # and the stage-2 checkpoint's processors hold stage 1's statistics, not pick's.
     normalizes = any(mode is not NormalizationMode.IDENTITY for mode in policy.config.normalization_mapping.values())
-    said = "normalizes" in runs["logs"]["stage2"] and "dataset statistics" in runs["logs"]["stage2"]
-    assert said == normalizes
+    assert ("keeping the checkpoint's normalization statistics" in runs["logs"]["stage2"]) == normalizes
+    kept, first = checkpoint_statistics(pick), checkpoint_statistics(flip)
+    pick_stats = _meta(runs, "pick").stats
+    for key in normalized_features(policy.config):
+        assert all(np.array_equal(kept[key][stat], first[key][stat]) for stat in first[key])
+        assert not np.allclose(kept[key]["mean"], np.asarray(pick_stats[key]["mean"]))
 
 
 def test_stage_one_expert_is_bit_identical_after_stage_two(runs):
@@ -201,7 +216,7 @@ def test_old_skill_features_drift_far_less_than_with_sequential_lora(runs):
     params = [p for n, p in seq.base.named_parameters() if "lora_" in n]
     assert params and all(p.requires_grad for p in params)
     optimizer = torch.optim.AdamW(params, lr=1e-3, weight_decay=0.0)
-    pick_batches = _batches(seq, runs, "pick", n=32)
+    pick_batches = _batches(seq, runs, "pick", n=32, as_trained=True)  # what orthoskill's stage 2 trained on
     seq.train()
     torch.manual_seed(0)
     for step in range(STAGE_STEPS):
