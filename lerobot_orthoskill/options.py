@@ -27,6 +27,13 @@ class FeatureSource(StrEnum):
     EXTERNAL = "external"  # features handed over with ``set_routing_context``
 
 
+class BasisSource(StrEnum):
+    """What the post-skill pass grows a layer's basis ``M`` from."""
+
+    GRADIENT = "gradient"  # the paper: the accumulated weight gradient G_k (input directions the loss used)
+    ACTIVATION = "activation"  # GPM-style: the layer's inputs themselves (every direction the skill's inputs take)
+
+
 class LoraInitSvd(StrEnum):
     """The SVD behind LoRA ``A`` (top-r of the projected ``G′``)."""
 

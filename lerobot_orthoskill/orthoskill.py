@@ -18,6 +18,7 @@ stays in charge of the data and the optimizer:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -30,7 +31,7 @@ from torch.profiler import record_function
 from .decoder import FeatureAwareMoEDecoder
 from .gradients import accumulate_gradients
 from .lora import OrthogonalLoraLinear, orthogonal_lora_init
-from .options import LoraInitSvd, RoutingFeatures, choice
+from .options import BasisSource, LoraInitSvd, RoutingFeatures, choice
 from .roles import BudgetConfig, LayerSpec, Role, RoleMap, discover_layers, layers_by_role
 from .routing import FeatureMoments
 from .subspace import SkillSubspace, input_space_gradient, subspace_occupancy_ratio
@@ -138,6 +139,7 @@ class OrthoSkillAdapter:
         routing_rank: int | None = None,
         routing_features: str = "decoder",
         routing_probe: str | None = None,
+        basis_source: str = "gradient",
     ) -> None:
         """``decoder_experts=False`` keeps the velocity decoder frozen and adds no expert per skill (the
         paper's "Frozen" decoder ablation, e.g. KeepLoRA); the decoder is still wrapped, with an empty bank,
@@ -165,6 +167,8 @@ class OrthoSkillAdapter:
         self.lora_alpha = lora_alpha
         self.decoder_experts = decoder_experts
         self.lora_init_svd = choice(LoraInitSvd, lora_init_svd, "lora_init_svd")
+        # "activation" grows each basis from the layer's inputs instead of G_k (see :func:`input_energy`)
+        self.basis_source = choice(BasisSource, basis_source, "basis_source")
         self.routing_features = choice(RoutingFeatures, routing_features, "routing_features")
         self.routing_probe: str | None = None
         routing_dim = None
@@ -465,7 +469,11 @@ class OrthoSkillAdapter:
             with self.decoder.base_only():
                 return accumulate_gradients(self.model, params, batches, loss_fn, desc="pre-skill gradients", **kwargs)
         if self.decoder.active_expert is None:
-            return accumulate_gradients(self.model, params, batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs)
+            with self._input_energy() as energies:
+                gradients = accumulate_gradients(
+                    self.model, params, batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs
+                )
+            return {**gradients, **energies}
         moments = FeatureMoments(self.decoder.routing_dim, device=self.decoder.routing_means.device)
         if self.routing_probe is None:
             handle = self.decoder.register_forward_hook(lambda module, args, output: moments.add(args[0]))
@@ -474,13 +482,47 @@ class OrthoSkillAdapter:
             self._probe_listeners.append(moments.add)
             release = lambda: self._probe_listeners.remove(moments.add)  # noqa: E731
         try:
-            gradients = accumulate_gradients(
-                self.model, params, batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs
-            )
+            with self._input_energy() as energies:
+                gradients = accumulate_gradients(
+                    self.model, params, batches, loss_fn, desc=f"{phase}-skill gradients", **kwargs
+                )
         finally:
             release()
+        gradients.update(energies)
         mean, basis = moments.affine_subspace(self.decoder.affine_rank)
         return {**gradients, ROUTING_MEAN_KEY: mean, ROUTING_AFFINE_BASIS_KEY: basis}
+
+    @contextlib.contextmanager
+    def _input_energy(self):
+        """With ``basis_source="activation"``: while the block runs, sum every adapted layer's ``XᵀX``; on exit the
+        yielded dict maps each layer to ``diag(σ) Uᵀ`` (torch layout, ``d_in`` wide), the matrix whose left singular
+        vectors and values in the paper's layout are those of ``X``. Growing a basis from it (Eq. 2 on the inputs'
+        energy) covers every direction the skill's inputs take, not only those the loss used (GPM). Empty with the
+        default ``"gradient"``, which grows from ``G_k``."""
+        energies: dict[str, Tensor] = {}
+        if self.basis_source is not BasisSource.ACTIVATION:
+            yield energies
+            return
+        grams: dict[str, Tensor] = {}
+
+        def hook(name: str):
+            def add(module: nn.Module, args: tuple) -> None:
+                x = args[0].detach().reshape(-1, args[0].shape[-1]).to(torch.float32)
+                grams[name] = grams[name] + x.T @ x if name in grams else x.T @ x
+
+            return add
+
+        handles = [
+            get_submodule(self.model, layer.name).register_forward_pre_hook(hook(layer.name)) for layer in self.layers
+        ]
+        try:
+            yield energies
+        finally:
+            for handle in handles:
+                handle.remove()
+        for name, gram in grams.items():
+            values, vectors = torch.linalg.eigh((gram + gram.T) / 2)
+            energies[name] = (vectors * values.clamp_min(0).sqrt()).T.contiguous()
 
     # ------------------------------------------------------------------ reporting
     def occupancy_by_role(self) -> dict[Role, float]:

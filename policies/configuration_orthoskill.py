@@ -12,7 +12,7 @@ import draccus
 from lerobot.configs import PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
-from lerobot_orthoskill.options import LoraInitSvd, RoutingFeatures, choice
+from lerobot_orthoskill.options import BasisSource, LoraInitSvd, RoutingFeatures, choice
 from lerobot_orthoskill.roles import DEFAULT_THRESHOLDS, BudgetConfig, Role
 
 logger = logging.getLogger(__name__)
@@ -94,8 +94,10 @@ class OrthoSkillConfig(PreTrainedConfig):
     lora_alpha: float | None = None  # None: alpha = rank (scaling 1)
 
     # ---- module-aware budgets (Eq. 2 thresholds)
-    eps_vlm: float = DEFAULT_THRESHOLDS[Role.VLM]
-    eps_head: float = DEFAULT_THRESHOLDS[Role.ACTION_HEAD]
+    # None: the paper's 0.99 / 0.9999 for gradient bases; 0.99 / 0.99 for activation bases, whose inputs' energy
+    # 0.9999 would take nearly the whole input space in one skill (base_protection.json: ActionHead SOR 0.91 vs 0.60)
+    eps_vlm: float | None = None
+    eps_head: float | None = None
     # glob on the full layer name -> threshold; first match wins (e.g. {"model.transformer.blocks.0.*": 0.999})
     threshold_overrides: dict[str, float] = field(default_factory=dict)
     # Eligible layers have in and out dims >= this; None reads the base's hidden size(s).
@@ -149,6 +151,10 @@ class OrthoSkillConfig(PreTrainedConfig):
     # orthoskill checkpoint keeps the checkpoint's statistics ("checkpoint"), or takes its own dataset's ("dataset",
     # lerobot-train's behaviour for other policies, which rescales every earlier skill's inputs and actions).
     normalization_stats: NormalizationStats = NormalizationStats.CHECKPOINT
+    # What the post-skill pass grows each layer's basis M from: "gradient" (the paper, G_k) or "activation" (the
+    # layer's inputs, GPM-style: every direction the skill's inputs take, so more of the input space is used).
+    # None: the base's built-in choice (gradient; activation on pi0.5), written into the checkpoint's config.
+    basis_source: BasisSource | None = None
 
     # ---- optimizer preset (paper: AdamW, peak 5e-5, 1000 warm-up steps, cosine)
     optimizer_lr: float = 5e-5
@@ -178,13 +184,14 @@ class OrthoSkillConfig(PreTrainedConfig):
         self.decoder = choice(DecoderMode, self.decoder, "--policy.decoder")
         self.normalization_stats = choice(NormalizationStats, self.normalization_stats, "--policy.normalization_stats")
         self.lora_init_svd = choice(LoraInitSvd, self.lora_init_svd, "--policy.lora_init_svd")
+        if self.basis_source is not None:
+            self.basis_source = choice(BasisSource, self.basis_source, "--policy.basis_source")
         self.routing = choice(Routing, self.routing, "--policy.routing")
         self.routing_features = choice(RoutingFeatures, self.routing_features, "--policy.routing_features")
         if self.routing_rank <= 0:
             raise ValueError(f"--policy.routing_rank must be positive, got {self.routing_rank}")
         if self.routing_probe is not None and self.routing_features is not RoutingFeatures.FROZEN:
             raise ValueError("--policy.routing_probe is read with --policy.routing_features=frozen only")
-        self.budget()  # validates the thresholds now, not after a long model load
         self._base: PreTrainedConfig | None = None
         if self.base_config is not None:
             if "type" not in self.base_config:
@@ -206,6 +213,21 @@ class OrthoSkillConfig(PreTrainedConfig):
             if not self.output_features and self._base.output_features:
                 self.output_features = dict(self._base.output_features)
             self.base_config = draccus.encode(self._base, PreTrainedConfig)
+        self._resolve_basis_defaults()
+        self.budget()  # validates the thresholds now, not after a long model load
+
+    def _resolve_basis_defaults(self) -> None:
+        """The base's basis source (when the base is known) and the thresholds that go with it, written into the
+        config so that a checkpoint says what its bases grew from and at which thresholds."""
+        from .role_maps import default_basis_source
+
+        if self.basis_source is None and self._base is not None:
+            self.basis_source = default_basis_source(self._base.type, bool(self.role_map))
+        activation = self.basis_source is BasisSource.ACTIVATION
+        if self.eps_vlm is None:
+            self.eps_vlm = DEFAULT_THRESHOLDS[Role.VLM]
+        if self.eps_head is None:
+            self.eps_head = DEFAULT_THRESHOLDS[Role.VLM if activation else Role.ACTION_HEAD]
 
     @property
     def base(self) -> PreTrainedConfig | None:

@@ -49,7 +49,7 @@ from lerobot_orthoskill.state import AdapterState
 
 from . import checkpoint
 from .configuration_orthoskill import DecoderMode, OrthoSkillConfig, Routing
-from .role_maps import resolve_roles
+from .role_maps import default_basis_source, resolve_roles
 from .stage import (
     GradientPassData,
     check_dataset_fits,
@@ -112,6 +112,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         else:
             self.base = base_cls(base_config)
         role_map, min_dims = resolve_roles(base_config.type, self.base, config.role_map, config.min_adapted_dim)
+        if config.basis_source is None:  # a config built before its base was known (see _resolve_basis_defaults)
+            config.basis_source = default_basis_source(base_config.type, bool(config.role_map))
         self.adapter = OrthoSkillAdapter.from_role_map(
             self.base,
             role_map,
@@ -126,6 +128,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             routing_rank=config.routing_rank,
             routing_features=config.routing_features,
             routing_probe=config.routing_probe,
+            basis_source=config.basis_source,
         )
         self.base.requires_grad_(False)
         self._stage: StageProgress | None = None

@@ -17,7 +17,9 @@ offline and checks the names). Module names are those of ``policy.named_modules(
   Both unused ``lm_head`` layers (hidden → 257152 vocab) are excluded.
 * **pi0.5** (``pi05``): like pi0, but it has no ``state_proj`` (state is tokenized into the prompt)
   and its time MLP is ``model.time_mlp_in/out``; the expert's adaRMS ``*.dense`` conditioning layers
-  are linear layers of the ActionHead and are adapted when wide enough.
+  are linear layers of the ActionHead and are adapted when wide enough. Its bases grow from the layers' inputs
+  (``basis_source="activation"``) unless told otherwise: its expert's inputs look alike for every skill, and
+  gradient bases were measured to leave old skills exposed.
 
 Noticed on SmolVLA and pi0/pi0.5: the action expert reads the VLM's keys/values at every layer, so
 the VLM's last layer's attention output and MLP never reach the action loss. Their adapters get no
@@ -34,15 +36,26 @@ from dataclasses import dataclass
 
 from torch import nn
 
+from lerobot_orthoskill.options import BasisSource
 from lerobot_orthoskill.roles import Role, RoleMap
 
 
 @dataclass(frozen=True)
 class BaseRoles:
-    """A role map plus how to read the base's hidden size(s) for layer eligibility."""
+    """A role map, how to read the base's hidden size(s) for layer eligibility, and what its bases grow from."""
 
     role_map: RoleMap
     hidden_sizes: Callable[[nn.Module], dict[Role, int]]
+    #: ``--policy.basis_source`` when none is given: the paper's gradient bases, except where they were measured to
+    #: leave old skills exposed (``orthoskill_bench.studies.base_protection``).
+    basis_source: BasisSource = BasisSource.GRADIENT
+
+
+def default_basis_source(policy_type: str, custom_role_map: bool) -> BasisSource:
+    """What a base's subspace bases grow from when ``--policy.basis_source`` is not set."""
+    if custom_role_map or policy_type not in BUILTIN_ROLES:
+        return BasisSource.GRADIENT
+    return BUILTIN_ROLES[policy_type].basis_source
 
 
 def _same(size: int) -> dict[Role, int]:
@@ -125,6 +138,10 @@ BUILTIN_ROLES: dict[str, BaseRoles] = {
             name="pi05",
         ),
         _pi_hidden,
+        # pi0.5's expert reads noisy actions and the flow time only, so its layers' inputs look alike for every
+        # skill; bases from G_k left old skills' features moving 0.34x as far as sequential LoRA's, bases from the
+        # inputs 0.09x at the same ActionHead occupancy (base_protection.json).
+        basis_source=BasisSource.ACTIVATION,
     ),
 }
 

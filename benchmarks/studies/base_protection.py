@@ -11,7 +11,8 @@ input features (the ActionHead's output) against the stage-1 model:
 * for orthoskill's stage 2 and for plain sequential LoRA (peft, same layers, rank, lr and steps from the same
   stage-1 model); ``drift_ratio`` = orthoskill old / LoRA old, ``selectivity`` = old / new of each.
 
-``--ablations`` adds pi0.5 with its time-only layers left out and with no VLM layer adapted (custom role maps).
+``--ablations`` adds pi0.5 with the paper's gradient bases (whole, without its time-only layers, without any VLM
+layer: custom role maps), and X-VLA, SmolVLA and pi0 with bases grown from the layers' inputs (``basis_source``).
 """
 
 from __future__ import annotations
@@ -36,19 +37,35 @@ ORTHOSKILL = [
     "--policy.scheduler_warmup_steps=0",
 ]
 _PI05_HEAD = ["model.paligemma_with_expert.gemma_expert", "model.action_in_proj"]
-ABLATIONS = {
-    "pi05_without_time_layers": {
-        "vlm": ["model.paligemma_with_expert.paligemma"],
-        "action_head": _PI05_HEAD,
-        "decoder": "model.action_out_proj",
-        "exclude": ["*.lm_head", "*.dense"],
-    },
-    "pi05_without_vlm_layers": {
-        "vlm": ["model.paligemma_with_expert.paligemma"],
-        "action_head": [*_PI05_HEAD, "model.time_mlp_in", "model.time_mlp_out"],
-        "decoder": "model.action_out_proj",
-        "exclude": ["*.lm_head", "model.paligemma_with_expert.paligemma.*"],
-    },
+_GRADIENT = ("--policy.basis_source=gradient",)
+_ACTIVATION = ("--policy.basis_source=activation",)
+#: name -> (base, custom role map or None, extra orthoskill arguments)
+ABLATIONS: dict[str, tuple[str, dict | None, tuple[str, ...]]] = {
+    "pi05_gradient_basis": ("pi05", None, _GRADIENT),
+    "pi05_gradient_basis_without_time_layers": (
+        "pi05",
+        {
+            "vlm": ["model.paligemma_with_expert.paligemma"],
+            "action_head": _PI05_HEAD,
+            "decoder": "model.action_out_proj",
+            "exclude": ["*.lm_head", "*.dense"],
+        },
+        _GRADIENT,
+    ),
+    "pi05_gradient_basis_without_vlm_layers": (
+        "pi05",
+        {
+            "vlm": ["model.paligemma_with_expert.paligemma"],
+            "action_head": [*_PI05_HEAD, "model.time_mlp_in", "model.time_mlp_out"],
+            "decoder": "model.action_out_proj",
+            "exclude": ["*.lm_head", "model.paligemma_with_expert.paligemma.*"],
+        },
+        _GRADIENT,
+    ),
+    "pi05_activation_basis_eps_head_0.9999": ("pi05", None, (*_ACTIVATION, "--policy.eps_head=0.9999")),
+    "xvla_activation_basis": ("xvla", None, _ACTIVATION),
+    "smolvla_activation_basis": ("smolvla", None, _ACTIVATION),
+    "pi0_activation_basis": ("pi0", None, _ACTIVATION),
 }
 
 
@@ -66,7 +83,7 @@ def _train(kind: str, *args: str, log: Path) -> None:
         raise RuntimeError(f"lerobot-train ({kind}) failed; its log: {log}")
 
 
-def measure(kind: str, workdir: Path, role_map: dict | None = None) -> dict:
+def measure(kind: str, workdir: Path, role_map: dict | None = None, extra_args: tuple[str, ...] = ()) -> dict:
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from peft import LoraConfig, inject_adapter_in_model
@@ -97,6 +114,7 @@ def measure(kind: str, workdir: Path, role_map: dict | None = None) -> dict:
         return workdir / skill / "checkpoints" / "last" / "pretrained_model"
 
     extra = [f"--policy.role_map={json.dumps(role_map)}"] if role_map else []
+    extra += list(extra_args)
     first = ["--policy.type=orthoskill", f"--policy.base_path={base}", "--policy.skill=flip", *ORTHOSKILL, *extra]
     _train(kind, *first, *dataset("flip"), f"--output_dir={workdir / 'flip'}", log=workdir / "flip.log")
     second = [f"--policy.path={checkpoint('flip')}", "--policy.skill=pick"]
@@ -148,8 +166,11 @@ def measure(kind: str, workdir: Path, role_map: dict | None = None) -> dict:
     lora["new"] = change(features(sequential, new_frames), new_ref)
     for result in (ortho, lora):
         result["selectivity"] = result["old"] / result["new"]
+    first = after_pick.adapter.skills[0]
     return {
+        "basis_source": str(after_flip.config.basis_source),
         "adapted_layers": len(after_flip.adapter.layers),
+        "first_skill": {"added_dims_by_role": first.added_dims_by_role, "sor_by_role": first.sor_by_role},
         "orthoskill": ortho,
         "sequential_lora": lora,
         "drift_ratio": ortho["old"] / lora["old"],
@@ -163,18 +184,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/base_protection.json"))
     parser.add_argument("--bases", nargs="+", default=list(BASES), choices=BASES)
     parser.add_argument("--ablations", action="store_true", help="add the pi0.5 role-map ablations")
+    parser.add_argument(
+        "--policy-arg",
+        action="append",
+        default=[],
+        help="an extra --policy.<field>=<value> for the orthoskill stages (repeatable), e.g. "
+        "--policy.basis_source=activation",
+    )
     args = parser.parse_args(argv)
     import torch
 
-    runs = [(kind, kind, None) for kind in args.bases]
+    runs = [(kind, kind, None, ()) for kind in args.bases]
     if args.ablations:
-        runs += [(name, "pi05", role_map) for name, role_map in ABLATIONS.items()]
+        runs += [(name, *spec) for name, spec in ABLATIONS.items()]
     results = {}
     with tempfile.TemporaryDirectory(prefix="base_protection_") as tmp:
-        for name, kind, role_map in runs:
+        for name, kind, role_map, extra in runs:
             workdir = Path(tmp) / name
             workdir.mkdir()
-            results[name] = {"base": kind, **measure(kind, workdir, role_map)}
+            results[name] = {"base": kind, **measure(kind, workdir, role_map, (*extra, *args.policy_arg))}
             print(name, json.dumps(results[name]), flush=True)
     write_json(
         args.out,
@@ -183,7 +211,11 @@ def main(argv: list[str] | None = None) -> int:
             "python": platform.python_version(),
             "command": "python -m orthoskill_bench.studies.base_protection "
             + " ".join(argv if argv is not None else sys.argv[1:]),
-            "settings": {"steps": STEPS, "orthoskill": ORTHOSKILL, "lora": "peft r=4, alpha=4, AdamW lr 1e-3"},
+            "settings": {
+                "steps": STEPS,
+                "orthoskill": ORTHOSKILL + args.policy_arg,
+                "lora": "peft r=4, alpha=4, AdamW lr 1e-3",
+            },
             "results": results,
         },
     )

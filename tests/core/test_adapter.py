@@ -194,3 +194,31 @@ def test_the_pre_skill_pass_takes_g_prime_where_the_new_skills_training_starts()
     for name in targets:
         torch.testing.assert_close(g_prime[name], at_start[name])
     assert any(not torch.allclose(g_prime[n], through_old_expert[n]) for n in targets)
+
+
+def low_rank_skill_data(seed, rank=3, n=6, d=16):
+    """Inputs in a random ``rank``-dim subspace of R^d (as a skill whose inputs use few directions)."""
+    g = torch.Generator().manual_seed(seed)
+    span = torch.linalg.qr(torch.randn(d, rank, generator=g)).Q
+    return [(torch.randn(8, rank, generator=g) @ span.T, torch.randn(8, 4, generator=g)) for _ in range(n)], span
+
+
+@pytest.mark.filterwarnings("ignore::lerobot_orthoskill.subspace.SubspaceCapacityWarning")  # the toy head fills up
+def test_activation_basis_covers_every_input_direction_of_the_skill():
+    """``basis_source="activation"`` (GPM-style) grows M from the layer's inputs: the first layer's inputs lie in a
+    3-dim subspace, so its basis is exactly that subspace at any threshold < 1, and the next skill's update leaves
+    the old inputs' output of that layer unchanged (x·ΔW = 0 up to round-off), whatever the loss used of them."""
+    torch.manual_seed(0)
+    model = ToyVLA()
+    adapter = OrthoSkillAdapter.from_role_map(model, ROLE_MAP, 16, rank=4, n_basis=2, basis_source="activation")
+    old, span = low_rank_skill_data(1)
+    record = learn(model, adapter, "a", old)
+    basis = adapter.subspaces["vlm.0"].basis
+    assert record.added_dims["vlm.0"] == 3
+    assert torch.allclose(basis @ basis.T @ span, span, atol=1e-5)  # span(M) = the inputs' span
+    x_old = torch.cat([x for x, _ in old])
+    before = model.vlm[0](x_old).detach().clone()
+    learn(model, adapter, "b", skill_data(2))
+    assert torch.allclose(model.vlm[0](x_old), before, atol=1e-5)
+    with pytest.raises(ValueError, match="basis_source"):
+        OrthoSkillAdapter.from_role_map(ToyVLA(), ROLE_MAP, 16, rank=4, basis_source="weights")

@@ -45,13 +45,10 @@ from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset
 
 STAGE_STEPS = 40
 IMAGE_SIZE = 32
-#: How far below sequential LoRA's old-skill drift orthoskill's must stay. pi0.5 is the exception, measured: its action
-#: expert reads noisy actions and the flow time only (state and instruction reach it through the VLM's keys/values),
-#: so its layers' inputs are alike for every skill and the input-space protection leaves part of skill 1 exposed. At
-#: this test's settings orthoskill drifts 0.34x sequential LoRA's on pi0.5 (0.02-0.08x on the others); leaving out the
-#: time-only layers (0.37x) or the whole VLM (0.28x) does not close it, so the exposure is in the expert (README,
-#: "Bases"; `python -m orthoskill_bench.studies.base_protection --ablations` measures all of it).
-DRIFT_RATIO = {"xvla": 0.25, "smolvla": 0.25, "pi0": 0.25, "pi05": 0.5}
+#: How far below sequential LoRA's old-skill drift orthoskill's must stay, on every base. pi0.5 meets it with its
+#: default bases grown from the layers' inputs (role_maps: with the paper's gradient bases it measured 0.34x, see
+#: `python -m orthoskill_bench.studies.base_protection --ablations` and the README's "Bases").
+DRIFT_RATIO = 0.25
 
 
 @pytest.fixture(scope="module", params=BASES)
@@ -172,6 +169,9 @@ def test_each_stage_leaves_a_consolidated_skill_checkpoint(runs):
     assert 0 < record["sor_by_role"]["vlm"] < 1 and 0 < record["sor_by_role"]["action_head"] < 1
     for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "orthoskill_state.safetensors"):
         assert (pick / name).is_file()
+    # what the bases grew from is resolved once (the base's default) and written into the checkpoint's config
+    grown_from = json.loads((flip / "config.json").read_text())["basis_source"]
+    assert grown_from == ("activation" if runs["kind"] == "pi05" else "gradient")
     # Loaded for inference the stage is closed: merged, both skills routable, nothing trainable.
     policy = _load(runs, pick)
     assert policy.config.base.type == runs["kind"]
@@ -227,8 +227,9 @@ def test_old_skill_features_drift_far_less_than_with_sequential_lora(runs):
     seq.eval()
     seq_drift = (_decoder_inputs(seq, flip_batches) - reference).norm() / reference.norm()
     assert seq_drift > 0.02, f"the baseline barely trained (drift {seq_drift:.4f}); the comparison would be void"
-    limit = DRIFT_RATIO[runs["kind"]]
-    assert ortho_drift < limit * seq_drift, f"orthoskill drift {ortho_drift:.4f} vs sequential LoRA {seq_drift:.4f}"
+    assert ortho_drift < DRIFT_RATIO * seq_drift, (
+        f"orthoskill drift {ortho_drift:.4f} vs sequential LoRA {seq_drift:.4f}"
+    )
 
 
 def test_router_sends_each_skill_to_its_own_expert(runs):
