@@ -39,6 +39,7 @@ from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset
 #: Runs a module or code in the subprocess with huggingface_hub's one hard-coded huggingface.co call routed to the
 #: hub (``RepoCard.validate``, which LeRobot's model card runs before the push): see :mod:`hub_server`.
 ROUTED = [sys.executable, hub_server.__file__]
+pytestmark = pytest.mark.slow  # ~50 s (a training run, a pull, a second stage): the slow set, which CI runs
 REPO_ID = "local/orthoskill-flip"
 TOKEN = "hf_local_test"
 STEPS = 4

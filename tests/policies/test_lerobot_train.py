@@ -43,6 +43,7 @@ from lerobot_policy_orthoskill.stage import (
 from orthoskill_bench.fixtures.bases import BASES, building, write_tiny_base
 from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset
 
+pytestmark = pytest.mark.slow  # ~100 s per base: the slow set, which CI runs
 STAGE_STEPS = 40
 IMAGE_SIZE = 32
 #: How far below sequential LoRA's old-skill drift orthoskill's must stay, on every base. pi0.5 meets it with its
