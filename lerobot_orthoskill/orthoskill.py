@@ -47,6 +47,9 @@ ROUTING_MEAN_KEY = "__routing_mean__"
 ROUTING_AFFINE_BASIS_KEY = "__routing_affine_basis__"
 #: What the affine routing rule reads (see :class:`OrthoSkillAdapter`).
 ROUTING_FEATURES = tuple(RoutingFeatures)
+#: Activation bases sum a ``d_in × d_in`` Gram matrix per layer in the post-skill pass; wider layers keep the gradient
+#: basis (pi0.5's 16,384-wide VLM down-projections would take 1 GiB each in float32, 18 GiB together).
+ACTIVATION_MAX_INPUT_DIM = 8192
 
 
 def _input_width(model: nn.Module, name: str, layers: Sequence[LayerSpec]) -> int:
@@ -497,8 +500,9 @@ class OrthoSkillAdapter:
         """With ``basis_source="activation"``: while the block runs, sum every adapted layer's ``XᵀX``; on exit the
         yielded dict maps each layer to ``diag(σ) Uᵀ`` (torch layout, ``d_in`` wide), the matrix whose left singular
         vectors and values in the paper's layout are those of ``X``. Growing a basis from it (Eq. 2 on the inputs'
-        energy) covers every direction the skill's inputs take, not only those the loss used (GPM). Empty with the
-        default ``"gradient"``, which grows from ``G_k``."""
+        energy) covers every direction the skill's inputs take, not only those the loss used (GPM). Layers with more
+        than :data:`ACTIVATION_MAX_INPUT_DIM` inputs keep ``G_k``. Empty with the default ``"gradient"``, which grows
+        from ``G_k``."""
         energies: dict[str, Tensor] = {}
         if self.basis_source is not BasisSource.ACTIVATION:
             yield energies
@@ -508,12 +512,25 @@ class OrthoSkillAdapter:
         def hook(name: str):
             def add(module: nn.Module, args: tuple) -> None:
                 x = args[0].detach().reshape(-1, args[0].shape[-1]).to(torch.float32)
-                grams[name] = grams[name] + x.T @ x if name in grams else x.T @ x
+                if name in grams:
+                    grams[name].addmm_(x.T, x)
+                else:
+                    grams[name] = x.T @ x
 
             return add
 
+        measured = [layer for layer in self.layers if layer.in_features <= ACTIVATION_MAX_INPUT_DIM]
+        wide = [layer.name for layer in self.layers if layer.in_features > ACTIVATION_MAX_INPUT_DIM]
+        if wide:
+            logger.info(
+                "activation bases: %d layer(s) wider than %d inputs keep gradient bases (a d_in x d_in Gram each "
+                "would not fit): %s",
+                len(wide),
+                ACTIVATION_MAX_INPUT_DIM,
+                wide[:3],
+            )
         handles = [
-            get_submodule(self.model, layer.name).register_forward_pre_hook(hook(layer.name)) for layer in self.layers
+            get_submodule(self.model, layer.name).register_forward_pre_hook(hook(layer.name)) for layer in measured
         ]
         try:
             yield energies

@@ -222,3 +222,22 @@ def test_activation_basis_covers_every_input_direction_of_the_skill():
     assert torch.allclose(model.vlm[0](x_old), before, atol=1e-5)
     with pytest.raises(ValueError, match="basis_source"):
         OrthoSkillAdapter.from_role_map(ToyVLA(), ROLE_MAP, 16, rank=4, basis_source="weights")
+
+
+@pytest.mark.filterwarnings("ignore::lerobot_orthoskill.subspace.SubspaceCapacityWarning")
+def test_activation_bases_keep_gradient_bases_on_layers_too_wide_for_a_gram(monkeypatch):
+    """A layer wider than ACTIVATION_MAX_INPUT_DIM grows from G_k, exactly as with basis_source="gradient"."""
+    import lerobot_orthoskill.orthoskill as core
+
+    data, _ = low_rank_skill_data(1)
+    bases = {}
+    for source, cap in (("gradient", 8192), ("activation", 31)):  # 31: the 32-wide vlm.4 is too wide
+        monkeypatch.setattr(core, "ACTIVATION_MAX_INPUT_DIM", cap)
+        torch.manual_seed(0)
+        model = ToyVLA()
+        adapter = OrthoSkillAdapter.from_role_map(model, ROLE_MAP, 16, rank=4, n_basis=2, basis_source=source)
+        learn(model, adapter, "a", data)
+        bases[source] = {name: s.basis.clone() for name, s in adapter.subspaces.items()}
+    assert torch.equal(bases["gradient"]["vlm.4"], bases["activation"]["vlm.4"])
+    narrow = ("vlm.0", "vlm.2", "head.0", "head.2")  # these did grow from their inputs
+    assert any(bases["gradient"][n].shape != bases["activation"][n].shape for n in narrow)
