@@ -31,32 +31,9 @@ import time
 from pathlib import Path
 
 from orthoskill_bench.common import write_json
+from orthoskill_bench.perf.svd import FLORENCE_LARGE  # Florence-2-large: X-VLA-0.9B's VLM
 
 FIRST, SECOND = "press", "reach"
-
-#: Florence-2-large, X-VLA-0.9B's VLM (its DaViT vision tower and BART-large text model); with XVLAConfig's
-#: defaults (hidden 1024, depth 24) the policy has X-VLA-0.9B's shapes.
-FLORENCE2_LARGE = {
-    "vision_config": {
-        "embed_dim": [256, 512, 1024, 2048],
-        "depths": [1, 1, 9, 1],
-        "num_heads": [8, 16, 32, 64],
-        "num_groups": [8, 16, 32, 64],
-        "projection_dim": 1024,
-        "max_position_embeddings": 50,
-        "max_temporal_embeddings": 100,
-    },
-    "text_config": {
-        "d_model": 1024,
-        "encoder_layers": 12,
-        "decoder_layers": 12,
-        "encoder_attention_heads": 16,
-        "decoder_attention_heads": 16,
-        "encoder_ffn_dim": 4096,
-        "decoder_ffn_dim": 4096,
-        "vocab_size": 51289,
-    },
-}
 
 
 def run_measured(args: list[str], log: Path) -> dict:
@@ -205,7 +182,7 @@ def meta_counts(n_basis: int | None = None) -> dict:
 
         with torch.device("meta"):
             config = XVLAConfig(
-                device="cpu", florence_config=FLORENCE2_LARGE, input_features=inputs, output_features=outputs
+                device="cpu", florence_config=FLORENCE_LARGE, input_features=inputs, output_features=outputs
             )
             return XVLAPolicy(config)
 
