@@ -26,9 +26,10 @@ with no expert the output is exactly the base's.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import functools
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor, nn
@@ -94,11 +95,71 @@ def route(features: Tensor, bases: Tensor) -> Tensor:
 
 @dataclass
 class RoutingDecision:
-    """The router's choice for one decoder call: expert index per sample and the energies behind it."""
+    """The router's choice for one decoder call: expert index per sample and the energies behind it.
+
+    A decision made once per chunk (``feature_source="external"``) serves every decoder call of the chunk, so what
+    serving it needs of the host is resolved once, on first use, and kept here: whether one expert serves the whole
+    batch (:meth:`single_expert`, one host sync per decision instead of one per call)."""
 
     experts: Tensor  # (B,) long
     energies: Tensor | None  # (B, K) float32; None when the expert was forced (training / oracle)
     forced: bool
+    single: int | None = None  # the expert serving every sample, when known without reading ``experts``
+    _resolved: bool = field(default=False, repr=False, compare=False)
+
+    def single_expert(self) -> int | None:
+        """The one expert that serves every sample, or None for a mixed batch."""
+        if self.single is None and not self._resolved:
+            ids = self.experts.tolist()
+            self.single = ids[0] if ids and all(i == ids[0] for i in ids) else None
+        self._resolved = True
+        return self.single
+
+    def per_sample_weights(self, bank: nn.ParameterList, dtype: torch.dtype) -> Tensor:
+        """``(B, d_in, d_out)``: each sample's expert, transposed for ``x @ W`` (only the experts chosen are
+        copied, not the whole bank; a chunk's serving plan keeps it while none of them changes)."""
+        return torch.stack([bank[i] for i in self.experts.tolist()]).transpose(1, 2).to(dtype)
+
+
+@dataclass(frozen=True)
+class DecoderFold:
+    """How a base decoder serves ``v = x (W_base + W_k)`` as its own single linear op at inference.
+
+    ``weight(base, expert)`` folds an expert (torch layout ``d_out × d_in``) into the base's weight, once per expert
+    and weight version (the decoder caches the result); ``forward(base, folded, features, *args, **kwargs)`` is the
+    base's forward on that folded weight. Serving an expert then costs what the base decoder costs, instead of a
+    second GEMM and an add at every denoising step. Folds are keyed by the base decoder's class name
+    (``module.QualName``), so a plugin registers them for its bases' decoders without the core importing them."""
+
+    weight: Callable[[nn.Module, Tensor], Tensor]
+    forward: Callable[..., Tensor]
+
+
+FOLDS: dict[str, DecoderFold] = {}
+
+
+def _class_key(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def register_fold(cls: type[nn.Module] | str, fold: DecoderFold) -> None:
+    """Register ``fold`` for base decoders of class ``cls`` (a class or its ``"module.QualName"``)."""
+    FOLDS[cls if isinstance(cls, str) else _class_key(cls)] = fold
+
+
+register_fold(
+    nn.Linear,
+    DecoderFold(
+        weight=lambda base, expert: base.weight + expert.to(base.weight.dtype),
+        forward=lambda base, folded, features: nn.functional.linear(features, folded, base.bias),
+    ),
+)
+
+
+def _version(tensor: Tensor) -> int:
+    """In-place writes bump a tensor's version; an inference-mode tensor keeps none (-1: only ever equal to itself,
+    and inference tensors cannot be written outside inference mode)."""
+    return -1 if tensor.is_inference() else tensor._version
 
 
 class FeatureAwareMoEDecoder(nn.Module):
@@ -129,6 +190,10 @@ class FeatureAwareMoEDecoder(nn.Module):
             in_features, out_features = linear_dims(base)
         self.base = base
         self.base.requires_grad_(False)
+        self._base_key = _class_key(type(base))  # which fold (FOLDS) serves inference
+        self._folded: tuple | None = None  # (key, W_base + W_k) of the expert last served at inference
+        self._plan: _ServingPlan | None = None  # how the current chunk's decision is served (inference)
+        self._base_parameters = tuple(base.parameters())  # their versions key the folded weight
         self.in_features = in_features
         self.out_features = out_features
         self.n_basis = out_features if n_basis is None else int(n_basis)
@@ -167,6 +232,7 @@ class FeatureAwareMoEDecoder(nn.Module):
         self._routing_cache: tuple | None = None
         self._base_only = False
         self._context: Tensor | None = None  # external routing features (feature_source="external")
+        self._context_version: int | None = None
         self._context_decision: RoutingDecision | None = None
 
     def set_routing_context(self, features: Tensor | None) -> None:
@@ -176,13 +242,38 @@ class FeatureAwareMoEDecoder(nn.Module):
             raise ValueError(
                 f"routing features have {features.shape[-1]} dims, the router's statistics {self.routing_dim}"
             )
+        if features is not None and self._context is not None and self._is_current_context(features):
+            return  # the probe read the same tensor again (a probe outside the denoising loop): keep the decision
         self._context = None if features is None else features.detach()
+        # inference-mode tensors keep no version counter: such a context is never taken for the current one
+        self._context_version = None if features is None or features.is_inference() else features._version
         self._context_decision = None
+
+    def _is_current_context(self, features: Tensor) -> bool:
+        """Whether ``features`` is the very memory the current context reads, unwritten since it was set: the decoder
+        keeps the context alive, so its storage cannot have been freed and reused, and an in-place write bumps the
+        version the views share."""
+        context = self._context
+        return (
+            self._context_version is not None
+            and not features.is_inference()
+            and features.data_ptr() == context.data_ptr()
+            and features._version == self._context_version
+            and features.shape == context.shape
+            and features.stride() == context.stride()
+            and features.dtype == context.dtype
+            and features.device == context.device
+        )
 
     def _apply(self, fn, *args, **kwargs):
         self._routing_cache = None  # .to() / .cuda() / .half() make new buffers
+        self._folded = None
         self._affine_terms = None
-        return super()._apply(fn, *args, **kwargs)
+        self._plan = None
+        self._context_decision = None
+        moved = super()._apply(fn, *args, **kwargs)
+        self._base_parameters = tuple(self.base.parameters())  # new Parameter objects under some torch settings
+        return moved
 
     @property
     def rule(self) -> str:
@@ -291,13 +382,19 @@ class FeatureAwareMoEDecoder(nn.Module):
                 raise ValueError(f"oracle skill ids must be a scalar or shape ({batch},), got {tuple(ids.shape)}")
             if (ids < 0).any() or (ids >= self.num_experts).any():
                 raise ValueError(f"oracle skill id out of range [0, {self.num_experts})")
-            return RoutingDecision(ids, None, forced=True)
+            return RoutingDecision(ids, None, forced=True, single=int(self._oracle) if self._oracle.ndim == 0 else None)
         if self.active_expert is not None:
             return RoutingDecision(
-                torch.full((batch,), self.active_expert, dtype=torch.long, device=device), None, True
+                torch.full((batch,), self.active_expert, dtype=torch.long, device=device),
+                None,
+                True,
+                single=self.active_expert,
             )
         if torch.compiler.is_compiling():
             return self._select_traceable(features)
+        decided = self._context_decision
+        if decided is not None and decided.experts.shape[0] == batch:
+            return decided  # decided at the first call of this context (chunk); the rule has not changed since
         bound, flat, every_expert_bound = self._routing_matrix()
         if bound.numel() == 0:
             raise RuntimeError(
@@ -306,8 +403,6 @@ class FeatureAwareMoEDecoder(nn.Module):
             )
         if self.rule == "affine":
             routed = self._routing_features(features)
-            if self.feature_source == "external" and self._context_decision is not None:
-                return self._context_decision  # decided at the first call of this context (chunk)
             scores = affine_scores_from_terms(routed, self._affine_cache(bound))
             winners = scores.argmax(dim=-1)
             decision = RoutingDecision(winners if every_expert_bound else bound[winners], scores, forced=False)
@@ -388,13 +483,30 @@ class FeatureAwareMoEDecoder(nn.Module):
             self._routing_cache = cached
         return cached[1], cached[2], cached[3]
 
+    def _folded_weight(self, fold: DecoderFold, index: int) -> Tensor:
+        """``fold.weight`` of expert ``index``, cached until that expert or a base weight changes (in-place writes
+        bump versions; device and dtype moves drop the cache). One expert's folded copy is kept: a chunk, and
+        usually an episode, is served by one skill."""
+        expert = self.experts[index]
+        key = (index, _version(expert), *[_version(p) for p in self._base_parameters])
+        cached = self._folded
+        if cached is None or cached[0] != key:
+            with torch.no_grad():
+                cached = (key, fold.weight(self.base, expert))
+            self._folded = cached
+        return cached[1]
+
     def forward(self, features: Tensor, *args, **kwargs) -> Tensor:
-        output = self.base(features, *args, **kwargs)
         if not self.experts or self._base_only:
-            return output
+            return self.base(features, *args, **kwargs)
+        if torch.compiler.is_compiling():
+            return self._forward_traceable(features, *args, **kwargs)
+        plan = self._plan
+        if plan is not None and plan.serves(self, features):
+            return plan.serve(features, *args, **kwargs)  # every later call of a chunk: the decision's plan
         decision = self.select_experts(features)
         self.last_decision = decision
-        if self.routing_log is not None and not torch.compiler.is_compiling():
+        if self.routing_log is not None:
             self.routing_log.append(
                 RoutingDecision(
                     decision.experts.detach().cpu(),
@@ -402,18 +514,63 @@ class FeatureAwareMoEDecoder(nn.Module):
                     decision.forced,
                 )
             )
-        experts = decision.experts
-        if torch.compiler.is_compiling():
-            # no host sync, no branch on data: each sample's expert gathered from the stacked bank
-            weights = torch.stack(list(self.experts))[experts].to(features.dtype)  # (B, d_a, d)
-            x = features.reshape(features.shape[0], -1, self.in_features)
-            return output + (x @ weights.transpose(1, 2)).reshape(output.shape)
-        # One expert for the whole batch (always at batch 1, and in training): one plain matmul, no gather.
-        if experts.numel() == 1 or (decision.forced and self._oracle is None) or bool((experts == experts[0]).all()):
-            return output + nn.functional.linear(features, self.experts[int(experts[0])].to(features.dtype))
-        # A mixed batch: one matmul per expert present, on its rows (no stacked copy of the whole bank).
-        delta = torch.zeros_like(output)
-        for index in experts.unique().tolist():
-            rows = experts == index
-            delta[rows] = nn.functional.linear(features[rows], self.experts[index].to(features.dtype))
-        return output + delta
+        inference = not torch.is_grad_enabled()
+        single = decision.single_expert()
+        if single is not None:  # one expert for the whole batch (always at batch 1, and in training)
+            expert = self.experts[single]
+            fold = FOLDS.get(self._base_key) if inference else None
+            if fold is None:
+                return self.base(features, *args, **kwargs) + nn.functional.linear(features, expert.to(features.dtype))
+            # inference: the base's own op on W_base + W_k (training keeps the two terms)
+            serve = functools.partial(fold.forward, self.base, self._folded_weight(fold, single))
+            read = (expert, *self._base_parameters)
+        else:  # a mixed batch: each sample's expert, gathered once per decision
+            serve = functools.partial(self._mixed, decision.per_sample_weights(self.experts, features.dtype))
+            read = tuple(self.experts[i] for i in set(decision.experts.tolist()))
+        if inference and decision is self._context_decision:
+            self._plan = _ServingPlan(decision, serve, features.shape[0], read)
+        return serve(features, *args, **kwargs)
+
+    def _mixed(self, weights: Tensor, features: Tensor, *args, **kwargs) -> Tensor:
+        """A mixed batch: the base, plus each sample's expert ``weights`` ``(B, d_in, d_out)``."""
+        output = self.base(features, *args, **kwargs)
+        x = features.reshape(features.shape[0], -1, self.in_features)
+        return output + (x @ weights).reshape(output.shape)
+
+    def _forward_traceable(self, features: Tensor, *args, **kwargs) -> Tensor:
+        """Under ``torch.compile``: no host sync, no branch on data; each sample's expert gathered from the stacked
+        bank."""
+        decision = self.select_experts(features)
+        self.last_decision = decision
+        output = self.base(features, *args, **kwargs)
+        weights = torch.stack(list(self.experts))[decision.experts].to(features.dtype)  # (B, d_a, d)
+        x = features.reshape(features.shape[0], -1, self.in_features)
+        return output + (x @ weights.transpose(1, 2)).reshape(output.shape)
+
+
+class _ServingPlan:
+    """How the decoder serves the rest of a chunk once its routing decision is made (once per chunk with
+    ``feature_source="external"``): the expert folded into the base, or the mixed batch's gathered weights, bound
+    into one call. Valid while the decision is the decoder's current one (a new context, routing state or rule drops
+    it), nothing forces another expert, no routing log records calls, autograd is off, and no weight it read has
+    changed (their versions). Each later decoder call of the chunk then costs what the base decoder costs."""
+
+    __slots__ = ("batch", "decision", "serve", "tensors", "versions")
+
+    def __init__(self, decision: RoutingDecision, serve: Callable[..., Tensor], batch: int, tensors: tuple) -> None:
+        self.decision = decision
+        self.serve = serve
+        self.batch = batch
+        self.tensors = tensors
+        self.versions = [_version(t) for t in tensors]
+
+    def serves(self, decoder: FeatureAwareMoEDecoder, features: Tensor) -> bool:
+        return (
+            decoder._context_decision is self.decision
+            and decoder._oracle is None
+            and decoder.active_expert is None
+            and decoder.routing_log is None
+            and features.shape[0] == self.batch
+            and not torch.is_grad_enabled()
+            and [_version(t) for t in self.tensors] == self.versions
+        )

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 from torch.profiler import record_function
 
-from .decoder import FeatureAwareMoEDecoder
+from .decoder import FeatureAwareMoEDecoder, linear_dims
 from .gradients import accumulate_gradients
 from .lora import OrthogonalLoraLinear, orthogonal_lora_init
 from .options import BasisSource, LoraInitSvd, RoutingFeatures, choice
@@ -61,10 +61,12 @@ def _input_width(model: nn.Module, name: str, layers: Sequence[LayerSpec]) -> in
         module = get_submodule(model, name)
     except (AttributeError, KeyError, ValueError) as err:
         raise ValueError(f"routing probe {name!r} is not a module of the model ({err})") from err
-    width = getattr(module, "in_features", None)
-    if width is None:
-        raise ValueError(f"routing probe {name!r} ({type(module).__name__}) has no in_features: name a linear layer")
-    return int(width)
+    try:
+        return linear_dims(module)[0]
+    except TypeError as err:
+        raise ValueError(
+            f"routing probe {name!r} ({type(module).__name__}) has no input width: name a linear layer"
+        ) from err
 
 
 @dataclass
@@ -215,8 +217,11 @@ class OrthoSkillAdapter:
                 "threshold (min_dim) or fix the role patterns"
             )
         frozen = kwargs.get("routing_features", RoutingFeatures.DECODER) == RoutingFeatures.FROZEN
-        if frozen and kwargs.get("routing_probe") is None and role_map.routing_probe is not None:
-            kwargs["routing_probe"] = role_map.routing_probe
+        if frozen and kwargs.get("routing_probe") is None:
+            if role_map.head_routing_probe is not None and layers[0].role is Role.ACTION_HEAD:
+                kwargs["routing_probe"] = role_map.head_routing_probe
+            elif role_map.routing_probe is not None:
+                kwargs["routing_probe"] = role_map.routing_probe
         return cls(model, layers, role_map.decoder, **kwargs)
 
     # ------------------------------------------------------------------ lifecycle
@@ -567,10 +572,9 @@ class OrthoSkillAdapter:
                 f"the routing probe {self.routing_probe} got no tensor as its first input; pick another "
                 "layer with routing_probe"
             )
-        features = features.detach()
-        self.decoder.set_routing_context(features)
+        self.decoder.set_routing_context(features)  # detached there
         for listener in self._probe_listeners:
-            listener(features)
+            listener(self.decoder._context)
 
     def _require_plain_layers(self, what: str) -> None:
         adapted = [n.name for n in self.layers if isinstance(get_submodule(self.model, n.name), OrthogonalLoraLinear)]

@@ -47,6 +47,11 @@ class RoleMap:
     #: whose first adapted layer sees only the images (SmolVLA's vision connector) names one after the instruction's
     #: tokens join, so that skills sharing a scene are told apart by what they are asked to do.
     routing_probe: str | None = None
+    #: The probe when the first adapted layer is an ActionHead layer (no VLM layer wide enough to adapt): a layer
+    #: that reads the VLM's output alone. An ActionHead layer runs at every denoising step on tokens that change
+    #: with the noise, so its input would make the router decide again at every step; the VLM's output is computed
+    #: by frozen modules only and is the same at every step of a chunk (X-VLA's ``model.transformer.vlm_proj``).
+    head_routing_probe: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "vlm", tuple(self.vlm))

@@ -60,26 +60,52 @@ class FeatureMoments:
         return mean.to(torch.float32), basis.to(torch.float32)
 
 
-def affine_terms(means: Tensor, bases: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """What :func:`affine_scores` needs of the statistics, precomputed once (the decoder caches it): ``μᵀ (d, K)``,
-    the bases side by side ``(d, K·n)``, ``μ_i V_i (K, n)`` and ``‖μ_i‖² (K,)``, float32."""
+#: The router scores narrow features through each skill's quadratic form, a ``(d+1)² × K`` matrix, when it holds at
+#: most this many floats (d ≤ 255 at K = 16): four ops per chunk, where the per-token form takes a dozen and a small
+#: base's router pays in dispatches, not arithmetic. Wider features use the per-token form (memory ~ d·K·n).
+QUADRATIC_FORM_MAX_FLOATS = 1 << 20
+
+
+def affine_terms(means: Tensor, bases: Tensor) -> tuple:
+    """What :func:`affine_scores` needs of the statistics, precomputed once (the decoder caches it), float32.
+
+    ``("quadratic", Q)`` for narrow features: the residual is the quadratic form
+    ``(x − μ_i)ᵀ(I − V_iV_iᵀ)(x − μ_i) = x̃ᵀ Q_i x̃`` of ``x̃ = [x, 1]``, and ``Q`` holds every ``Q_i`` flattened side by
+    side, ``((d+1)², K)``, so the token average is one Gram matrix and one matmul. Otherwise ``("per_token",
+    [μᵀ | V_1 … V_K], μ_i V_i, ‖μ_i‖²)``: ``(d, K + K·n)``, ``(K, n)`` and ``(K,)``, one matmul of every token against
+    every skill's mean and basis."""
     num_skills, dim, n = bases.shape
     means, bases = means.to(torch.float32), bases.to(torch.float32)
-    flat = bases.permute(1, 0, 2).reshape(dim, num_skills * n).contiguous()
-    return means.T.contiguous(), flat, torch.einsum("kd,kdn->kn", means, bases), means.square().sum(-1)
+    if (dim + 1) ** 2 * num_skills <= QUADRATIC_FORM_MAX_FLOATS:
+        projector = torch.eye(dim, dtype=torch.float32, device=bases.device) - bases @ bases.transpose(1, 2)
+        shift = -torch.einsum("kde,ke->kd", projector, means)  # −(I − V Vᵀ) μ
+        forms = torch.zeros(num_skills, dim + 1, dim + 1, dtype=torch.float32, device=bases.device)
+        forms[:, :dim, :dim] = projector
+        forms[:, :dim, dim] = shift
+        forms[:, dim, :dim] = shift
+        forms[:, dim, dim] = -(means * shift).sum(-1)  # μᵀ(I − V Vᵀ)μ
+        return ("quadratic", forms.reshape(num_skills, -1).T.contiguous())
+    side_by_side = torch.cat([means.T, bases.permute(1, 0, 2).reshape(dim, num_skills * n)], dim=1).contiguous()
+    return ("per_token", side_by_side, torch.einsum("kd,kdn->kn", means, bases), means.square().sum(-1))
 
 
-def affine_scores_from_terms(features: Tensor, terms: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
-    """:func:`affine_scores` from :func:`affine_terms`."""
-    means_t, flat, offsets, mean_sq = terms
+def affine_scores_from_terms(features: Tensor, terms: tuple) -> Tensor:
+    """:func:`affine_scores` from :func:`affine_terms` (the router runs it once per chunk, in few ops)."""
     x = features.to(torch.float32)
     if x.ndim == 2:
         x = x.unsqueeze(1)
+    if terms[0] == "quadratic":
+        # −(1/T) Σ_t x̃_tᵀ Q_i x̃_t = −⟨Σ_t x̃_t x̃_tᵀ, Q_i⟩ / T
+        augmented = torch.nn.functional.pad(x, (0, 1), value=1.0)
+        gram = torch.bmm(augmented.transpose(1, 2), augmented)
+        return torch.mm(gram.view(x.shape[0], -1), terms[1]).div_(-x.shape[1])
+    _, side_by_side, offsets, mean_sq = terms
     num_skills, n = offsets.shape
-    squared = x.square().sum(-1, keepdim=True) - 2 * x @ means_t + mean_sq  # ‖x − μ_i‖², (B, T, K)
-    projected = (x @ flat).view(*x.shape[:2], num_skills, n)  # x V_i
-    residual = squared - (projected - offsets).square().sum(-1)
-    return -residual.mean(dim=1)
+    projected = x @ side_by_side  # (B, T, K + K·n)
+    deviation = projected[..., num_skills:].unflatten(-1, (num_skills, n)) - offsets  # (x_t − μ_i)V_i
+    # per token ‖(x_t − μ_i)V_i‖² + 2 x_t·μ_i − ‖x_t‖², then −‖μ_i‖²: −(‖x_t − μ_i‖² − ‖(x_t − μ_i)V_i‖²) averaged
+    kept = torch.add(torch.linalg.vecdot(deviation, deviation), projected[..., :num_skills], alpha=2)
+    return (kept - torch.linalg.vecdot(x, x).unsqueeze(-1)).mean(dim=1) - mean_sq
 
 
 def affine_scores(features: Tensor, means: Tensor, bases: Tensor) -> Tensor:

@@ -5,7 +5,10 @@ offline and checks the names). Module names are those of ``policy.named_modules(
 
 * **X-VLA** (``xvla``): ``model.vlm`` (Florence-2, text decoder deleted) → VLM; ``model.transformer``
   (SoftPromptedTransformer) → ActionHead; ``model.transformer.action_decoder`` (a
-  ``DomainAwareLinear``, hidden → max_action_dim) → decoder. Hidden size: ``config.hidden_size`` for both.
+  ``DomainAwareLinear``, hidden → max_action_dim) → decoder. Hidden size: ``config.hidden_size`` for both. When
+  the VLM is narrower than the head (no VLM layer adapted) the router reads ``model.transformer.vlm_proj``'s input,
+  the VLM's output, instead of the first adapted layer's (which runs at every denoising step). Serving an expert
+  folds it into the ``DomainAwareLinear``'s per-domain weights (a :class:`~lerobot_orthoskill.decoder.DecoderFold`).
 * **SmolVLA** (``smolvla``): ``model.vlm_with_expert.vlm`` → VLM; the action expert
   ``model.vlm_with_expert.lm_expert`` plus ``model.state_proj``, ``model.action_in_proj``,
   ``model.action_time_mlp_in/out`` → ActionHead; ``model.action_out_proj`` → decoder. The expert is
@@ -34,8 +37,10 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
-from torch import nn
+import torch
+from torch import Tensor, nn
 
+from lerobot_orthoskill.decoder import DecoderFold, register_fold
 from lerobot_orthoskill.options import BasisSource
 from lerobot_orthoskill.roles import Role, RoleMap
 
@@ -79,6 +84,30 @@ def _pi_hidden(policy: nn.Module) -> dict[Role, int]:
     return {Role.VLM: pg.paligemma.config.text_config.hidden_size, Role.ACTION_HEAD: pg.gemma_expert.config.hidden_size}
 
 
+def _domain_aware_folded_weight(base: nn.Module, expert: Tensor) -> Tensor:
+    """Every domain's weight of X-VLA's ``DomainAwareLinear`` with the expert added, in its embedding's layout
+    (``num_domains × (d_in·d_out)``, rows viewed as ``d_in × d_out``): ``W_domain + W_kᵀ``."""
+    weight = base.fc.weight.view(-1, base.input_size, base.output_size)
+    return (weight + expert.T.to(weight.dtype)).flatten(1)
+
+
+def _domain_aware_forward(base: nn.Module, folded: Tensor, features: Tensor, domain_id: Tensor) -> Tensor:
+    """``DomainAwareLinear.forward`` (LeRobot 0.6.1) on the folded weights, op for op."""
+    batch = domain_id.shape[0]
+    x = features.unsqueeze(1) if features.dim() == 2 else features
+    weight = nn.functional.embedding(domain_id, folded).view(batch, base.input_size, base.output_size)
+    bias = base.bias(domain_id).view(batch, 1, base.output_size)
+    y = torch.matmul(x, weight) + bias
+    return y.squeeze(1) if features.dim() == 2 else y
+
+
+# By name: registering must not import X-VLA's modules (every lerobot-* command imports this plugin).
+register_fold(
+    "lerobot.policies.xvla.soft_transformer.DomainAwareLinear",
+    DecoderFold(weight=_domain_aware_folded_weight, forward=_domain_aware_forward),
+)
+
+
 BUILTIN_ROLES: dict[str, BaseRoles] = {
     "xvla": BaseRoles(
         RoleMap(
@@ -86,6 +115,10 @@ BUILTIN_ROLES: dict[str, BaseRoles] = {
             action_head=("model.transformer",),
             decoder="model.transformer.action_decoder",
             name="xvla",
+            # With a VLM narrower than the action head nothing before the head is adapted, and the first adapted
+            # layer (block 0's qkv) reads the noisy action tokens at every denoising step: route on the VLM's
+            # output instead, which is frozen then and the same tensor at every step of a chunk.
+            head_routing_probe="model.transformer.vlm_proj",
         ),
         _xvla_hidden,
     ),

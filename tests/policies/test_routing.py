@@ -92,11 +92,18 @@ def test_affine_rule_separates_skills_of_equal_norm_and_near_duplicates():
     assert twins.select_experts(probe).experts.tolist() == [0, 1]
 
 
-def test_affine_scores_equal_the_direct_residual():
+@pytest.mark.parametrize("form", ["quadratic", "per_token"])
+def test_affine_scores_equal_the_direct_residual(form, monkeypatch):
+    import lerobot_orthoskill.routing as routing
+
+    if form == "per_token":  # the wide-feature form, forced on narrow features
+        monkeypatch.setattr(routing, "QUADRATIC_FORM_MAX_FLOATS", 0)
     generator = torch.Generator().manual_seed(3)
     x = torch.randn(4, TOKENS, DIM, generator=generator)
     means = torch.randn(3, DIM, generator=generator)
     bases = torch.linalg.qr(torch.randn(3, DIM, 2, generator=generator)).Q
+    bases[1, :, 1] = 0.0  # a skill whose features had rank 1: a zero column adds nothing
+    assert routing.affine_terms(means, bases)[0] == form
     direct = torch.stack(
         [-((x - m) - (x - m) @ v @ v.T).square().sum(-1).mean(-1) for m, v in zip(means, bases, strict=True)],
         dim=-1,
@@ -445,3 +452,70 @@ def test_a_checkpoint_routed_on_decoder_features_keeps_them(skill_checkpoint, tm
     with torch.no_grad(), policy.record_routing() as log:
         policy.predict_action_chunk(batch)
     assert len(log) == policy.base.config.num_denoising_steps and all(d.experts.tolist() == [0, 0] for d in log)
+
+
+def chunk_context(generator: torch.Generator) -> torch.Tensor:
+    """External features of six samples, two per skill, that the affine rule routes to [0, 0, 1, 1, 2, 2]."""
+    context = torch.nn.functional.pad(torch.cat([skill_features(s, 2, generator) for s in range(3)]), (0, 3))
+    context[..., 2:5] += 3.0 * torch.eye(3).repeat_interleave(2, 0)[:, None, :]
+    return context
+
+
+def test_a_chunks_later_calls_are_served_by_its_plan_until_anything_changes(monkeypatch):
+    g = torch.Generator().manual_seed(17)
+    decoder = external_decoder(3, g).eval()
+    for expert in decoder.experts:
+        nn.init.normal_(expert, generator=g)
+    selections = []
+    select = decoder.select_experts
+    monkeypatch.setattr(decoder, "select_experts", lambda x: selections.append(1) or select(x))
+    context, x = chunk_context(g), torch.randn(6, TOKENS, DIM, generator=g)
+    routed = [0, 0, 1, 1, 2, 2]
+    expected = decoder.base(x) + torch.stack([x[b] @ decoder.experts[k].T for b, k in enumerate(routed)])
+    decoder.set_routing_context(context)
+    with torch.no_grad():
+        outputs = [decoder(x) for _ in range(4)]  # one chunk's denoising steps
+        assert len(selections) == 1 and decoder.last_decision.experts.tolist() == routed
+        for out in outputs:
+            torch.testing.assert_close(out, expected)
+        decoder.set_routing_context(context)  # the same tensor again (a probe outside the denoising loop)
+        decoder(x)
+        assert len(selections) == 1
+        context.mul_(1.0)  # written in place: decided anew
+        decoder.set_routing_context(context)
+        decoder(x)
+        assert len(selections) == 2
+        with decoder.oracle(1):  # forcing an expert bypasses the plan
+            torch.testing.assert_close(decoder(x), decoder.base(x) + x @ decoder.experts[1].T)
+        torch.testing.assert_close(decoder(x), expected)  # ... and the chunk's plan serves again after it
+        assert len(selections) == 3
+        decoder.experts[2].mul_(2.0)  # a weight the plan read changed: served anew
+        doubled = expected.clone()
+        doubled[4:] = decoder.base(x[4:]) + x[4:] @ decoder.experts[2].T
+        torch.testing.assert_close(decoder(x), doubled)
+        assert len(selections) == 4
+    with decoder.record_routing() as log, torch.no_grad():
+        decoder(x), decoder(x)
+    assert len(log) == 2 and len(selections) == 6  # a routing log records every call: no call is served by a plan
+    torch.testing.assert_close(decoder(x), doubled)  # autograd on: the two-term path
+    assert len(selections) == 7
+
+
+def test_one_expert_for_the_batch_is_folded_into_the_base_at_inference_only():
+    from lerobot_orthoskill.decoder import FOLDS
+
+    g = torch.Generator().manual_seed(18)
+    base = nn.Linear(DIM, ACTION)
+    decoder = FeatureAwareMoEDecoder(base, n_basis=1)
+    index = decoder.add_expert()
+    nn.init.normal_(decoder.experts[index], generator=g)
+    decoder.active_expert = index
+    x = torch.randn(3, TOKENS, DIM, generator=g)
+    # training: the two terms, bit for bit what the optimizer always saw
+    assert torch.equal(decoder(x), base(x) + nn.functional.linear(x, decoder.experts[index]))
+    with torch.no_grad():
+        torch.testing.assert_close(decoder(x), base(x) + x @ decoder.experts[index].T)
+        assert "torch.nn.modules.linear.Linear" in FOLDS and decoder._folded is not None
+        base.weight.add_(0.5)  # the folded copy follows in-place writes of either weight
+        decoder.experts[index].mul_(-1.0)
+        torch.testing.assert_close(decoder(x), base(x) + x @ decoder.experts[index].T)

@@ -100,3 +100,46 @@ def test_one_sgd_step_on_b_moves_only_allowed_directions(tiny_xvla):
     assert moved > 0
     assert torch.equal(adapter.decoder.experts[0], old_expert)
     assert adapter.decoder.experts[1].abs().max() > 0
+
+
+def test_an_expert_folded_into_x_vlas_domain_aware_decoder_equals_the_two_terms(tiny_xvla):
+    import lerobot_policy_orthoskill.role_maps  # noqa: F401  (registers the fold)
+
+    base = copy.deepcopy(tiny_xvla.model.transformer.action_decoder)
+    decoder = FeatureAwareMoEDecoder(base, n_basis=2)
+    index = decoder.add_expert()
+    torch.nn.init.normal_(decoder.experts[index], generator=torch.Generator().manual_seed(5))
+    decoder.active_expert = index
+    domains = torch.tensor([0, 1, 0])
+    for x in (torch.randn(3, base.input_size), torch.randn(3, 7, base.input_size)):
+        with torch.no_grad():
+            folded = decoder(x, domains)
+        two_terms = base(x, domains) + torch.nn.functional.linear(x, decoder.experts[index])
+        torch.testing.assert_close(folded, two_terms)
+    assert decoder._folded is not None  # served by the DomainAwareLinear fold, not the two-term fallback
+
+
+def test_a_vlm_too_narrow_to_adapt_routes_on_its_output_once_per_chunk(tmp_path):
+    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla
+
+    policy = build_tiny_xvla(tmp_path, hidden_size=128).eval()  # the head is wider than Florence's 64
+    role_map, min_dims = resolve_roles("xvla", policy)
+    adapter = OrthoSkillAdapter.from_role_map(
+        policy, role_map, min_dims, rank=4, n_basis=2, routing_features="frozen", routing_rank=2
+    )
+    assert adapter.layers[0].role is Role.ACTION_HEAD and adapter.routing_probe == "model.transformer.vlm_proj"
+    decoder = adapter.decoder
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(2):
+        index = decoder.add_expert()
+        decoder.set_routing_basis(index, torch.linalg.qr(torch.randn(decoder.in_features, 2, generator=generator))[0])
+        directions = torch.linalg.qr(torch.randn(decoder.routing_dim, 2, generator=generator))[0]
+        decoder.set_routing_stats(index, torch.randn(decoder.routing_dim, generator=generator), directions)
+    decisions = []
+    handle = decoder.register_forward_hook(lambda module, args, out: decisions.append(id(module.last_decision)))
+    batch = {k: v for k, v in xvla_batch(policy, batch_size=2).items() if k != "action"}
+    with torch.no_grad():
+        policy.predict_action_chunk(batch)
+    handle.remove()
+    # vlm_proj runs at every denoising step on the same VLM output: one decision serves the chunk
+    assert len(decisions) == policy.config.num_denoising_steps > 1 and len(set(decisions)) == 1
