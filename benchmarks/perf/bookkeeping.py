@@ -27,14 +27,16 @@ import torch
 from orthoskill_bench.common import write_json
 
 
-def stage_commands(workdir: Path, out: Path, steps: int | None) -> tuple[dict[str, list[str]], dict]:
+def stage_commands(
+    workdir: Path, out: Path, steps: int | None, preset: str = "quick", device: str = "cpu"
+) -> tuple[dict[str, list[str]], dict]:
     from orthoskill_bench.config import BenchConfig
     from orthoskill_bench.data import prepare_data
     from orthoskill_bench.methods import METHODS
     from orthoskill_bench.run import prepare_base
     from orthoskill_bench.train import adapted_layer_regex, common_args, stage_args
 
-    cfg = BenchConfig(preset="quick", workdir=workdir)
+    cfg = BenchConfig(preset=preset, workdir=workdir, device=device)
     steps = steps or cfg.stage_steps
     data = prepare_data(cfg)
     base = prepare_base(cfg, data)
@@ -55,6 +57,8 @@ def stage_commands(workdir: Path, out: Path, steps: int | None) -> tuple[dict[st
         "grad_batch_size": 8,
         "base": str(base),
         "dataset": str(data.train(skill)[1]),
+        "preset": preset,
+        "device": device,
     }
     return commands, stage
 
@@ -89,9 +93,10 @@ def profile_passes(stage: dict, top: int) -> dict:
         lora_rank=8,
         n_basis=3,
         grad_max_batches=stage["grad_max_batches"],
-        device="cpu",
+        device=stage["device"],
     )
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
+    cuda = stage["device"].startswith("cuda")
+    with profile(activities=[ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])) as prof:
         policy = OrthoSkillPolicy(config, dataset_meta=meta)  # the pre-skill pass + A's SVDs
         policy._version += 1  # as after a training step: the save-time consolidation runs its pass
         policy.consolidation()
@@ -117,21 +122,28 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--workdir", type=Path, default=Path("outputs/orthoskill-bench"))
     parser.add_argument("--repeats", type=int, default=2)
-    # the default stage's steps (None: the quick preset's) and a longer one: the bookkeeping is a fixed cost per
-    # stage (it scales with grad_max_batches, not with steps), so its share shrinks as stages grow
-    parser.add_argument("--stage-steps", type=int, nargs="*", default=[150, 600])
+    # the default preset's stage (400 steps) and shorter and longer ones: the bookkeeping is a fixed cost per stage
+    # (it scales with grad_max_batches, not with steps), so its share shrinks as stages grow
+    parser.add_argument("--stage-steps", type=int, nargs="*", default=[150, 400, 600, 3000])
+    parser.add_argument("--long-repeats", type=int, default=1, help="repeats of stages over 1000 steps")
     parser.add_argument("--top", type=int, default=10)
+    parser.add_argument("--preset", default="quick", help="the orthoskill-bench preset whose stage is timed")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--quick", action="store_true", help="the smoke preset's data, one 20-step stage, once")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/bookkeeping.json"))
     args = parser.parse_args(argv)
+    if args.quick:
+        args.preset, args.stage_steps, args.repeats = "smoke", [20], 1
     os.environ.setdefault("MUJOCO_GL", "egl")
     from orthoskill_bench.train import last_checkpoint
 
     runs, summaries = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         for steps in args.stage_steps:
-            commands, stage = stage_commands(args.workdir.resolve(), Path(tmp) / "runs", steps)
+            runs_dir = Path(tmp) / "runs"
+            commands, stage = stage_commands(args.workdir.resolve(), runs_dir, steps, args.preset, args.device)
             rows = []
-            for repeat in range(args.repeats):
+            for repeat in range(args.repeats if stage["steps"] <= 1000 else args.long_repeats):
                 row = {"steps": stage["steps"]}
                 for name, command in commands.items():
                     out = Path(tmp) / f"{name}{stage['steps']}_{repeat}"

@@ -11,7 +11,8 @@ How it is timed. One model object is measured in both states: *bare* (the base d
 MoE decoder, the router's probe hook removed) and *wrapped*; the switch happens between calls, outside the timed
 region. Every other weight is the same tensor in the same memory in both states: comparing two copies of a model
 instead was measured to differ by up to 1.5 % with nothing different but where their tensors live. Calls alternate
-(this machine is noisy) and the ratio is the median of per-pair ratios. The decoder alone is also timed per call
+(this machine is noisy), in three blocks, and the ratio is the median of per-pair ratios over all of them (each
+block's ratio is kept too, as a measure of the machine's drift). The decoder alone is also timed per call
 (later calls of a chunk, served by the chunk's plan) and the router's decisions per chunk are counted. Memory: the
 parameter + buffer bytes in each state, and, on CUDA, the peak allocated during a call.
 """
@@ -33,10 +34,13 @@ from orthoskill_bench.common import SIZES, build_xvla, interleaved_timings, pair
 
 #: ``--policy.routing_rank``'s default: principal directions per skill of the affine rule.
 ROUTING_RANK = 16
+#: Each row's calls are timed in this many interleaved blocks (the ratio pools every pair).
+BLOCKS = 3
 
 
-def build(size: str, workdir: Path):
-    return build_xvla(size, workdir)
+def build(size: str, workdir: Path, dtype: str = "float32"):
+    """The X-VLA of ``size`` in LeRobot's ``dtype`` (its config's option: ``float32`` or ``bfloat16``)."""
+    return build_xvla(size, workdir, dtype=dtype)
 
 
 def wrap(base, skills: int, n_basis: int = 3, rule: str = "affine", routing_rank: int = ROUTING_RANK):
@@ -169,7 +173,12 @@ def measure_skills(base, k: int, batch: dict, reps: int, device: str, label: str
             return record("base", timed_call(model, batch))
 
     calls = {"base": bare_call, "wrapped": lambda: record("wrapped", timed_call(model, batch))}
-    times = interleaved_timings(calls, reps=reps, warmup=3, progress=label)
+    # in blocks: the spread of the blocks' ratios shows how much this machine drifted during the row
+    blocks = [
+        interleaved_timings(calls, reps=max(1, reps // BLOCKS), warmup=3, progress=f"{label} ({i + 1}/{BLOCKS})")
+        for i in range(BLOCKS)
+    ]
+    times = {name: [t for block in blocks for t in block[name]] for name in calls}
     seen, decisions = decoder_calls(model, adapter, batch)
     decoder_us = decoder_call_overhead_us(adapter.decoder, seen[0])
     with bare(model, adapter):
@@ -183,6 +192,7 @@ def measure_skills(base, k: int, batch: dict, reps: int, device: str, label: str
         "base_ms": 1e3 * statistics.median(times["base"]),
         "wrapped_ms": 1e3 * statistics.median(times["wrapped"]),
         "latency_ratio": paired_ratio(times["wrapped"], times["base"]),
+        "block_ratios": [paired_ratio(block["wrapped"], block["base"]) for block in blocks],
         "latency_ratio_of_minimums": min(times["wrapped"]) / min(times["base"]),
         "decoder_calls_per_chunk": len(seen),
         "routing_decisions_per_chunk": decisions,
@@ -196,11 +206,13 @@ def measure_skills(base, k: int, batch: dict, reps: int, device: str, label: str
     }
 
 
-def measure(size: str, skills: list[int], reps: int, batch_size: int, workdir: Path, device: str) -> list[dict]:
-    base = build(size, workdir)
+def measure(
+    size: str, skills: list[int], reps: int, batch_size: int, workdir: Path, device: str, dtype: str = "float32"
+) -> list[dict]:
+    base = build(size, workdir, dtype)
     batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in inputs(base, batch_size).items()}
     return [
-        {"size": size, "batch_size": batch_size}
+        {"size": size, "batch_size": batch_size, "dtype": dtype}
         | measure_skills(base, k, batch, reps, device, f"{size} K={k} batch {batch_size}")
         for k in skills
     ]
@@ -213,16 +225,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch-sizes", nargs="*", type=int, default=[1, 8])
     parser.add_argument("--reps", type=int, default=200)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="X-VLA's dtype option")
     parser.add_argument("--quick", action="store_true", help="tiny base, K = 0 and 16, batch 1, 5 reps (a smoke run)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/inference_overhead.json"))
     args = parser.parse_args(argv)
     if args.quick:
-        args.sizes, args.skills, args.batch_sizes, args.reps = ["tiny"], [0, 16], [1], 5
+        args.sizes, args.skills, args.batch_sizes, args.reps = ["tiny"], [0, 16], [1], 6
     rows = []
     with tempfile.TemporaryDirectory() as workdir:
         for size in args.sizes:
             for batch_size in args.batch_sizes:
-                rows += measure(size, args.skills, args.reps, batch_size, Path(workdir) / size, args.device)
+                rows += measure(size, args.skills, args.reps, batch_size, Path(workdir) / size, args.device, args.dtype)
     for row in rows:
         print(
             f"{row['size']:>5} batch {row['batch_size']} K={row['skills']:>2}: base {row['base_ms']:7.2f} ms,"

@@ -80,11 +80,15 @@ def gradient(d_in: int, d_out: int, generator: torch.Generator) -> torch.Tensor:
     return strong + 0.01 * torch.randn(d_in, d_out, generator=generator)
 
 
-def best_of(fn, repeats: int) -> float:
+def best_of(fn, repeats: int, device: str = "cpu") -> float:
     seconds = []
     for _ in range(repeats):
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
         started = time.perf_counter()
         fn()
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
         seconds.append(time.perf_counter() - started)
     return min(seconds)
 
@@ -93,6 +97,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rank", type=int, default=32, help="LoRA rank (X-VLA fine-tunes use 16-64)")
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--quick", action="store_true", help="the smallest layer shape once (a smoke run)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/svd.json"))
     args = parser.parse_args(argv)
     from lerobot_orthoskill.lora import orthogonal_lora_init
@@ -104,9 +110,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     generator = torch.Generator().manual_seed(0)
     rows, totals = [], collections.Counter()
+    if args.quick:
+        shapes, args.repeats = collections.Counter(dict([min(shapes.items())])), 1
     for (d_in, d_out), count in sorted(shapes.items()):
-        grad = gradient(d_in, d_out, generator)
-        basis = torch.linalg.qr(torch.randn(d_in, d_in // 4, generator=generator)).Q
+        grad = gradient(d_in, d_out, generator).to(args.device)
+        basis = torch.linalg.qr(torch.randn(d_in, d_in // 4, generator=generator)).Q.to(args.device)
         exact_a = orthogonal_lora_init(grad, basis, args.rank, svd="exact")
         auto_a = orthogonal_lora_init(grad, basis, args.rank, svd="auto")
         agreement = torch.linalg.svdvals(exact_a.T @ auto_a).min().item()
@@ -116,13 +124,13 @@ def main(argv: list[str] | None = None) -> None:
             "d_out": d_out,
             "layers": count,
             "a_exact_s": best_of(
-                functools.partial(orthogonal_lora_init, grad, basis, args.rank, svd="exact"), args.repeats
+                functools.partial(orthogonal_lora_init, grad, basis, args.rank, svd="exact"), args.repeats, args.device
             ),
             "a_auto_s": best_of(
-                functools.partial(orthogonal_lora_init, grad, basis, args.rank, svd="auto"), args.repeats
+                functools.partial(orthogonal_lora_init, grad, basis, args.rank, svd="auto"), args.repeats, args.device
             ),
             "growth_exact_s": best_of(
-                lambda subspace=subspace, grad=grad: subspace.copy().grow(grad, 0.99), args.repeats
+                lambda subspace=subspace, grad=grad: subspace.copy().grow(grad, 0.99), args.repeats, args.device
             ),
             "a_subspace_agreement": agreement,
         }
@@ -137,12 +145,14 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"total over the adapted layers: A exact {totals['a_exact_s']:.1f} s, auto {totals['a_auto_s']:.1f} s "
         f"({totals['a_exact_s'] / totals['a_auto_s']:.1f}× faster); subspace growth {totals['growth_exact_s']:.1f} s "
-        f"(CPU, {torch.get_num_threads()} threads)"
+        f"({args.device}, {torch.get_num_threads()} CPU threads)"
     )
     payload = {
         "machine": platform.machine(),
         "cpu_count": os.cpu_count(),
         "threads": torch.get_num_threads(),
+        "device": args.device,
+        "gpu": torch.cuda.get_device_name() if args.device.startswith("cuda") else None,
         "base_parameters": parameters,
         "rank": args.rank,
         "rows": rows,

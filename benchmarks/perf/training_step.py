@@ -51,14 +51,16 @@ def mid_base(cfg, workdir: Path) -> Path:
     return write_xvla_base(policy, workdir / "mid_base", embodiment_normalization=True)
 
 
-def stage_commands(size: str, workdir: Path, out: Path, steps: int, log_freq: int) -> tuple[dict, dict]:
+def stage_commands(
+    size: str, workdir: Path, out: Path, steps: int, log_freq: int, preset: str = "quick", device: str = "cpu"
+) -> tuple[dict, dict]:
     from orthoskill_bench.config import BenchConfig
     from orthoskill_bench.data import prepare_data
     from orthoskill_bench.methods import METHODS as ALL
     from orthoskill_bench.run import prepare_base
     from orthoskill_bench.train import adapted_layer_regex, common_args, stage_args
 
-    cfg = BenchConfig(preset="quick", workdir=workdir)
+    cfg = BenchConfig(preset=preset, workdir=workdir, device=device)
     data = prepare_data(cfg)
     base = prepare_base(cfg, data) if size == "tiny" else mid_base(cfg, out)
     skill = cfg.skills[0]
@@ -76,6 +78,7 @@ def stage_commands(size: str, workdir: Path, out: Path, steps: int, log_freq: in
         "batch_size": cfg.batch_size,
         "lora_rank": cfg.lora_rank,
         "base": str(base),
+        "device": device,
     }
     return commands, {**stage, "dataset": str(data.train(skill)[1])}
 
@@ -108,11 +111,16 @@ def profile_steps(stage: dict, steps: int, top: int) -> dict:
         lora_rank=rank,
         grad_batch_size=stage["batch_size"],
         grad_max_batches=steps + 2,  # the profiled steps' batches (the pass itself is perf.bookkeeping's)
-        device="cpu",
+        device=stage["device"],
     )
     ortho = OrthoSkillPolicy(config, dataset_meta=meta)
-    batches = list(GradientPassData(config, meta).batches(shard=False))
-    lora = XVLAPolicy.from_pretrained(stage["base"])
+    device = stage["device"]
+    batches = [
+        {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+        for batch in GradientPassData(config, meta).batches(shard=False)
+    ]
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.startswith("cuda") else [])
+    lora = XVLAPolicy.from_pretrained(stage["base"]).to(device)
     targets = [layer.name for layer in ortho.adapter.layers]
     inject_adapter_in_model(LoraConfig(r=rank, lora_alpha=rank, target_modules=targets, lora_dropout=0.0), lora)
     lora.requires_grad_(False)
@@ -135,7 +143,7 @@ def profile_steps(stage: dict, steps: int, top: int) -> dict:
 
         for i in range(2):  # warm-up
             step(i)
-        with profile(activities=[ProfilerActivity.CPU]) as prof:
+        with profile(activities=activities) as prof:
             for i in range(steps):
                 step(i)
         events = [e for e in prof.key_averages() if not e.key.startswith("ProfilerStep")]
@@ -160,8 +168,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--profile-steps", type=int, default=10)
     parser.add_argument("--top", type=int, default=8)
+    parser.add_argument("--preset", default="quick", help="the orthoskill-bench preset whose stage is timed")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--quick", action="store_true", help="the smoke preset's data, tiny base, 30 steps, once")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/training_step.json"))
     args = parser.parse_args(argv)
+    if args.quick:
+        args.preset, args.sizes, args.steps, args.log_freq, args.repeats, args.profile_steps = (
+            "smoke",
+            ["tiny"],
+            30,
+            5,
+            1,
+            2,
+        )
     os.environ.setdefault("MUJOCO_GL", "egl")
     from orthoskill_bench.train import run_lerobot_train
 
@@ -175,7 +195,9 @@ def main(argv: list[str] | None = None) -> None:
         for size in args.sizes:
             out = Path(tmp) / size
             out.mkdir(parents=True)
-            commands, stage = stage_commands(size, args.workdir.resolve(), out, args.steps, args.log_freq)
+            commands, stage = stage_commands(
+                size, args.workdir.resolve(), out, args.steps, args.log_freq, args.preset, args.device
+            )
             pairs = []
             for repeat in range(args.repeats):
                 pair = {}
