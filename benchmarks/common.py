@@ -13,15 +13,22 @@ from typing import Any
 SIZES: dict[str, dict[str, Any]] = {"tiny": {}, "mid": {"hidden_size": 512, "depth": 4, "num_heads": 8}}
 
 
+def size_overrides(size: str) -> dict[str, Any]:
+    """The ``XVLAConfig`` fields of a size (:data:`SIZES`; mid also widens the Florence text side)."""
+    from orthoskill_bench.fixtures.tiny_bases import tiny_florence_config
+
+    overrides = dict(SIZES[size])
+    if size == "mid":
+        overrides["florence_config"] = tiny_florence_config(text_dim=256, vision_dim=64)
+    return overrides
+
+
 def build_xvla(size: str, workdir: Path, **config_overrides: Any):
     """A random-init LeRobot X-VLA of the given size (its tokenizer written under ``workdir``), in eval mode;
     ``config_overrides``: further ``XVLAConfig`` fields (e.g. ``dtype``)."""
-    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, tiny_florence_config
+    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla
 
-    overrides = dict(SIZES[size]) | config_overrides
-    if size == "mid":
-        overrides["florence_config"] = tiny_florence_config(text_dim=256, vision_dim=64)
-    return build_tiny_xvla(workdir, seed=0, **overrides).eval()
+    return build_tiny_xvla(workdir, seed=0, **(size_overrides(size) | config_overrides)).eval()
 
 
 def start_stage(skill: str, meta, base: Path | None = None, previous: Path | None = None, **config):

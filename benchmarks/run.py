@@ -44,23 +44,33 @@ def base_features(cfg: BenchConfig):
     }
 
 
+def build_bench_xvla(cfg: BenchConfig, workdir: Path, seed: int, size: str = "tiny"):
+    """A random-init X-VLA of ``size`` with the bench's robot I/O (its cameras and state, the 15-d action, its
+    chunking); its tokenizer is written under ``workdir``."""
+    from orthoskill_bench.common import size_overrides
+    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla
+
+    return build_tiny_xvla(
+        workdir,
+        seed=seed,
+        input_features=base_features(cfg),
+        action_dim=15,
+        chunk_size=cfg.chunk_size,
+        n_action_steps=cfg.n_action_steps,
+        max_state_dim=64,
+        **size_overrides(size),
+    )
+
+
 def prepare_base(cfg: BenchConfig, data: BenchData) -> Path:
     """A small LeRobot X-VLA (random init, local tokenizer), warmed up with plain ``lerobot-train`` on the
     warm-up tasks — the stand-in for a pretrained base; every method starts from this checkpoint."""
-    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_xvla_base
+    from orthoskill_bench.fixtures.tiny_bases import write_xvla_base
 
     folder = cfg.workdir / "base" / config_hash(base_key(cfg))
     init = folder / "init"
     if not (init / "config.json").exists():
-        policy = build_tiny_xvla(
-            folder,
-            seed=cfg.seed,
-            input_features=base_features(cfg),
-            action_dim=15,
-            chunk_size=cfg.chunk_size,
-            n_action_steps=cfg.n_action_steps,
-            max_state_dim=64,
-        )
+        policy = build_bench_xvla(cfg, folder, cfg.seed)
         partial = init.with_name(".init.partial")
         # X-VLA's LeRobot defaults normalize nothing (IDENTITY): the bundled robot's fixed normalization is
         # added to the pipelines instead of per-dataset statistics, which lerobot-train would swap at every stage

@@ -33,21 +33,10 @@ METHODS = ("orthoskill", "seqlora")  # seqlora: LeRobot's own --peft.method_type
 
 def mid_base(cfg, workdir: Path) -> Path:
     """A random-init mid-size X-VLA (hidden 512, depth 4) with the bench base's robot I/O and processors."""
-    from orthoskill_bench.common import SIZES
-    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, tiny_florence_config, write_xvla_base
-    from orthoskill_bench.run import base_features
+    from orthoskill_bench.fixtures.tiny_bases import write_xvla_base
+    from orthoskill_bench.run import build_bench_xvla
 
-    policy = build_tiny_xvla(
-        workdir,
-        seed=cfg.seed,
-        input_features=base_features(cfg),
-        action_dim=15,
-        chunk_size=cfg.chunk_size,
-        n_action_steps=cfg.n_action_steps,
-        max_state_dim=64,
-        florence_config=tiny_florence_config(text_dim=256, vision_dim=64),
-        **SIZES["mid"],
-    )
+    policy = build_bench_xvla(cfg, workdir, cfg.seed, size="mid")
     return write_xvla_base(policy, workdir / "mid_base", embodiment_normalization=True)
 
 

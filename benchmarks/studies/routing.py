@@ -199,22 +199,12 @@ def extra_datasets(workdir: Path, cfg) -> dict[str, dict[str, tuple[str, Path]]]
 
 def mid_base(workdir: Path, cfg) -> Path:
     """The benchmark's X-VLA 8× wider (hidden 512, 4 blocks), random init, with the same I/O and normalization."""
-    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, tiny_florence_config, write_xvla_base
-    from orthoskill_bench.run import base_features
+    from orthoskill_bench.fixtures.tiny_bases import write_xvla_base
+    from orthoskill_bench.run import build_bench_xvla
 
     folder = workdir / "routing" / "mid_base"
     if not (folder / "config.json").exists():
-        policy = build_tiny_xvla(
-            workdir / "routing",
-            seed=0,
-            input_features=base_features(cfg),
-            action_dim=15,
-            chunk_size=cfg.chunk_size,
-            n_action_steps=cfg.n_action_steps,
-            max_state_dim=64,
-            florence_config=tiny_florence_config(text_dim=256, vision_dim=64),
-            **SIZES["mid"],
-        )
+        policy = build_bench_xvla(cfg, workdir / "routing", seed=0, size="mid")
         write_xvla_base(policy, folder, embodiment_normalization=True)
     return folder
 

@@ -26,11 +26,11 @@ def test_bad_arguments_are_refused_with_the_fix():
     assert done.returncode == 2 and "unknown argument '--devices=cuda'" in done.stderr and "--device=" in done.stderr
 
 
+@pytest.mark.skipif(
+    __import__("torch").cuda.is_available(),
+    reason="checks the refusal on a machine without CUDA; on a GPU machine the script would start the real run",
+)
 def test_cuda_without_a_gpu_says_what_to_do():
-    import torch
-
-    if torch.cuda.is_available():
-        pytest.skip("this machine has a GPU")
     done = gpu_sh()
     assert done.returncode == 2 and "torch sees no CUDA device" in done.stderr and "--device=cpu" in done.stderr
 
