@@ -14,32 +14,60 @@ for inference or for the next skill gives a consolidated model (see :meth:`Ortho
 
 All files of a save are first written in full under temporary names, then renamed into place
 (:class:`AtomicFileGroup`): a save that fails or is killed while writing leaves the folder's previous
-checkpoint untouched. A ``save_id`` shared by the state and the model file exposes the one remaining
-window, a kill between the final renames, as a clear error instead of a silently mixed checkpoint.
+checkpoint untouched, and the next save into the folder (or load from it) removes the temporaries a killed one
+left (:func:`remove_stale_temporaries`; a folder lock keeps a live save's apart). A ``save_id`` carried by
+every tensor file (safetensors metadata) and the JSON exposes the one remaining window, a kill between the
+final renames, as a "from another save" error instead of a silently mixed checkpoint.
+
+Integrity (format 2). The JSON records each tensor file's size and xxh3-128 digest and a digest of its own
+content; :meth:`AdapterState.read` and the plugin's loader check them before anything is decoded, so a flipped
+byte anywhere is an error that names the file. xxh3 runs at memory speed (0.06 s/GB here, against
+0.67 s/GB for sha256: ``python -m orthoskill_bench.perf.checkpoint_integrity``); it guards against damage, not
+against tampering (the files cannot execute code either way). Format-1 files (no digests) still load.
+The subspace bases are also checked for orthonormality (:func:`~lerobot_orthoskill.subspace.orthonormality_defect`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
+import mmap
 import os
+import shutil
 import tempfile
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
+import xxhash
 from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 from torch import Tensor
 
 from .orthoskill import AdapterSnapshot, Consolidation, OpenStage, OrthoSkillAdapter, SkillRecord
-from .subspace import SkillSubspace
+from .subspace import SkillSubspace, orthonormality_defect
+
+try:  # POSIX: a save holds an advisory lock on its folder, so a cleanup never removes a live save's temporaries
+    import fcntl
+except ImportError:  # Windows: no flock; stale temporaries are then left for the user to delete
+    fcntl = None
+
+logger = logging.getLogger(__name__)
 
 STATE_JSON = "orthoskill_state.json"
 STATE_TENSORS = "orthoskill_state.safetensors"
-FORMAT_VERSION = 1
+#: 2 adds the integrity block (digests); 1 (no digests) is still read.
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+DIGEST_ALGORITHM = "xxh3_128"
+#: The largest orthonormality defect a loaded basis may have. Bases grown here are re-orthonormalized above 1e-5
+#: per entry of MᵀM − I (``subspace._ORTHONORMAL_TOL``) and measure ~1e-6; a damaged tensor measures 1 or more.
+ORTHONORMALITY_TOLERANCE = 1e-2
 
 
 def _current_umask() -> int:
@@ -55,20 +83,167 @@ class OrthoSkillStateError(ValueError):
     """An OrthoSkill state file is missing, corrupted, or belongs to another model."""
 
 
+_held_locks = threading.local()  # folders this thread has locked: a nested lock on one of them is a no-op
+
+
+@contextlib.contextmanager
+def folder_lock(directory: str | Path, *, blocking: bool = True):
+    """An exclusive advisory lock (flock) on ``directory`` itself, held by every save into it; yields whether it is
+    held. ``blocking=False`` (a load's cleanup) gives up at once when a save holds it. Yields False where folders
+    cannot be locked (Windows; some network filesystems), and the callers then remove nothing."""
+    key = os.path.realpath(directory)
+    held = _held_locks.__dict__.setdefault("folders", set())
+    if key in held:
+        yield True
+        return
+    if fcntl is None:
+        yield False
+        return
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        yield False
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+        except OSError:  # held by a live save (LOCK_NB), or not lockable here
+            yield False
+            return
+        held.add(key)
+        try:
+            yield True
+        finally:
+            held.discard(key)
+    finally:
+        os.close(fd)  # releases the flock
+
+
+def temporary_name_pattern(name: str) -> str:
+    """The glob of the temporaries :class:`AtomicFileGroup` writes ``name`` under (``.model.safetensors.*.tmp``)."""
+    return f".{name}.*.tmp"
+
+
+def remove_stale_temporaries(
+    directory: str | Path, names: tuple[str, ...], folder_prefix: str | None = None
+) -> list[str]:
+    """Remove what a killed save left in ``directory``: the temporaries of ``names`` and the folders starting with
+    ``folder_prefix``, nothing else. Only when no live save holds the folder's lock; returns what was removed."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    removed: list[str] = []
+    with folder_lock(directory, blocking=False) as locked:
+        if not locked:
+            return removed
+        stale = [path for name in names for path in directory.glob(temporary_name_pattern(name))]
+        stale += list(directory.glob(f"{folder_prefix}*")) if folder_prefix else []
+        for path in stale:
+            try:
+                shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+            except OSError:  # a read-only folder (a hub cache): leave it, loading still works
+                continue
+            removed.append(path.name)
+    if removed:
+        logger.warning(
+            "%s: removed %d temporary file(s) of an earlier save that was interrupted: %s",
+            directory,
+            len(removed),
+            ", ".join(sorted(removed)),
+        )
+    return removed
+
+
+def bytes_digest(data: bytes | bytearray | memoryview | mmap.mmap) -> dict[str, Any]:
+    """The size and :data:`DIGEST_ALGORITHM` digest of ``data`` (any buffer: no copy is made)."""
+    return {"bytes": len(data), DIGEST_ALGORITHM: xxhash.xxh3_128_hexdigest(data)}
+
+
+def file_digest(path: str | Path) -> dict[str, Any]:
+    """:func:`bytes_digest` of a file, read through a memory map: one pass at memory speed, and the pages it
+    faults in are the ones a following ``safetensors`` load reads, so verifying adds no second disk read."""
+    with open(path, "rb") as handle:
+        if os.fstat(handle.fileno()).st_size == 0:
+            return bytes_digest(b"")
+        with mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ) as view:
+            return bytes_digest(view)
+
+
+def check_digest(path: str | Path, expected: Mapping[str, Any], found: Mapping[str, Any]) -> None:
+    """Refuse ``path`` when its size or digest (``found``) is not the one its save recorded (``expected``)."""
+    if found["bytes"] != expected.get("bytes"):
+        raise OrthoSkillStateError(
+            f"{path} is corrupted: it has {found['bytes']} bytes, its save wrote {expected.get('bytes')} (truncated "
+            "or overwritten); re-download the checkpoint (or copy it again), or use another checkpoint folder"
+        )
+    if found[DIGEST_ALGORITHM] != expected.get(DIGEST_ALGORITHM):
+        raise OrthoSkillStateError(
+            f"{path} is corrupted: its content does not match the {DIGEST_ALGORITHM} digest its save recorded in "
+            f"{STATE_JSON} ({found[DIGEST_ALGORITHM]} vs {expected.get(DIGEST_ALGORITHM)}); re-download the "
+            "checkpoint (hf download --force-download, or copy it again), or use another checkpoint folder "
+            "(lerobot-train's checkpoints/ keeps one per save)"
+        )
+
+
+def check_save_id(path: str | Path, found: str | None, save_id: str) -> None:
+    """Refuse a file whose save id is not the JSON's: it was written by another save. A file without one (an
+    unreadable header, or not written by this plugin) is left to the digest check, which calls it corrupted."""
+    if found is not None and found != save_id:
+        raise OrthoSkillStateError(
+            f"{path} is from another save (its save id {found}, {STATE_JSON} has {save_id}): the folder mixes the "
+            "files of two saves (a save killed between its final renames, or a file copied in from another "
+            "checkpoint); use a folder written by one save: the previous checkpoint, or copy/download this one again"
+        )
+
+
+def safetensors_metadata(source: bytes | str | Path) -> dict[str, str]:
+    """The ``__metadata__`` of a safetensors file's header, from its bytes or (reading the header only) its path;
+    {} when it has none or the header is unreadable: the digest check or the full parse that follows reports that."""
+    try:
+        if isinstance(source, bytes):
+            length = int.from_bytes(source[:8], "little")
+            header = source[8 : 8 + length]
+        else:
+            with open(source, "rb") as handle:
+                length = int.from_bytes(handle.read(8), "little")
+                header = handle.read(min(length, 100_000_000))  # (a damaged length must not read gigabytes)
+        return dict(json.loads(header).get("__metadata__") or {})
+    except (ValueError, UnicodeDecodeError, AttributeError):
+        return {}
+
+
+#: The consolidation's routing tensors (a mean, and bases the decoder pads): not subspace bases.
+_ROUTING_TENSORS = ("consolidated/routing_basis", "consolidated/routing_mean", "consolidated/routing_affine_basis")
+
+
+def _content_digest(meta: Mapping[str, Any]) -> str:
+    """The digest of the JSON state's own content (everything but the integrity block), in a canonical form."""
+    canonical = json.dumps({k: v for k, v in meta.items() if k != "integrity"}, sort_keys=True, separators=(",", ":"))
+    return xxhash.xxh3_128_hexdigest(canonical.encode())
+
+
 class AtomicFileGroup:
     """Write several files so that none of them changes until all are fully written.
 
     ``path(name)`` gives a temporary path in the target folder to write to; :meth:`commit` renames
     them all into place (fast renames, after every slow write is done); on error nothing is renamed
-    and the temporaries are removed, leaving the folder's previous files untouched.
+    and the temporaries are removed, leaving the folder's previous files untouched. The group holds
+    the folder's lock (:func:`folder_lock`) from creation to commit or abort, so concurrent saves into
+    one folder take turns; the first ``path(name)`` removes the temporaries of ``name`` that a killed
+    earlier write left.
     """
 
     def __init__(self, directory: str | Path) -> None:
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self._pending: dict[Path, Path] = {}
+        self._lock = folder_lock(self.directory)
+        self.locked = self._lock.__enter__()
 
     def path(self, name: str) -> Path:
+        if self.locked and not any(target.name == name for target in self._pending):
+            for stale in self.directory.glob(temporary_name_pattern(name)):
+                stale.unlink(missing_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=self.directory)
         os.close(fd)
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; the files are to be shared like any other
@@ -91,9 +266,17 @@ class AtomicFileGroup:
             self.abort()  # whatever could not be renamed (a failed fsync or rename) is not left behind
 
     def abort(self) -> None:
-        for tmp in self._pending.values():
-            tmp.unlink(missing_ok=True)
-        self._pending.clear()
+        try:
+            for tmp in self._pending.values():
+                tmp.unlink(missing_ok=True)
+            self._pending.clear()
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            lock, self._lock = self._lock, None
+            lock.__exit__(None, None, None)
 
     def __enter__(self) -> AtomicFileGroup:
         return self
@@ -195,15 +378,25 @@ class AdapterState:
         }
         return cls(meta=meta, tensors=tensors)
 
-    def write(self, directory: str | Path | AtomicFileGroup) -> None:
-        """Write both files (into an :class:`AtomicFileGroup` to commit them with other files)."""
+    def write(
+        self, directory: str | Path | AtomicFileGroup, digests: Mapping[str, Mapping[str, Any]] | None = None
+    ) -> None:
+        """Write both files (into an :class:`AtomicFileGroup` to commit them with other files). The JSON records
+        the tensors file's digest, ``digests`` of the save's other tensor files (:func:`file_digest`) and its own."""
         if not isinstance(directory, AtomicFileGroup):
             with AtomicFileGroup(directory) as group:
-                self.write(group)
+                self.write(group, digests)
             return
         metadata = {"format_version": str(FORMAT_VERSION), "save_id": str(self.meta.get("save_id"))}
-        directory.write_bytes(STATE_TENSORS, save_safetensors(self.tensors, metadata=metadata))
-        directory.write_bytes(STATE_JSON, (json.dumps(self.meta, indent=2) + "\n").encode())
+        tensors = save_safetensors(self.tensors, metadata=metadata)
+        directory.write_bytes(STATE_TENSORS, tensors)
+        meta = {k: v for k, v in self.meta.items() if k != "integrity"}
+        meta["integrity"] = {
+            "algorithm": DIGEST_ALGORITHM,
+            "files": {**dict(digests or {}), STATE_TENSORS: bytes_digest(tensors)},
+            "content": _content_digest(meta),
+        }
+        directory.write_bytes(STATE_JSON, (json.dumps(meta, indent=2) + "\n").encode())
 
     # ---------------------------------------------------------------- reading
     @classmethod
@@ -222,23 +415,66 @@ class AdapterState:
             raise OrthoSkillStateError(
                 f"{json_file} is corrupted (not valid JSON: {err}); re-download or re-save the checkpoint"
             ) from err
+        if not isinstance(meta, dict) or meta.get("format_version") not in READABLE_VERSIONS:
+            version = meta.get("format_version") if isinstance(meta, dict) else None
+            raise OrthoSkillStateError(
+                f"{json_file} has format version {version!r}; this lerobot_policy_orthoskill reads versions "
+                f"{list(READABLE_VERSIONS)} (a newer checkpoint needs a newer lerobot_policy_orthoskill)"
+            )
+        integrity = meta.get("integrity")
+        if integrity is None and meta["format_version"] >= 2:
+            raise OrthoSkillStateError(f"{json_file} is corrupted: it lacks its integrity block")
+        if integrity is not None and integrity.get("content") != _content_digest(meta):
+            raise OrthoSkillStateError(
+                f"{json_file} is corrupted: its content does not match the digest its save recorded in it (edited "
+                "or damaged); re-download the checkpoint (or copy it again), or use another checkpoint folder"
+            )
+        data = tensor_file.read_bytes()
+        if integrity is not None:  # the save id first: a whole file from another save is not "corrupted"
+            check_save_id(tensor_file, safetensors_metadata(data).get("save_id"), meta.get("save_id"))
+            check_digest(tensor_file, integrity["files"].get(STATE_TENSORS, {}), bytes_digest(data))
         try:
-            tensors = load_safetensors(tensor_file.read_bytes())
+            tensors = load_safetensors(data)
         except (SafetensorError, ValueError, OSError) as err:
             raise OrthoSkillStateError(
                 f"{tensor_file} is corrupted ({err}); re-download or re-save the checkpoint"
             ) from err
-        if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
-            version = meta.get("format_version") if isinstance(meta, dict) else None
-            raise OrthoSkillStateError(
-                f"{json_file} has format version {version!r}; this lerobot_policy_orthoskill reads version "
-                f"{FORMAT_VERSION}"
-            )
         required = ("fingerprint", "num_experts", "skills", "skill_dims", "stage")
         absent = [key for key in required if key not in meta]
         if absent:
             raise OrthoSkillStateError(f"{json_file} is corrupted: it lacks {absent}")
-        return cls(meta=meta, tensors=tensors)
+        state = cls(meta=meta, tensors=tensors)
+        state.check_bases()
+        return state
+
+    def verify_file(self, name: str, path: str | Path, save_id: str | None) -> bool:
+        """Check another tensor file of this save (``model.safetensors``) against the save id (``save_id``: the
+        one in its metadata) and the digest recorded here; False when the state predates digests (format 1)."""
+        integrity = self.meta.get("integrity")
+        if integrity is None:
+            return False
+        check_save_id(path, save_id, self.meta.get("save_id"))
+        if name not in integrity["files"]:
+            raise OrthoSkillStateError(f"{STATE_JSON} is corrupted: it records no digest for {name}")
+        check_digest(path, integrity["files"][name], file_digest(path))
+        return True
+
+    def check_bases(self, tolerance: float = ORTHONORMALITY_TOLERANCE) -> dict[str, float]:
+        """Every subspace basis's :func:`orthonormality_defect`, refused above ``tolerance``."""
+        defects = {}
+        for key, basis in self.tensors.items():
+            if not key.startswith(("subspace/", "consolidated/")) or key in _ROUTING_TENSORS:
+                continue
+            if basis.ndim != 2:
+                raise OrthoSkillStateError(f"{STATE_TENSORS} is corrupted: {key!r} has shape {tuple(basis.shape)}")
+            defects[key] = orthonormality_defect(basis)
+            if defects[key] > tolerance:
+                raise OrthoSkillStateError(
+                    f"{STATE_TENSORS} is corrupted: the basis {key!r} is not orthonormal (defect {defects[key]:.3g}, "
+                    f"tolerance {tolerance:g}): the next skill would be learned on garbage; re-download the "
+                    "checkpoint or use another checkpoint folder"
+                )
+        return defects
 
     @property
     def stage(self) -> dict[str, Any] | None:

@@ -5,10 +5,13 @@ A checkpoint folder (``lerobot-train``'s ``checkpoints/<step>/pretrained_model``
 the processor files LeRobot writes beside them, and the OrthoSkill state (:mod:`lerobot_orthoskill.state`):
 ``orthoskill_state.json`` and ``orthoskill_state.safetensors``. Every file of one save carries the same save id.
 
-Loading is one pass down and back: :func:`locate` the files, :func:`read` the state (format and save id checked),
-let the policy build its model, decode the state against that model (every tensor checked), :func:`load_weights`,
-then hand the adapter the complete snapshot (``OrthoSkillAdapter.restore``). Saving writes every file in full
-under temporary names, then renames them into place together (:class:`~lerobot_orthoskill.state.AtomicFileGroup`).
+Loading is one pass down and back: :func:`locate` the files (removing what a killed save left in a local folder),
+:func:`read` the state (format, save ids, digests of both tensor files, orthonormal bases), let the policy build its
+model, decode the state against that model (every tensor checked), :func:`load_weights`, then hand the adapter the
+complete snapshot (``OrthoSkillAdapter.restore``). Saving writes every file in full under temporary names, then
+renames them into place together (:class:`~lerobot_orthoskill.state.AtomicFileGroup`), the JSON last: it records
+the digests, so a folder whose JSON is in place holds one complete save. ``config.json`` is LeRobot's editable
+config: it is checked by meaning (the state's fingerprint of the model it builds), not by bytes.
 Tied tensors are handled by safetensors' ``save_model`` / ``load_model`` and huggingface_hub's
 ``save_torch_state_dict``, as LeRobot's own ``PreTrainedPolicy`` does.
 """
@@ -30,7 +33,17 @@ from huggingface_hub import save_torch_state_dict
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from torch import Tensor, nn
 
-from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, AtomicFileGroup, OrthoSkillStateError
+from lerobot_orthoskill.state import (
+    STATE_JSON,
+    STATE_TENSORS,
+    AdapterState,
+    AtomicFileGroup,
+    OrthoSkillStateError,
+    check_save_id,
+    file_digest,
+    remove_stale_temporaries,
+    safetensors_metadata,
+)
 
 MODEL_FILE = SAFETENSORS_SINGLE_FILE
 #: The key of the save id in ``model.safetensors``' metadata (the state files carry it too).
@@ -39,6 +52,8 @@ SAVE_ID_KEY = "orthoskill_save_id"
 ROUTING_STATS_BUFFERS = (".routing_means", ".routing_affine_bases", ".has_routing_stats")
 #: Prefix of the staging folder a save writes LeRobot's config into before it is renamed into place.
 STAGING_PREFIX = ".orthoskill-save-"
+#: The files a save writes (their temporaries are what a killed save leaves, with the staging folder).
+SAVED_FILES = ("config.json", MODEL_FILE, STATE_TENSORS, STATE_JSON)
 
 
 @dataclass
@@ -54,6 +69,7 @@ def locate(name_or_path: str | Path, **hub: Any) -> CheckpointFiles:
     """The checkpoint's files: a local folder's, or downloaded from a hub repo (``hub``: hf_hub_download options)."""
     names = (MODEL_FILE, STATE_JSON, STATE_TENSORS)
     if os.path.isdir(name_or_path):
+        remove_stale_temporaries(name_or_path, SAVED_FILES, STAGING_PREFIX)
         paths = [os.path.join(name_or_path, name) for name in names]
     else:
         from huggingface_hub import hf_hub_download
@@ -64,16 +80,17 @@ def locate(name_or_path: str | Path, **hub: Any) -> CheckpointFiles:
 
 
 def read(files: CheckpointFiles) -> AdapterState:
-    """The OrthoSkill state, refused when its files are missing, corrupted, or from another save than the weights."""
+    """The OrthoSkill state, refused when any of the checkpoint's files is missing, corrupted, or from another save.
+
+    The model file is hashed here, through a memory map, right before :func:`load_weights` reads the same pages."""
     state = AdapterState.read(files.state_json, files.state_tensors)
-    save_id = state.meta.get("save_id")
-    weights_save_id = _model_metadata(files.model).get(SAVE_ID_KEY)
-    if save_id is not None and weights_save_id != save_id:
-        raise OrthoSkillStateError(
-            f"{files.model} and {STATE_JSON} come from different saves (save id {weights_save_id} vs {save_id}): the "
-            "checkpoint was written partially; use the previous checkpoint (lerobot-train's checkpoints/ keeps one "
-            "folder per save)"
-        )
+    if not os.path.isfile(files.model):
+        raise OrthoSkillStateError(f"{files.model} is missing: copy or download the whole checkpoint folder")
+    # the header's save id without parsing the whole header: a truncated file is reported by its size below
+    weights_save_id = safetensors_metadata(files.model).get(SAVE_ID_KEY)
+    verified = state.verify_file(MODEL_FILE, files.model, weights_save_id)
+    if not verified and state.meta.get("save_id") is not None:  # format 1: save ids, no digests
+        check_save_id(files.model, _model_metadata(files.model).get(SAVE_ID_KEY), state.meta["save_id"])
     return state
 
 
@@ -119,13 +136,14 @@ def write(
     with AtomicFileGroup(directory) as files, _staging_dir(directory) as staging:
         config._save_pretrained(staging)
         os.replace(staging / "config.json", files.path("config.json"))
+        model_file = files.path(MODEL_FILE)
         if state_dict is None:
-            safetensors.torch.save_model(model, str(files.path(MODEL_FILE)), metadata=metadata)
+            safetensors.torch.save_model(model, str(model_file), metadata=metadata)
         else:
             total = sum(t.numel() * t.element_size() for t in state_dict.values())
             save_torch_state_dict(state_dict, str(staging), max_shard_size=max(total, 1), metadata=metadata)
-            os.replace(staging / MODEL_FILE, files.path(MODEL_FILE))
-        state.write(files)
+            os.replace(staging / MODEL_FILE, model_file)
+        state.write(files, digests={MODEL_FILE: file_digest(model_file)})
 
 
 def new_save_id() -> str:
@@ -144,6 +162,8 @@ def _model_metadata(model_file: str) -> dict[str, str]:
 def _staging_dir(directory: Path):
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
+    # (under the save's folder lock, taken by its AtomicFileGroup: any staging folder here now is a killed save's)
+    remove_stale_temporaries(directory, (), STAGING_PREFIX)
     staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=directory))
     try:
         yield staging

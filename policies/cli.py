@@ -3,6 +3,10 @@
 * ``orthoskill info <checkpoint>`` — the learned skills (dataset, steps, ``m_k`` and SOR per role),
   the open stage, the expert bank and the footprint against the base. Reads only file headers and
   the JSON state: no model is built, nothing is executed from the checkpoint.
+* ``orthoskill verify <checkpoint>`` — every check a load makes, without building the model: each tensor file
+  against the size, digest and save id its save recorded, the subspace bases' orthonormality, and LeRobot's
+  processor files. Exit status 0: complete and intact; 1: intact but incomplete (no processor files: the save
+  was interrupted after the policy's files, or they were never written); 2: corrupted, or not a checkpoint.
 * ``orthoskill export <checkpoint> <out_dir>`` — a deployment copy with the stage closed: LoRA merged,
   routing basis bound, no training state. It loads in LeRobot like any skill checkpoint.
 """
@@ -20,6 +24,7 @@ from safetensors import safe_open
 
 from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, OrthoSkillStateError
 
+from . import checkpoint as checkpoint_format
 from .checkpoint import MODEL_FILE
 
 
@@ -105,12 +110,52 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
             "routing_features": "decoder input" if probe is None else f"input of {probe[0]}",
             "d_route": d_route,
         },
+        "integrity": None
+        if "integrity" not in meta
+        else {"algorithm": meta["integrity"]["algorithm"], "files": sorted(meta["integrity"]["files"])},
         "adapted_layers": len(meta["fingerprint"]["layers"]),
         "parameters": counts,
         "floats_per_skill_at_inference": per_skill,
         "inference_overhead_vs_base": (counts["experts"] + counts["routing"]) / max(counts["base"], 1),
         "subspace_basis_floats": bases,
     }
+
+
+def verify_checkpoint(checkpoint: str | Path) -> dict:
+    """What ``orthoskill verify`` checks and prints, as a dict (raises :class:`OrthoSkillStateError` when a file is
+    corrupted or from another save)."""
+    checkpoint = Path(checkpoint)
+    if not (checkpoint / MODEL_FILE).is_file():
+        raise FileNotFoundError(f"{checkpoint} has no {MODEL_FILE}: pass a pretrained_model folder")
+    saved = checkpoint_format.read(checkpoint_format.locate(checkpoint))
+    integrity = saved.meta.get("integrity")
+    defects = saved.check_bases()
+    _, processors = _base_and_processors(checkpoint)
+    return {
+        "checkpoint": str(checkpoint),
+        "format_version": saved.meta["format_version"],
+        "save_id": saved.meta.get("save_id"),
+        "verified_files": None if integrity is None else {k: v["bytes"] for k, v in integrity["files"].items()},
+        "digest": None if integrity is None else integrity["algorithm"],
+        "bases": len(defects),
+        "max_orthonormality_defect": max(defects.values(), default=0.0),
+        "missing_processor_files": [name for name, steps in processors.items() if steps is None],
+    }
+
+
+def _print_verify(report: dict) -> None:
+    print(f"checkpoint: {report['checkpoint']} (format {report['format_version']}, save {report['save_id']})")
+    if report["verified_files"] is None:
+        print("digests: none (written before format 2): tensor files checked for shape and finiteness only")
+    for name, size in (report["verified_files"] or {}).items():
+        print(f"ok {name}: {size:,} bytes, {report['digest']} digest and save id match")
+    print(f"ok {report['bases']} subspace bases orthonormal (max defect {report['max_orthonormality_defect']:.2g})")
+    for name in report["missing_processor_files"]:
+        print(
+            f"INCOMPLETE: {name} is missing: LeRobot cannot rebuild this checkpoint's processors (the save was "
+            "interrupted after the policy's files, or they were never written); use lerobot-train's previous "
+            "checkpoint, or copy them from the checkpoint this one continues"
+        )
 
 
 def _print_info(summary: dict) -> None:
@@ -150,6 +195,13 @@ def _print_info(summary: dict) -> None:
         f"n_basis {bank['n_basis']}, "
         f"affine routing rank {bank['routing_rank']} on the {bank['routing_features']} (width {bank['d_route']})"
     )
+    integrity = summary["integrity"]
+    print(
+        "integrity: no digests (written before format 2)"
+        if integrity is None
+        else f"integrity: {integrity['algorithm']} digests of {', '.join(integrity['files'])}, checked on every load "
+        "(orthoskill verify checks them without loading)"
+    )
     print(f"adapted layers: {summary['adapted_layers']}")
     print(
         f"parameters: base {params['base']:,}; experts {params['experts']:,}; routing bases {params['routing']:,}"
@@ -186,6 +238,9 @@ def main(argv: list[str] | None = None) -> int:
     info = sub.add_parser("info", help="print a skill checkpoint's skills, m_k, SOR and footprint")
     info.add_argument("checkpoint")
     info.add_argument("--json", action="store_true", help="print the summary as JSON")
+    verify = sub.add_parser("verify", help="check a checkpoint's files against their digests, and its processors")
+    verify.add_argument("checkpoint")
+    verify.add_argument("--json", action="store_true", help="print the report as JSON")
     export = sub.add_parser("export", help="write a closed, merged copy of a checkpoint for deployment")
     export.add_argument("checkpoint")
     export.add_argument("out_dir")
@@ -194,6 +249,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "info":
             summary = checkpoint_summary(args.checkpoint)
             print(json.dumps(summary, indent=2)) if args.json else _print_info(summary)
+        elif args.command == "verify":
+            report = verify_checkpoint(args.checkpoint)
+            print(json.dumps(report, indent=2)) if args.json else _print_verify(report)
+            return 1 if report["missing_processor_files"] else 0
         else:
             print(f"exported to {export_checkpoint(args.checkpoint, args.out_dir)}")
     except (OrthoSkillStateError, FileNotFoundError, FileExistsError) as err:

@@ -9,6 +9,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 from safetensors.torch import load_file
@@ -49,6 +50,18 @@ def run_train(
     *args: str, kind: str = "xvla", check: bool = True, cwd: Path | None = None
 ) -> subprocess.CompletedProcess:
     return run_lerobot("train", *COMMON, *args, kind=kind, check=check, cwd=cwd)
+
+
+def run_exact_resume(*args: str, kind: str = "xvla") -> subprocess.CompletedProcess:
+    """``lerobot-train`` with LeRobot's two resume gaps closed (``exact_resume_cli.py``), else as :func:`run_train`."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    runner = Path(__file__).with_name("exact_resume_cli.py")
+    result = subprocess.run(
+        [sys.executable, str(runner), kind, *COMMON, *args], capture_output=True, text=True, env=env, timeout=600
+    )
+    if result.returncode != 0:
+        raise AssertionError(f"exact resume failed ({result.returncode}):\n{result.stderr[-6000:]}")
+    return result
 
 
 def dataset_args(root: Path, skill: str) -> list[str]:

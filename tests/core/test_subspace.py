@@ -10,6 +10,7 @@ from lerobot_orthoskill.subspace import (
     SubspaceCapacityWarning,
     energy_rank,
     input_space_gradient,
+    orthonormality_defect,
     orthonormality_error,
     project_off,
     subspace_occupancy_ratio,
@@ -124,3 +125,23 @@ def test_sor_is_dims_over_inputs():
     b.grow(low_rank_gradient(30, 5, 4, 1, decay=1.0), 0.999)
     assert subspace_occupancy_ratio([a, b]) == pytest.approx((a.rank + b.rank) / 40)
     assert (a.rank, b.rank) == (2, 4)
+
+
+@pytest.mark.parametrize(("dim", "m"), [(64, 1), (64, 29), (300, 300), (2048, 5)])
+def test_the_probe_orthonormality_check_passes_bases_and_catches_damage(dim, m):
+    basis = random_orthonormal(dim, m, seed=dim + m)
+    assert orthonormality_defect(basis) < 1e-5
+    damaged = basis.clone()
+    damaged[3, m // 2] = 2.4e5  # a flipped byte in the middle of a basis tensor
+    assert orthonormality_defect(damaged) > 1e3
+    stretched = basis.clone()
+    stretched[:, -1] *= 1.01  # one column off unit norm by 1 %
+    assert orthonormality_defect(stretched) > 1e-2
+    if m > 1:  # two columns tilted towards each other: unit norms, not orthogonal
+        tilted = basis.clone()
+        tilted[:, 0] = (basis[:, 0] + 0.1 * basis[:, 1]) / (1 + 0.01) ** 0.5
+        assert orthonormality_error(tilted) > 0.09 and orthonormality_defect(tilted) > 1e-2
+    nan = basis.clone()
+    nan[0, 0] = float("nan")
+    assert orthonormality_defect(nan) == float("inf")
+    assert orthonormality_defect(torch.zeros(dim, 0)) == 0.0

@@ -180,7 +180,8 @@ def test_a_checkpoint_of_another_base_is_refused(world, tmp_path):
         OrthoSkillPolicy.from_pretrained(other)
 
 
-@pytest.mark.parametrize("damage", ["json", "tensors", "model", "torn", "missing"])
+# (flipped bytes, files of another save and killed saves: test_checkpoint_integrity.py)
+@pytest.mark.parametrize("damage", ["json", "tensors", "model", "missing"])
 def test_a_corrupted_state_file_is_refused(world, tmp_path, damage):
     broken = tmp_path / "broken"
     shutil.copytree(world["ckpt"], broken)
@@ -194,10 +195,6 @@ def test_a_corrupted_state_file_is_refused(world, tmp_path, damage):
     elif damage == "model":
         (broken / "model.safetensors").write_bytes(b"\x00" * 64)
         match = "model.safetensors is corrupted"
-    elif damage == "torn":
-        meta_file = broken / "orthoskill_state.json"
-        meta_file.write_text(meta_file.read_text().replace(json.loads(meta_file.read_text())["save_id"], "0" * 32))
-        match = "come from different saves"
     else:
         (broken / "orthoskill_state.json").unlink()
         match = "orthoskill_state.json is missing"

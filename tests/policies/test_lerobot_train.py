@@ -24,6 +24,7 @@ from train_cli import (
     copy_checkpoint_for_resume,
     dataset_args,
     last_checkpoint,
+    run_exact_resume,
     run_lerobot,
     run_train,
     state,
@@ -79,6 +80,13 @@ def runs(request, tmp_path_factory):
         f"--output_dir={out / 'flip_resumed'}",
         kind=kind,
     )
+    # the same resume with LeRobot's two resume gaps closed (exact_resume_cli.py): what is left is the plugin's own
+    run_exact_resume(
+        "--resume=true",
+        f"--config_path={copy_checkpoint_for_resume(out / 'flip', half, out / 'flip_exact')}",
+        f"--output_dir={out / 'flip_exact'}",
+        kind=kind,
+    )
     # LeRobot's own resume of the plain base on the same data: the exactness reference.
     run_train(
         f"--policy.path={base}",
@@ -120,6 +128,9 @@ def runs(request, tmp_path_factory):
         "logs": {"stage1": stage1.stderr, "stage2": stage2.stderr, "resumed": resumed.stderr},
         "eval": evaluated,
         "info": info,
+        "verify": subprocess.run(
+            [str(orthoskill), "verify", str(last_checkpoint(out / "pick"))], capture_output=True, text=True
+        ),
     }
 
 
@@ -271,12 +282,19 @@ def test_resume_continues_the_stage_as_exactly_as_lerobot_resumes_its_own_polici
 
     moved = gap(straight, mid)
     ours = gap(resumed, straight)
-    # LeRobot restores the RNG before it builds the dataloader iterator, which draws from it, so no
-    # resume of a flow-matching policy (noise sampled in forward) is bit-exact; ours must be no worse.
+    # LeRobot 0.6.1's resume is not exact for any policy (its RNG ends one draw ahead and accelerate restarts the
+    # data order at epoch 0: README, "Resuming a stage"); ours must be no worse than its plain resume ...
     lerobot = gap(weights(last_checkpoint(out / "plain_resumed")), weights(last_checkpoint(out / "plain")))
     assert moved > 0
     assert ours <= max(2 * lerobot, 1e-6), (
         f"resume gap {ours:.2e} vs LeRobot's own {lerobot:.2e} (training moved {moved:.2e})"
+    )
+    # ... and with those two closed, bit-exact: the plugin restores everything it owns, and draws nothing
+    exact = weights(last_checkpoint(out / "flip_exact"))
+    assert exact.keys() == straight.keys()
+    differ = [k for k in straight if not torch.equal(exact[k], straight[k])]
+    assert not differ, (
+        f"{len(differ)} tensors differ after an exact resume, e.g. {differ[:3]} (gap {gap(exact, straight):.2e})"
     )
 
 
@@ -292,3 +310,11 @@ def test_orthoskill_info_describes_the_stage_two_checkpoint(runs):
     assert [s["name"] for s in summary["skills"]] == ["flip", "pick"]
     assert summary["base"]["type"] == runs["kind"]
     assert all(steps and "device_processor" in steps for steps in summary["processors"].values())
+
+
+def test_the_stage_two_checkpoint_verifies_complete(runs):
+    """lerobot-train's checkpoint: both tensor files match their digests and save id, processors present."""
+    verify = runs["verify"]
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    assert "ok model.safetensors" in verify.stdout and "ok orthoskill_state.safetensors" in verify.stdout
+    assert "INCOMPLETE" not in verify.stdout

@@ -228,6 +228,8 @@ def test_a_checkpoint_from_before_the_affine_rule_loads_and_keeps_the_paper_rule
     (old / "config.json").write_text(json.dumps(config))
     state = json.loads((old / STATE_JSON).read_text())
     state["fingerprint"].pop("routing_probe")  # states written before frozen routing features lack it
+    state.pop("integrity")  # and were format 1, without digests
+    state["format_version"] = 1
     (old / STATE_JSON).write_text(json.dumps(state))
     for name, dropped in (
         (MODEL_FILE, (".routing_means", ".routing_affine_bases", ".has_routing_stats")),
@@ -444,6 +446,8 @@ def test_a_checkpoint_routed_on_decoder_features_keeps_them(skill_checkpoint, tm
     (old / "config.json").write_text(json.dumps(config))
     state = json.loads((old / STATE_JSON).read_text())
     state["fingerprint"].pop("routing_probe")
+    state.pop("integrity")  # (format 1 then: no digests)
+    state["format_version"] = 1
     (old / STATE_JSON).write_text(json.dumps(state))
     policy = OrthoSkillPolicy.from_pretrained(old)
     assert policy.config.routing_features == "decoder" and policy.adapter.routing_probe is None
