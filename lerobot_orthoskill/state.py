@@ -37,6 +37,7 @@ import os
 import shutil
 import tempfile
 import threading
+import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -387,10 +388,13 @@ class AdapterState:
             with AtomicFileGroup(directory) as group:
                 self.write(group, digests)
             return
-        metadata = {"format_version": str(FORMAT_VERSION), "save_id": str(self.meta.get("save_id"))}
+        # every write is a save with an id of its own (captured without one: a fresh one), carried by both files
+        save_id = self.meta.get("save_id") or uuid.uuid4().hex
+        metadata = {"format_version": str(FORMAT_VERSION), "save_id": save_id}
         tensors = save_safetensors(self.tensors, metadata=metadata)
         directory.write_bytes(STATE_TENSORS, tensors)
         meta = {k: v for k, v in self.meta.items() if k != "integrity"}
+        meta["save_id"], meta["format_version"] = save_id, FORMAT_VERSION
         meta["integrity"] = {
             "algorithm": DIGEST_ALGORITHM,
             "files": {**dict(digests or {}), STATE_TENSORS: bytes_digest(tensors)},

@@ -89,8 +89,8 @@ def read(files: CheckpointFiles) -> AdapterState:
     # the header's save id without parsing the whole header: a truncated file is reported by its size below
     weights_save_id = safetensors_metadata(files.model).get(SAVE_ID_KEY)
     verified = state.verify_file(MODEL_FILE, files.model, weights_save_id)
-    if not verified and state.meta.get("save_id") is not None:  # format 1: save ids, no digests
-        check_save_id(files.model, _model_metadata(files.model).get(SAVE_ID_KEY), state.meta["save_id"])
+    if not verified and state.meta.get("save_id") is not None:  # format 1: save ids only, and no digest to fall on
+        check_save_id(files.model, _model_metadata(files.model).get(SAVE_ID_KEY, "none"), state.meta["save_id"])
     return state
 
 

@@ -241,3 +241,24 @@ def test_activation_bases_keep_gradient_bases_on_layers_too_wide_for_a_gram(monk
     assert torch.equal(bases["gradient"]["vlm.4"], bases["activation"]["vlm.4"])
     narrow = ("vlm.0", "vlm.2", "head.0", "head.2")  # these did grow from their inputs
     assert any(bases["gradient"][n].shape != bases["activation"][n].shape for n in narrow)
+
+
+def test_the_state_round_trips_with_its_own_save_id_and_refuses_damage(tmp_path):
+    from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, OrthoSkillStateError
+
+    model, adapter = make()
+    learn(model, adapter, "a", skill_data(0))
+    AdapterState.capture(adapter).write(tmp_path)  # captured without a save id: the write gives it one
+    state = AdapterState.read(tmp_path / STATE_JSON, tmp_path / STATE_TENSORS)
+    assert len(state.meta["save_id"]) == 32 and state.meta["integrity"]["algorithm"] == "xxh3_128"
+    assert max(state.check_bases().values()) < 1e-5
+    restored = make()[1]
+    restored.restore(state.decode(restored), keep_stage_open=False)
+    assert [s.name for s in restored.skills] == ["a"]
+    for name, subspace in adapter.subspaces.items():
+        assert torch.equal(restored.subspaces[name].basis, subspace.basis)
+    data = bytearray((tmp_path / STATE_TENSORS).read_bytes())
+    data[-8] ^= 0x01  # one bit of the last basis entry: finite, still nearly orthonormal; only the digest tells
+    (tmp_path / STATE_TENSORS).write_bytes(bytes(data))
+    with pytest.raises(OrthoSkillStateError, match=f"{STATE_TENSORS} is corrupted: its content does not match"):
+        AdapterState.read(tmp_path / STATE_JSON, tmp_path / STATE_TENSORS)

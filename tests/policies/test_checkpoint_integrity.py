@@ -112,6 +112,13 @@ def test_a_state_written_before_digests_still_loads(saves, tmp_path):
         [sys.executable, "-m", "lerobot_policy_orthoskill.cli", "verify", str(folder)], capture_output=True, text=True
     )
     assert "digests: none (written before format 2)" in report.stdout
+    # without digests the save ids still tell a model file of another save
+    shutil.copy2(saves["b"] / MODEL_FILE, tmp_path / "model_of_b")
+    shutil.copy2(folder / MODEL_FILE, tmp_path / "model_of_a")
+    shutil.copy2(tmp_path / "model_of_b", folder / MODEL_FILE)
+    with pytest.raises(OrthoSkillStateError, match=f"{MODEL_FILE} is from another save"):
+        load(folder)
+    shutil.copy2(tmp_path / "model_of_a", folder / MODEL_FILE)
     # a format-2 state that lost its digests is damaged, not old
     meta["format_version"] = 2
     (folder / STATE_JSON).write_text(json.dumps(meta, indent=2))
