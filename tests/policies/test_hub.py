@@ -259,7 +259,11 @@ def test_pushed_files_are_the_local_checkpoints(pushed):
     pushed_state = json.loads(files["orthoskill_state.json"])
     local_state = json.loads((local / "orthoskill_state.json").read_text())
     assert pushed_state["save_id"] != local_state["save_id"]
-    assert {**pushed_state, "save_id": None} == {**local_state, "save_id": None}
+    # (the digests differ with the save ids the tensor files carry; the sizes do not)
+    assert {**pushed_state, "save_id": None, "integrity": None} == {**local_state, "save_id": None, "integrity": None}
+    sizes = {name: digest["bytes"] for name, digest in pushed_state["integrity"]["files"].items()}
+    assert sizes == {name: len(files[name]) for name in ("model.safetensors", "orthoskill_state.safetensors")}
+    assert sizes == {name: digest["bytes"] for name, digest in local_state["integrity"]["files"].items()}
     assert pushed_state["stage"]["skill"] == "flip" and pushed_state["stage"]["steps"] == STEPS
     for name in ("config.json", "policy_preprocessor.json", "policy_postprocessor.json"):
         assert json.loads(files[name]) == json.loads((local / name).read_text()), name
