@@ -1,12 +1,13 @@
 """``orthoskill``: inspect and export skill checkpoints.
 
 * ``orthoskill info <checkpoint>`` — the learned skills (dataset, steps, ``m_k`` and SOR per role),
-  the open stage, the expert bank and the footprint against the base. Reads only file headers and
-  the JSON state: no model is built, nothing is executed from the checkpoint.
+  the open stage, the expert bank and the footprint against the base. Reads the JSON state, the state
+  tensors (verified) and the model file's header: no model is built, nothing is executed from the checkpoint.
 * ``orthoskill verify <checkpoint>`` — every check a load makes, without building the model: each tensor file
   against the size, digest and save id its save recorded, the subspace bases' orthonormality, and LeRobot's
   processor files. Exit status 0: complete and intact; 1: intact but incomplete (no processor files: the save
   was interrupted after the policy's files, or they were never written); 2: corrupted, or not a checkpoint.
+  It changes nothing: temporaries a killed save left are listed (the next load or save removes them).
 * ``orthoskill export <checkpoint> <out_dir>`` — a deployment copy with the stage closed: LoRA merged,
   routing basis bound, no training state. It loads in LeRobot like any skill checkpoint.
 """
@@ -22,10 +23,16 @@ from pathlib import Path
 
 from safetensors import safe_open
 
-from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, OrthoSkillStateError
+from lerobot_orthoskill.state import (
+    STATE_JSON,
+    STATE_TENSORS,
+    AdapterState,
+    OrthoSkillStateError,
+    temporary_name_pattern,
+)
 
 from . import checkpoint as checkpoint_format
-from .checkpoint import MODEL_FILE
+from .checkpoint import MODEL_FILE, STAGING_PREFIX
 
 
 def _shapes(path: Path) -> dict[str, tuple[int, ...]]:
@@ -127,7 +134,10 @@ def verify_checkpoint(checkpoint: str | Path) -> dict:
     checkpoint = Path(checkpoint)
     if not (checkpoint / MODEL_FILE).is_file():
         raise FileNotFoundError(f"{checkpoint} has no {MODEL_FILE}: pass a pretrained_model folder")
-    saved = checkpoint_format.read(checkpoint_format.locate(checkpoint))
+    files = checkpoint_format.CheckpointFiles(
+        *(str(checkpoint / name) for name in (MODEL_FILE, STATE_JSON, STATE_TENSORS))
+    )
+    saved = checkpoint_format.read(files)  # (not locate: a verify removes nothing)
     integrity = saved.meta.get("integrity")
     defects = saved.check_bases()
     _, processors = _base_and_processors(checkpoint)
@@ -140,16 +150,26 @@ def verify_checkpoint(checkpoint: str | Path) -> dict:
         "bases": len(defects),
         "max_orthonormality_defect": max(defects.values(), default=0.0),
         "missing_processor_files": [name for name, steps in processors.items() if steps is None],
+        "stale_temporaries": sorted(
+            path.name
+            for pattern in [*map(temporary_name_pattern, checkpoint_format.SAVED_FILES), f"{STAGING_PREFIX}*"]
+            for path in checkpoint.glob(pattern)
+        ),
     }
 
 
 def _print_verify(report: dict) -> None:
     print(f"checkpoint: {report['checkpoint']} (format {report['format_version']}, save {report['save_id']})")
     if report["verified_files"] is None:
-        print("digests: none (written before format 2): tensor files checked for shape and finiteness only")
+        print("digests: none (written before format 2): only the save ids and the bases are checked")
     for name, size in (report["verified_files"] or {}).items():
         print(f"ok {name}: {size:,} bytes, {report['digest']} digest and save id match")
     print(f"ok {report['bases']} subspace bases orthonormal (max defect {report['max_orthonormality_defect']:.2g})")
+    if report["stale_temporaries"]:
+        print(
+            f"note: {len(report['stale_temporaries'])} temporaries of an interrupted save are here "
+            f"({', '.join(report['stale_temporaries'])}); the next load or save removes them"
+        )
     for name in report["missing_processor_files"]:
         print(
             f"INCOMPLETE: {name} is missing: LeRobot cannot rebuild this checkpoint's processors (the save was "

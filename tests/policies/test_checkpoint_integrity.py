@@ -264,6 +264,10 @@ def test_verify_reports_a_complete_an_incomplete_and_a_damaged_checkpoint(saves,
     report = json.loads(capsys.readouterr().out)
     assert set(report["verified_files"]) == set(TENSOR_FILES) and report["missing_processor_files"] == []
     assert report["max_orthonormality_defect"] < 1e-4
+    stale = folder / f".{MODEL_FILE}.x1y2z3.tmp"
+    stale.write_bytes(b"partial")
+    assert orthoskill_main(["verify", "--json", str(folder)]) == 0
+    assert json.loads(capsys.readouterr().out)["stale_temporaries"] == [stale.name] and stale.exists()
     flip_bytes(folder / STATE_TENSORS)
     assert orthoskill_main(["verify", str(folder)]) == 2
     assert f"{STATE_TENSORS} is corrupted" in capsys.readouterr().err
