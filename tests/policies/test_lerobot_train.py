@@ -283,7 +283,7 @@ def test_resume_continues_the_stage_as_exactly_as_lerobot_resumes_its_own_polici
     moved = gap(straight, mid)
     ours = gap(resumed, straight)
     # LeRobot 0.6.1's resume is not exact for any policy (its RNG ends one draw ahead and accelerate restarts the
-    # data order at epoch 0: README, "Resuming a stage"); ours must be no worse than its plain resume ...
+    # data order at epoch 0: README, "Resume exactness"); ours must be no worse than its plain resume ...
     lerobot = gap(weights(last_checkpoint(out / "plain_resumed")), weights(last_checkpoint(out / "plain")))
     assert moved > 0
     assert ours <= max(2 * lerobot, 1e-6), (
