@@ -213,7 +213,7 @@ def safetensors_metadata(source: bytes | str | Path) -> dict[str, str]:
         return {}
 
 
-#: The consolidation's routing tensors (a mean, and bases the decoder pads): not subspace bases.
+#: The consolidation's routing tensors (a mean, and bases with zeroed weak directions): not subspace bases.
 _ROUTING_TENSORS = ("consolidated/routing_basis", "consolidated/routing_mean", "consolidated/routing_affine_basis")
 
 
