@@ -39,7 +39,7 @@ import tempfile
 import threading
 import uuid
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -323,6 +323,8 @@ class AdapterState:
 
     meta: dict[str, Any]
     tensors: dict[str, Tensor]
+    #: Each subspace basis's orthonormality defect, measured by :meth:`read` (which refuses a bad one).
+    base_defects: dict[str, float] = field(default_factory=dict)
 
     # ---------------------------------------------------------------- writing
     @classmethod
@@ -448,7 +450,7 @@ class AdapterState:
         if absent:
             raise OrthoSkillStateError(f"{json_file} is corrupted: it lacks {absent}")
         state = cls(meta=meta, tensors=tensors)
-        state.check_bases()
+        state.base_defects = state.check_bases()
         return state
 
     def verify_file(self, name: str, path: str | Path, save_id: str | None) -> bool:

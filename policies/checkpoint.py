@@ -65,11 +65,13 @@ class CheckpointFiles:
     state_tensors: str
 
 
-def locate(name_or_path: str | Path, **hub: Any) -> CheckpointFiles:
-    """The checkpoint's files: a local folder's, or downloaded from a hub repo (``hub``: hf_hub_download options)."""
+def locate(name_or_path: str | Path, *, remove_leftovers: bool = True, **hub: Any) -> CheckpointFiles:
+    """The checkpoint's files: a local folder's (first removing what a killed save left there, unless not
+    ``remove_leftovers``), or downloaded from a hub repo (``hub``: hf_hub_download options)."""
     names = (MODEL_FILE, STATE_JSON, STATE_TENSORS)
     if os.path.isdir(name_or_path):
-        remove_stale_temporaries(name_or_path, SAVED_FILES, STAGING_PREFIX)
+        if remove_leftovers:
+            remove_stale_temporaries(name_or_path, SAVED_FILES, STAGING_PREFIX)
         paths = [os.path.join(name_or_path, name) for name in names]
     else:
         from huggingface_hub import hf_hub_download

@@ -134,12 +134,9 @@ def verify_checkpoint(checkpoint: str | Path) -> dict:
     checkpoint = Path(checkpoint)
     if not (checkpoint / MODEL_FILE).is_file():
         raise FileNotFoundError(f"{checkpoint} has no {MODEL_FILE}: pass a pretrained_model folder")
-    files = checkpoint_format.CheckpointFiles(
-        *(str(checkpoint / name) for name in (MODEL_FILE, STATE_JSON, STATE_TENSORS))
-    )
-    saved = checkpoint_format.read(files)  # (not locate: a verify removes nothing)
+    saved = checkpoint_format.read(checkpoint_format.locate(checkpoint, remove_leftovers=False))  # changes nothing
     integrity = saved.meta.get("integrity")
-    defects = saved.check_bases()
+    defects = saved.base_defects
     _, processors = _base_and_processors(checkpoint)
     return {
         "checkpoint": str(checkpoint),

@@ -68,18 +68,11 @@ def best_of(fn: Callable[[], object], repeats: int, before: Callable[[], object]
 def xvla_09b() -> tuple[torch.nn.Module, float]:
     """The 0.9 B X-VLA of ``perf.svd`` built on the CPU as any ``from_pretrained`` builds it before loading the
     weights (LeRobot's own included), and the seconds that took."""
-    from lerobot.configs import FeatureType, PolicyFeature
-    from lerobot.policies.xvla.configuration_xvla import XVLAConfig
     from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
 
-    from orthoskill_bench.perf.svd import FLORENCE_LARGE
+    from orthoskill_bench.perf.svd import xvla_09b_config
 
-    config = XVLAConfig(florence_config=FLORENCE_LARGE, hidden_size=1024, depth=24, num_heads=16, device="cpu")
-    config.input_features = {
-        "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 224, 224)),
-        "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
-    }
-    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    config = xvla_09b_config()
     torch.manual_seed(0)
     start = time.perf_counter()
     policy = XVLAPolicy(config)

@@ -48,13 +48,10 @@ FLORENCE_LARGE = {
 }
 
 
-def adapted_layer_shapes() -> tuple[collections.Counter, int]:
+def xvla_09b_config():
+    """LeRobot's ``XVLAConfig`` at X-VLA-0.9B's sizes: Florence-2-large and a 1024-wide, 24-block action transformer."""
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.policies.xvla.configuration_xvla import XVLAConfig
-    from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
-
-    from lerobot_orthoskill.roles import discover_layers
-    from lerobot_policy_orthoskill.role_maps import resolve_roles
 
     config = XVLAConfig(florence_config=FLORENCE_LARGE, hidden_size=1024, depth=24, num_heads=16, device="cpu")
     config.input_features = {
@@ -62,8 +59,17 @@ def adapted_layer_shapes() -> tuple[collections.Counter, int]:
         "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
     }
     config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    return config
+
+
+def adapted_layer_shapes() -> tuple[collections.Counter, int]:
+    from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+    from lerobot_orthoskill.roles import discover_layers
+    from lerobot_policy_orthoskill.role_maps import resolve_roles
+
     with torch.device("meta"):
-        policy = XVLAPolicy(config)
+        policy = XVLAPolicy(xvla_09b_config())
     parameters = sum(p.numel() for p in policy.parameters())
     role_map, min_dims = resolve_roles("xvla", policy)
     layers = discover_layers(policy, role_map, min_dim=min_dims)
