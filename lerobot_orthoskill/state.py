@@ -30,10 +30,12 @@ The subspace bases are also checked for orthonormality (:func:`~lerobot_orthoski
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import mmap
 import os
+import re
 import shutil
 import tempfile
 import threading
@@ -82,6 +84,71 @@ _UMASK = _current_umask()  # read once, at import: os.umask can only be read by 
 
 class OrthoSkillStateError(ValueError):
     """An OrthoSkill state file is missing, corrupted, or belongs to another model."""
+
+
+class CheckpointSaveError(OSError):
+    """A save into a folder could not finish (no space left, a file-size limit, any OS error while writing).
+
+    An :class:`OSError` (``errno`` is the original one; ``filename`` the folder), raised ``from`` the original error by
+    :class:`AtomicFileGroup`; its message says which of the folder's files, if any, were replaced."""
+
+    def __str__(self) -> str:
+        return self.strerror or super().__str__()
+
+
+#: What a write error means, in words, and what to do about it, by errno.
+_WRITE_FAILURES = {
+    errno.ENOSPC: ("no space is left on the device", "Free space on that device"),
+    errno.EFBIG: (
+        "a file reached the file-size limit: this process's RLIMIT_FSIZE (`ulimit -f`) or the largest file the "
+        "filesystem holds",
+        "Raise the limit (`ulimit -f unlimited`) or use a filesystem that holds larger files",
+    ),
+}
+if hasattr(errno, "EDQUOT"):  # (not on Windows)
+    _WRITE_FAILURES[errno.EDQUOT] = ("the disk quota is exhausted", "Free space within the quota (or have it raised)")
+
+#: How safetensors' Rust writer words an OS error: 0.4 and later ("I/O error: File too large (os error 27)"), and
+#: earlier ('IoError(Os { code: 27, kind: FileTooLarge, message: "File too large" })').
+_SAFETENSORS_OS_ERRORS = (
+    re.compile(r"I/O error: (?P<text>.*?) \(os error (?P<errno>\d+)\)"),
+    re.compile(r'Os \{ code: (?P<errno>\d+), kind: \w+, message: "(?P<text>.*?)" \}'),
+)
+
+
+def as_os_error(exc: BaseException) -> OSError | None:
+    """``exc`` as the OS error it reports: itself when it is one, the OS error a safetensors writer reports as a
+    ``SafetensorError`` ("Error while serializing: I/O error: File too large (os error 27)"), else None."""
+    if isinstance(exc, OSError):
+        return exc
+    if isinstance(exc, SafetensorError):
+        for pattern in _SAFETENSORS_OS_ERRORS:
+            found = pattern.search(str(exc))
+            if found:
+                return OSError(int(found["errno"]), found["text"])
+    return None
+
+
+def save_failure(directory: str | Path, err: OSError, replaced: tuple[str, ...] = ()) -> CheckpointSaveError:
+    """The :class:`CheckpointSaveError` for ``err``, a save into ``directory`` failing after it ``replaced`` the
+    files named (none: it failed while writing, before any rename)."""
+    what, fix = _WRITE_FAILURES.get(err.errno, ("writing failed", "Fix the cause the error names"))
+    code = errno.errorcode.get(err.errno, err.errno) if err.errno is not None else None
+    detail = f"{code}: {err.strerror or err}" if code is not None else str(err)
+    folder = os.path.abspath(directory)
+    if replaced:
+        outcome = (
+            f"{len(replaced)} of its files ({', '.join(replaced)}) were already renamed into place, the others were "
+            "not: the folder no longer holds one complete save (loading it refuses the files of another save). "
+            f"{fix}, then save again into that folder, or use another one."
+        )
+    else:
+        outcome = (
+            "Nothing in that folder was replaced: the previous checkpoint there (if any) is intact and still "
+            "loads, and this save's temporary files were removed. "
+            f"{fix}, then save again, or save into another folder."
+        )
+    return CheckpointSaveError(err.errno, f"could not save into {folder}: {what} ({detail}). {outcome}", folder)
 
 
 _held_locks = threading.local()  # folders this thread has locked: a nested lock on one of them is a no-op
@@ -223,12 +290,35 @@ def _content_digest(meta: Mapping[str, Any]) -> str:
     return xxhash.xxh3_128_hexdigest(canonical.encode())
 
 
+#: The errors of a filesystem that cannot fsync a folder at all.
+_NO_DIRECTORY_FSYNC = {errno.EINVAL, errno.EBADF, errno.EACCES, errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP}
+
+
+def fsync_directory(directory: str | Path) -> None:
+    """fsync ``directory`` itself, making the renames into it durable. Skipped where folders cannot be opened or
+    fsynced (Windows; some network and FUSE mounts); any other failure (EIO) is warned about, not raised: the renames
+    are done, only their durability is in doubt."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError as err:
+        if err.errno not in _NO_DIRECTORY_FSYNC:
+            logger.warning("%s: could not fsync the folder after renaming files into it (%s)", directory, err)
+    finally:
+        os.close(fd)
+
+
 class AtomicFileGroup:
     """Write several files so that none of them changes until all are fully written.
 
     ``path(name)`` gives a temporary path in the target folder to write to; :meth:`commit` renames
-    them all into place (fast renames, after every slow write is done); on error nothing is renamed
-    and the temporaries are removed, leaving the folder's previous files untouched. The group holds
+    them all into place (fast renames, after every slow write is done), then fsyncs the folder; on error
+    nothing is renamed and the temporaries are removed, leaving the folder's previous files untouched. An
+    OS error while writing (no space left, the file-size limit) leaves the group as a
+    :class:`CheckpointSaveError` that names the folder and says so. The group holds
     the folder's lock (:func:`folder_lock`) from creation to commit or abort, so concurrent saves into
     one folder take turns; the first ``path(name)`` removes the temporaries of ``name`` that a killed
     earlier write left.
@@ -256,6 +346,9 @@ class AtomicFileGroup:
             handle.write(data)
 
     def commit(self) -> None:
+        """fsync every temporary, rename them all into place, fsync the folder (so the renames survive a power
+        loss). An OS error raises :class:`CheckpointSaveError`, saying which files, if any, were replaced."""
+        replaced: list[str] = []
         try:
             for tmp in self._pending.values():
                 with open(tmp, "rb") as handle:
@@ -263,6 +356,13 @@ class AtomicFileGroup:
             for target, tmp in list(self._pending.items()):
                 os.replace(tmp, target)
                 del self._pending[target]
+                replaced.append(target.name)
+            fsync_directory(self.directory)
+        except Exception as exc:
+            err = as_os_error(exc)
+            if err is None or isinstance(exc, CheckpointSaveError):
+                raise
+            raise save_failure(self.directory, err, tuple(replaced)) from exc
         finally:
             self.abort()  # whatever could not be renamed (a failed fsync or rename) is not left behind
 
@@ -285,8 +385,11 @@ class AtomicFileGroup:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
             self.commit()
-        else:
-            self.abort()
+            return
+        self.abort()
+        err = as_os_error(exc)
+        if err is not None and not isinstance(exc, CheckpointSaveError):  # a write failed: nothing was renamed
+            raise save_failure(self.directory, err) from exc
 
 
 def fingerprint(adapter: OrthoSkillAdapter) -> dict[str, Any]:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import tempfile
 import uuid
@@ -30,7 +31,7 @@ from typing import Any
 import safetensors
 import safetensors.torch
 from huggingface_hub import save_torch_state_dict
-from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
+from huggingface_hub.constants import CONFIG_NAME, SAFETENSORS_SINGLE_FILE
 from torch import Tensor, nn
 
 from lerobot_orthoskill.state import (
@@ -54,6 +55,8 @@ ROUTING_STATS_BUFFERS = (".routing_means", ".routing_affine_bases", ".has_routin
 STAGING_PREFIX = ".orthoskill-save-"
 #: The files a save writes (their temporaries are what a killed save leaves, with the staging folder).
 SAVED_FILES = ("config.json", MODEL_FILE, STATE_TENSORS, STATE_JSON)
+#: A full commit id: what :func:`resolve_commit` turns a hub revision into.
+COMMIT_SHA = re.compile(r"[0-9a-f]{40}")
 
 
 @dataclass
@@ -67,7 +70,8 @@ class CheckpointFiles:
 
 def locate(name_or_path: str | Path, *, remove_leftovers: bool = True, **hub: Any) -> CheckpointFiles:
     """The checkpoint's files: a local folder's (first removing what a killed save left there, unless not
-    ``remove_leftovers``), or downloaded from a hub repo (``hub``: hf_hub_download options)."""
+    ``remove_leftovers``), or downloaded from a hub repo (``hub``: hf_hub_download options; a ``revision`` from
+    :func:`resolve_commit`, so that every file comes from one commit)."""
     names = (MODEL_FILE, STATE_JSON, STATE_TENSORS)
     if os.path.isdir(name_or_path):
         if remove_leftovers:
@@ -79,6 +83,38 @@ def locate(name_or_path: str | Path, *, remove_leftovers: bool = True, **hub: An
         hub = {k: v for k, v in hub.items() if v is not None}
         paths = [hf_hub_download(repo_id=str(name_or_path), filename=name, **hub) for name in names]
     return CheckpointFiles(*paths)
+
+
+def resolve_commit(
+    repo_id: str | Path,
+    revision: str | None = None,
+    *,
+    config_read: bool = False,
+    token: str | bool | None = None,
+    cache_dir: str | Path | None = None,
+    local_files_only: bool = False,
+) -> str | None:
+    """The one commit of hub repo ``repo_id`` that a load reads every file from (config, weights, state,
+    processors), so that a push landing between two of its downloads cannot hand it the files of two saves.
+
+    ``revision`` (branch, tag or commit; None: ``main``) that is already a commit id is returned as it is. With
+    ``config_read`` the caller holds a config parsed from the repo's ``config.json`` (``lerobot-train
+    --policy.path`` reads it before ``make_policy``): the commit that file was downloaded from, which names the hub
+    cache's ``snapshots/<commit>/`` folder holding it. Otherwise, or when it is not cached, the hub's commit of
+    ``revision`` now (``HfApi.model_info``). Offline (``local_files_only`` or ``HF_HUB_OFFLINE``): the cache's
+    commit of ``revision``, else ``revision`` itself (the downloads that follow then say what is missing)."""
+    from huggingface_hub import HfApi, constants, try_to_load_from_cache
+
+    if revision is not None and COMMIT_SHA.fullmatch(revision):
+        return revision
+    offline = local_files_only or constants.HF_HUB_OFFLINE
+    if config_read or offline:
+        cached = try_to_load_from_cache(str(repo_id), CONFIG_NAME, cache_dir=cache_dir, revision=revision)
+        if isinstance(cached, str) and COMMIT_SHA.fullmatch(Path(cached).parent.name):
+            return Path(cached).parent.name
+    if offline:
+        return revision
+    return HfApi(token=token).model_info(str(repo_id), revision=revision).sha
 
 
 def read(files: CheckpointFiles) -> AdapterState:
@@ -132,7 +168,12 @@ def write(
     state_dict: dict[str, Tensor] | None = None,
 ) -> None:
     """``config.json``, ``model.safetensors`` (``state_dict`` when the trainer gathered one, e.g. under FSDP, else
-    the model's own) and the OrthoSkill state, all under ``state``'s save id, every file replaced atomically."""
+    the model's own) and the OrthoSkill state, all under ``state``'s save id, every file replaced atomically.
+
+    A save that cannot finish (no space left, the file-size limit, any OS error while writing, the config into the
+    staging folder included) raises :class:`~lerobot_orthoskill.state.CheckpointSaveError` (an ``OSError``) naming
+    ``directory``: the group's temporaries and the staging folder are removed, its lock released, and the folder's
+    previous checkpoint is left as it was."""
     save_id = state.meta["save_id"]
     metadata = {"format": "pt", SAVE_ID_KEY: save_id}
     with AtomicFileGroup(directory) as files, _staging_dir(directory) as staging:

@@ -237,7 +237,13 @@ class OrthoSkillConfig(PreTrainedConfig):
     def _save_pretrained(self, save_directory: Path) -> None:
         if self._base is not None:  # features may have been filled in since parsing
             self.base_config = draccus.encode(self._base, PreTrainedConfig)
-        super()._save_pretrained(save_directory)
+        # pretrained_revision is the commit this run read its start from (pinned on a hub load): where the stage came
+        # from, not a revision of the checkpoint being written, which LeRobot would pass on when it is loaded
+        revision, self.pretrained_revision = self.pretrained_revision, None
+        try:
+            super()._save_pretrained(save_directory)
+        finally:
+            self.pretrained_revision = revision
 
     def require_base(self) -> PreTrainedConfig:
         if self._base is None:

@@ -160,6 +160,10 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         With ``dataset_meta`` (``lerobot-train``) a stage starts: the checkpoint's open skill is
         continued when ``resume`` (default: ``lerobot-train --resume=true``), otherwise it is closed
         and ``config.skill`` starts. Without it (inference) the checkpoint's open skill is closed.
+
+        A hub repo is read from one commit (:func:`checkpoint.resolve_commit`): ``revision``'s now, or with
+        ``config`` (``lerobot-train --policy.path``) the one its ``config.json`` was read from. It becomes
+        ``config.pretrained_revision``, which LeRobot's processors and the stage's gradient passes read at.
         """
         hub = {
             "force_download": force_download,
@@ -168,12 +172,17 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             "local_files_only": local_files_only,
             "revision": revision,
         }
+        from_hub = not Path(str(pretrained_name_or_path)).is_dir()
+        if from_hub:
+            hub["revision"] = _hub_commit(pretrained_name_or_path, config, hub)
         if config is None:
             config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
         if not isinstance(config, OrthoSkillConfig):
             raise ValueError(f"{pretrained_name_or_path} holds a {config.type!r} policy, not an orthoskill checkpoint")
         if config.pretrained_path is None:
             config.pretrained_path = Path(str(pretrained_name_or_path))
+        if from_hub:
+            config.pretrained_revision = hub["revision"]
         files = checkpoint.locate(pretrained_name_or_path, **hub)
         saved = checkpoint.read(files)
         _match_routing_features(config, saved, pretrained_name_or_path)
@@ -478,3 +487,22 @@ def _cli_arg(name: str) -> str | None:
     from lerobot.configs import parser
 
     return parser.parse_arg(name)
+
+
+def _hub_commit(repo_id: str | Path, config: PreTrainedConfig | None, hub: dict[str, Any]) -> str | None:
+    """The commit a hub load reads every file from (:func:`checkpoint.resolve_commit`), logged once. (A checkpoint's
+    config.json never records the commit its stage started from: see ``OrthoSkillConfig._save_pretrained``.)"""
+    revision = hub["revision"]
+    commit = checkpoint.resolve_commit(
+        repo_id,
+        revision,
+        config_read=config is not None,
+        token=hub["token"],
+        cache_dir=hub["cache_dir"],
+        local_files_only=hub["local_files_only"],
+    )
+    if commit is not None and checkpoint.COMMIT_SHA.fullmatch(commit):  # (offline with nothing cached: not resolved)
+        logger.info(
+            "%s: reading config, weights, state and processors from commit %s (%s)", repo_id, commit, revision or "main"
+        )
+    return commit

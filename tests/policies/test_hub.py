@@ -39,7 +39,7 @@ from orthoskill_bench.fixtures.tiny_bases import write_skill_dataset
 #: Runs a module or code in the subprocess with huggingface_hub's one hard-coded huggingface.co call routed to the
 #: hub (``RepoCard.validate``, which LeRobot's model card runs before the push): see :mod:`hub_server`.
 ROUTED = [sys.executable, hub_server.__file__]
-pytestmark = pytest.mark.slow  # ~50 s (a training run, a pull, a second stage): the slow set, which CI runs
+pytestmark = pytest.mark.slow  # ~65 s (a training run, a pull, a second stage, the races): the slow set
 REPO_ID = "local/orthoskill-flip"
 TOKEN = "hf_local_test"
 STEPS = 4
@@ -183,6 +183,7 @@ def pushed(tmp_path_factory):
             cwd=root,
         )
         snapshot = Path(json.loads(pull.stdout.strip().splitlines()[-1])["snapshot"])
+        stage2_requests = len(hub.requests)
         # the next skill from the hub: what a second user (or machine) does with the pushed checkpoint
         stage2 = _run(
             [
@@ -199,6 +200,7 @@ def pushed(tmp_path_factory):
             _hub_env(hub, root / "hf_stage2"),
             cwd=root,
         )
+        stage2_requests = hub.requests[stage2_requests:]
         info = subprocess.run(
             [str(Path(sys.executable).with_name("orthoskill")), "info", "--json", str(snapshot)],
             capture_output=True,
@@ -216,6 +218,7 @@ def pushed(tmp_path_factory):
             "info": info,
             "local": last_checkpoint(out / "flip"),
             "stage2": stage2,
+            "stage2_requests": stage2_requests,
             "stage2_checkpoint": last_checkpoint(out / "pick"),
             "root": root,
         }
@@ -366,3 +369,230 @@ def test_the_next_skill_trains_from_the_pushed_checkpoint(pushed):
     saved = json.loads((pushed["stage2_checkpoint"] / "orthoskill_state.json").read_text())
     assert [r["name"] for r in saved["skills"]] == ["flip"] and saved["stage"]["skill"] == "pick"
     assert saved["skills"][0]["metadata"]["dataset"]["repo_id"] == "orthoskill/flip"
+
+
+#: Run in a subprocess pointed at the hub: loads from repos that get a second save pushed between two of the load's
+#: downloads (huggingface_hub's ``hf_hub_download`` wrapped to push it right after a given file), with the commit
+#: pinned and, for comparison, with the pin taken out (``checkpoint.resolve_commit`` answering the revision asked
+#: for, as the load did before it resolved one). Prints one JSON object.
+RACE = r"""
+import contextlib, json, logging, shutil, sys
+from pathlib import Path
+
+import huggingface_hub
+import lerobot.configs.policies
+import torch
+from huggingface_hub import HfApi
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+from lerobot.policies.factory import make_pre_post_processors
+from safetensors.torch import load_file, save_file
+
+from lerobot_orthoskill.state import OrthoSkillStateError
+from lerobot_policy_orthoskill import checkpoint
+from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
+
+logging.basicConfig()
+logging.getLogger("lerobot_policy_orthoskill").setLevel(logging.INFO)  # the commit each load reads
+v1, stage2, data, work = (Path(arg) for arg in sys.argv[1:5])
+v2 = work / "v2"
+api = HfApi()
+
+# v2: the same model saved again with one weight changed, beside other normalization statistics
+policy = OrthoSkillPolicy.from_pretrained(v1)
+name, weight = next((k, p) for k, p in policy.named_parameters() if k.startswith("base.") and k.endswith(".bias"))
+with torch.no_grad():
+    weight.add_(0.5)
+policy.save_pretrained(v2)
+for file in v1.glob("policy_*"):
+    if file.suffix == ".safetensors":
+        save_file({key: tensor + 1 for key, tensor in load_file(file).items()}, v2 / file.name)
+    else:
+        shutil.copy2(file, v2 / file.name)
+
+
+def weights(policy):
+    return {key: value.clone() for key, value in policy.state_dict().items()}
+
+
+def processors(path, revision=None):
+    pipelines = make_pre_post_processors(policy.config, pretrained_path=str(path), pretrained_revision=revision)
+    return {
+        f"{n}.{i}.{key}": value
+        for n, pipeline in enumerate(pipelines)
+        for i, step in enumerate(pipeline.steps)
+        for key, value in (step.state_dict() if hasattr(step, "state_dict") else {}).items()
+    }
+
+
+def which(got, refs):
+    equal = lambda ref: sorted(ref) == sorted(got) and all(torch.equal(got[k], ref[k]) for k in ref)  # noqa: E731
+    same = [tag for tag, ref in refs.items() if equal(ref)]
+    return same[0] if same else "neither"
+
+
+saves = {tag: weights(OrthoSkillPolicy.from_pretrained(path)) for tag, path in (("v1", v1), ("v2", v2))}
+saved_processors = {"v1": processors(v1), "v2": processors(v2)}
+assert which(saves["v2"], saves) == "v2" and which(saved_processors["v2"], saved_processors) == "v2"
+
+
+def new_repo(repo):
+    api.create_repo(repo)
+    return api.upload_folder(repo_id=repo, folder_path=v1, commit_message="v1").oid
+
+
+@contextlib.contextmanager
+def push_after(repo, filename):
+    # huggingface_hub's download, with v2 pushed to `repo` right after the load's first read of `filename`
+    original, pushed = huggingface_hub.hf_hub_download, []
+
+    def download(*args, **kwargs):
+        path = original(*args, **kwargs)
+        repo_id = kwargs.get("repo_id", args[0] if args else None)
+        name = kwargs.get("filename", args[1] if len(args) > 1 else None)
+        if (repo_id, name) == (repo, filename) and not pushed:
+            pushed.append(api.upload_folder(repo_id=repo, folder_path=v2, commit_message="v2").oid)
+        return path
+
+    modules = (huggingface_hub, lerobot.configs.policies)  # LeRobot's config reader imported it by name
+    for module in modules:
+        module.hf_hub_download = download
+    try:
+        yield pushed
+    finally:
+        for module in modules:
+            module.hf_hub_download = original
+
+
+@contextlib.contextmanager
+def unpinned():
+    resolve = checkpoint.resolve_commit
+    checkpoint.resolve_commit = lambda repo_id, revision=None, **kwargs: revision
+    try:
+        yield
+    finally:
+        checkpoint.resolve_commit = resolve
+
+
+out = {}
+for pin in ("pinned", "unpinned"):
+    for after in ("config.json", "model.safetensors"):
+        repo = f"local/race-{pin}-{after.split('.')[0]}"
+        row = out[repo] = {"v1": new_repo(repo)}
+        with push_after(repo, after) as pushed, contextlib.nullcontext() if pin == "pinned" else unpinned():
+            try:
+                loaded = OrthoSkillPolicy.from_pretrained(repo)
+            except OrthoSkillStateError as err:
+                loaded, row["error"] = None, str(err)
+        row["v2"], row["main"] = (pushed or [None])[0], api.model_info(repo).sha
+        if loaded is not None:
+            row["revision"] = loaded.config.pretrained_revision
+            row["weights"] = which(weights(loaded), saves)
+            row["processors"] = which(processors(repo, loaded.config.pretrained_revision), saved_processors)
+
+# lerobot-train's order: its parser reads config.json, a push lands, then make_policy starts the stage
+repo = "local/race-stage"
+row = out[repo] = {"v1": new_repo(repo)}
+config = PreTrainedConfig.from_pretrained(repo, cli_overrides=["--skill=pick"])
+config.pretrained_path = Path(repo)
+row["v2"] = api.upload_folder(repo_id=repo, folder_path=v2, commit_message="v2").oid
+meta = LeRobotDatasetMetadata("orthoskill/pick", root=data / "pick")
+staged = OrthoSkillPolicy.from_pretrained(repo, config=config, dataset_meta=meta, revision=config.pretrained_revision)
+row["revision"], row["skill"] = config.pretrained_revision, staged._stage.skill
+row["weight"] = which({name: staged.state_dict()[name]}, {tag: {name: save[name]} for tag, save in saves.items()})
+row["processors"] = which(processors(repo, config.pretrained_revision), saved_processors)  # as lerobot_train.py
+
+print(json.dumps(out))
+"""
+
+
+@pytest.fixture(scope="module")
+def raced(pushed):
+    hub, root = pushed["hub"], pushed["root"]
+    (root / "race").mkdir()
+    start = len(hub.requests)
+    result = _run(
+        [
+            *ROUTED,
+            "-c",
+            RACE,
+            str(pushed["local"]),
+            str(pushed["stage2_checkpoint"]),
+            str(root / "data"),
+            str(root / "race"),
+        ],
+        _hub_env(hub, root / "hf_race"),
+        cwd=root,
+    )
+    return {
+        "out": json.loads(result.stdout.strip().splitlines()[-1]),
+        "requests": hub.requests[start:],
+        "stderr": result.stderr,
+    }
+
+
+def _reads(requests: list[tuple[str, str]], repo_id: str) -> list[tuple[str, str]]:
+    """``(revision, file)`` of every download request for ``repo_id``, in order."""
+    prefix = f"/{repo_id}/resolve/"
+    return [
+        tuple(path.removeprefix(prefix).split("/", 1))
+        for method, path in requests
+        if method in ("GET", "HEAD") and path.startswith(prefix)
+    ]
+
+
+@pytest.mark.parametrize("after", ["config", "model"])
+def test_a_push_between_two_reads_leaves_the_load_on_one_commit(raced, after):
+    """``from_pretrained(<repo id>)`` resolves the commit first: v2, pushed right after the load's first read (of
+    ``config.json``, or of ``model.safetensors``), changes nothing it reads, nor the processors read at that commit."""
+    repo = f"local/race-pinned-{after}"
+    row = raced["out"][repo]
+    assert row["v2"] is not None and row["main"] == row["v2"] != row["v1"]  # the push landed during the load
+    assert "error" not in row, row["error"]
+    assert row["revision"] == row["v1"]
+    assert row["weights"] == "v1" and row["processors"] == "v1"
+    reads = _reads(raced["requests"], repo)
+    assert {revision for revision, _ in reads} == {row["v1"]}, reads
+    assert set(CHECKPOINT_FILES) - {"README.md"} <= {file for _, file in reads}
+    assert f"{repo}: reading config, weights, state and processors from commit {row['v1']} (main)" in raced["stderr"]
+
+
+def test_without_the_pin_the_same_race_mixes_two_saves(raced):
+    """The same races with ``resolve_commit`` taken out (every file at ``main``, as before): a push after
+    ``config.json`` silently hands the v1 config v2's weights, state and processors; one after
+    ``model.safetensors`` is refused, the state being of another save than the weights."""
+    row = raced["out"]["local/race-unpinned-config"]
+    assert row["main"] == row["v2"] and row["revision"] is None
+    assert row["weights"] == "v2" and row["processors"] == "v2"
+    reads = _reads(raced["requests"], "local/race-unpinned-config")
+    assert {revision for revision, _ in reads} == {"main"} and reads[0][1] == "config.json"
+    row = raced["out"]["local/race-unpinned-model"]
+    assert row["main"] == row["v2"]
+    assert "model.safetensors is from another save" in row["error"], row["error"]
+
+
+def test_the_stage_start_reads_the_commit_its_config_was_read_from(raced):
+    """lerobot-train's order: its parser reads ``config.json`` (at ``main``), a push lands, then ``make_policy``
+    starts the stage: the weights, the stage's gradient-pass pipeline and LeRobot's processors come from the commit
+    the config came from (the hub cache's snapshot of it), which ``config.pretrained_revision`` now names."""
+    row = raced["out"]["local/race-stage"]
+    assert row["revision"] == row["v1"] != row["v2"] and row["skill"] == "pick"
+    assert row["weight"] == "v1" and row["processors"] == "v1"
+    reads = _reads(raced["requests"], "local/race-stage")
+    assert {read for read in reads if read[0] != row["v1"]} == {("main", "config.json")}, reads
+    assert {"model.safetensors", "orthoskill_state.json", "policy_preprocessor.json"} <= {f for _, f in reads}
+
+
+def test_the_next_skill_reads_one_commit(pushed):
+    """The real ``lerobot-train --policy.path=<repo id>``: every file after the parser's ``config.json`` is read at
+    the commit that config came from; the stage's checkpoint does not carry that pin (loaded later, LeRobot would
+    pass it on as the revision to read the new checkpoint at)."""
+    head = pushed["hub"].repos[f"model:{REPO_ID}"].refs["main"]
+    reads = _reads(pushed["stage2_requests"], REPO_ID)
+    assert {read for read in reads if read[0] != head} == {("main", "config.json")}, reads
+    assert {"model.safetensors", "orthoskill_state.json", "policy_preprocessor.json", "policy_postprocessor.json"} <= {
+        file for revision, file in reads if revision == head
+    }
+    assert pushed["stage2"].stderr.count(f"{REPO_ID}: reading config, weights, state and processors from commit") == 1
+    saved = json.loads((pushed["stage2_checkpoint"] / "config.json").read_text())
+    assert saved["pretrained_revision"] is None
