@@ -16,7 +16,9 @@ Put :class:`EmbodimentNormalizerStep` after the base's normalizer (left at IDENT
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -89,6 +91,31 @@ def embodiment_stats(state_dim: int, action_dim: int = ACTION_DIM) -> dict[str, 
     return {"observation.state": stack(proprio), "action": stack(action)}
 
 
+#: The packaged statistics files, one per layout (state dim, action dim): LeRobot's stats layout, for
+#: ``lerobot-train --policy.stats_file=...`` (a first stage that plans the scaling of every skill to come).
+STATS_FOLDER = Path(__file__).with_name("assets") / "stats"
+LAYOUTS = ((STATE_DIM, ACTION_DIM), (STATE_DIM + ENV_STATE_DIM, ACTION_DIM), (STATE_DIM, JOINT_ACTION_DIM))
+
+
+def embodiment_stats_file(state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM) -> Path:
+    """The packaged JSON of :func:`embodiment_stats` for this layout (``{"observation.state": {"mean", "std"},
+    "action": {...}}``, as a dataset's ``meta/stats.json``): pass it as ``--policy.stats_file`` to normalize every
+    skill of the bundled robot with the embodiment's constants, whichever skill comes first."""
+    if (state_dim, action_dim) not in LAYOUTS:
+        embodiment_stats(state_dim, action_dim)  # the error that names the layouts
+        raise ValueError(f"no packaged statistics for state {state_dim} / action {action_dim}: one of {LAYOUTS}")
+    return STATS_FOLDER / f"xarm7_hand_state{state_dim}_action{action_dim}.json"
+
+
+def stats_file_text(state_dim: int, action_dim: int) -> str:
+    """What :func:`embodiment_stats_file` holds (``python -m lerobot_orthoskill_envs.normalization`` rewrites
+    the files from it)."""
+    stats = embodiment_stats(state_dim, action_dim)
+    # 7 digits: the float32 constants as written above (0.9, not 0.8999999761581421)
+    rounded = {k: {n: [float(f"{x:.7g}") for x in v] for n, v in sub.items()} for k, sub in stats.items()}
+    return json.dumps(rounded, indent=2) + "\n"
+
+
 if ProcessorStepRegistry is not None:
     _MEAN_STD = {FeatureType.STATE: NormalizationMode.MEAN_STD, FeatureType.ACTION: NormalizationMode.MEAN_STD}
 
@@ -131,3 +158,10 @@ if ProcessorStepRegistry is not None:
         preprocessor.steps.insert(pre_names.index("NormalizerProcessorStep") + 1, normalizer)
         postprocessor.steps.insert(post_names.index("UnnormalizerProcessorStep"), unnormalizer)
         return preprocessor, postprocessor
+
+
+if __name__ == "__main__":  # rewrite the packaged statistics files
+    STATS_FOLDER.mkdir(exist_ok=True)
+    for layout in LAYOUTS:
+        embodiment_stats_file(*layout).write_text(stats_file_text(*layout))
+        print(embodiment_stats_file(*layout))

@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from safetensors import safe_open
+from safetensors.numpy import load_file
 
 from lerobot_orthoskill.state import (
     STATE_JSON,
@@ -32,6 +33,7 @@ from lerobot_orthoskill.state import (
 )
 
 from . import checkpoint as checkpoint_format
+from . import dataset_stats
 from .checkpoint import MODEL_FILE, STAGING_PREFIX
 
 
@@ -56,6 +58,31 @@ def _base_and_processors(checkpoint: Path) -> tuple[dict, dict[str, list[str] | 
         steps = json.loads(file.read_text()).get("steps", []) if file.is_file() else None
         processors[name] = None if steps is None else [s.get("registry_name") or s.get("class") for s in steps]
     return base, processors
+
+
+def _normalization(checkpoint: Path, records: list[dict]) -> dict:
+    """The statistics the checkpoint's preprocessor normalizes with (per feature: mode, size, the ranges of mean and
+    std, the dimensions held still) and where they came from (the last skill's record)."""
+    record = next((r["metadata"]["normalization"] for r in reversed(records) if "normalization" in r["metadata"]), None)
+    features: dict[str, dict] = {}
+    file = checkpoint / PROCESSOR_FILES[0]
+    steps = json.loads(file.read_text()).get("steps", []) if file.is_file() else []
+    step = next((s for s in steps if s.get("registry_name") == "normalizer_processor" and s.get("state_file")), None)
+    if step is not None and (checkpoint / step["state_file"]).is_file():
+        stats: dict[str, dict] = {}
+        for flat, tensor in load_file(checkpoint / step["state_file"]).items():
+            key, name = flat.rsplit(".", 1)
+            stats.setdefault(key, {})[name] = tensor
+        norm_map = step["config"].get("norm_map", {})
+        modes = {
+            key: norm_map.get(feature["type"], "IDENTITY")
+            for key, feature in step["config"].get("features", {}).items()
+        }
+        normalized = [key for key, mode in modes.items() if mode != "IDENTITY" and key in stats]
+        for key, row in dataset_stats.summary(stats, normalized).items():
+            features[key] = {"mode": modes[key], **row}
+    source = dataset_stats.origin_text(record) if record or features else None
+    return {"from": source, "record": record, "features": features}
 
 
 def checkpoint_summary(checkpoint: str | Path) -> dict:
@@ -105,6 +132,7 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
         "checkpoint": str(checkpoint),
         "base": base,
         "processors": processors,
+        "normalization": _normalization(checkpoint, skills),
         "skills": skills,
         "open_stage": saved.stage["skill"] if saved.stage else None,
         "expert_bank": {
@@ -185,6 +213,17 @@ def _print_info(summary: dict) -> None:
             f"{name}: "
             + ("MISSING: LeRobot cannot rebuild this checkpoint's processors" if steps is None else ", ".join(steps))
         )
+    normalization = summary["normalization"]
+    if normalization["features"]:
+        print(f"normalization statistics: from {normalization['from']}")
+        for key, row in normalization["features"].items():
+            still = f"; held still (std ~0): dims {row['held_still']}" if row["held_still"] else ""
+            print(
+                f"  {key} ({row['dims']} dims, {row['mode']}): mean {row['mean'][0]:.4g} … {row['mean'][1]:.4g}, "
+                f"std {row['std'][0]:.4g} … {row['std'][1]:.4g}{still}"
+            )
+    else:
+        print("normalization statistics: none (the base normalizes no state or action with dataset statistics)")
     print(f"skills ({len(summary['skills'])}):")
     for record in summary["skills"]:
         data = record.get("metadata", {}).get("dataset") or {}

@@ -38,6 +38,14 @@ class NormalizationStats(StrEnum):
     DATASET = "dataset"  # this stage's dataset's, as lerobot-train does for any policy: earlier skills are rescaled
 
 
+class StatsCheck(StrEnum):
+    """``--policy.stats_check``: what a stage does when its dataset does not fit the statistics it normalizes with."""
+
+    REFUSE = "refuse"  # stop before training, naming the dimensions (mild mismatches only warn)
+    WARN = "warn"  # warn with the same numbers and train anyway
+    SKIP = "skip"  # (not "off": draccus reads an unquoted off as YAML false)
+
+
 class DecoderMode(StrEnum):
     """``--policy.decoder``: one expert and routing basis per skill (the method), or the base decoder untouched."""
 
@@ -151,6 +159,24 @@ class OrthoSkillConfig(PreTrainedConfig):
     # orthoskill checkpoint keeps the checkpoint's statistics ("checkpoint"), or takes its own dataset's ("dataset",
     # lerobot-train's behaviour for other policies, which rescales every earlier skill's inputs and actions).
     normalization_stats: NormalizationStats = NormalizationStats.CHECKPOINT
+    # Plan the scaling once, at the first stage, for every skill to come (later stages keep it): statistics in
+    # LeRobot's layout ({"action": {"mean": [...], "std": [...], ...}}, e.g. a dataset's meta/stats.json or the
+    # bundled robot's lerobot_orthoskill_envs.normalization.embodiment_stats_file()), or several datasets' together
+    # (local dataset folders or hub ids; this stage's dataset is always included).
+    stats_file: str | None = None
+    stats_datasets: list[str] | None = None
+    # Before a stage trains, its dataset's statistics are compared with the ones it normalizes with (kept from the
+    # checkpoint, or planned), per dimension: a dimension the kept statistics hold still (std ~0) that varies here,
+    # or values more than stats_refuse_std kept stds outside the kept range, are refused; more than stats_warn_std
+    # warns. "warn" trains anyway, "skip" skips the check (README: "Normalization across skills").
+    stats_check: StatsCheck = StatsCheck.REFUSE
+    stats_refuse_std: float = 10.0
+    stats_warn_std: float = 2.0
+    # Divergence guard: the stage stops (no checkpoint saved) when the training loss turns NaN/inf, or when the
+    # median of its last divergence_window losses passes divergence_factor × the first step's loss (the loss of the
+    # weights the stage started from). 0 turns it off.
+    divergence_factor: float = 10.0
+    divergence_window: int = 20
     # What the post-skill pass grows each layer's basis M from: "gradient" (the paper, G_k) or "activation" (the
     # layer's inputs, GPM-style: every direction the skill's inputs take, so more of the input space is used).
     # None: the base's built-in choice (gradient; activation on pi0.5), written into the checkpoint's config.
@@ -183,6 +209,20 @@ class OrthoSkillConfig(PreTrainedConfig):
         # pass plain strings, which become the enum members here).
         self.decoder = choice(DecoderMode, self.decoder, "--policy.decoder")
         self.normalization_stats = choice(NormalizationStats, self.normalization_stats, "--policy.normalization_stats")
+        self.stats_check = choice(StatsCheck, self.stats_check, "--policy.stats_check")
+        if not 0 < self.stats_warn_std <= self.stats_refuse_std:
+            raise ValueError(
+                f"--policy.stats_warn_std ({self.stats_warn_std}) must be positive and at most "
+                f"--policy.stats_refuse_std ({self.stats_refuse_std})"
+            )
+        if self.stats_file is not None and self.stats_datasets:
+            raise ValueError("pass --policy.stats_file or --policy.stats_datasets, not both")
+        if self.divergence_factor < 0 or (self.divergence_factor and self.divergence_factor <= 1):
+            raise ValueError(
+                f"--policy.divergence_factor must be > 1 (or 0 to turn the guard off), got {self.divergence_factor}"
+            )
+        if self.divergence_window < 1:
+            raise ValueError(f"--policy.divergence_window must be ≥ 1, got {self.divergence_window}")
         self.lora_init_svd = choice(LoraInitSvd, self.lora_init_svd, "--policy.lora_init_svd")
         if self.basis_source is not None:
             self.basis_source = choice(BasisSource, self.basis_source, "--policy.basis_source")

@@ -51,11 +51,12 @@ from . import checkpoint
 from .configuration_orthoskill import DecoderMode, OrthoSkillConfig, Routing
 from .role_maps import default_basis_source, resolve_roles
 from .stage import (
+    DivergenceGuard,
     GradientPassData,
     check_dataset_fits,
     dataset_identity,
-    keep_checkpoint_statistics,
     require_non_empty,
+    settle_statistics,
 )
 
 logger = logging.getLogger(__name__)
@@ -77,6 +78,9 @@ class StageProgress:
     first_step_at: float | None = None
     last_step_at: float | None = None
     post_passes: int = 0
+    # what the stage normalizes with and where it came from (stage.settle_statistics), kept in the skill's record
+    normalization: dict[str, Any] | None = None
+    guard: DivergenceGuard | None = None
 
     def add_time(self, key: str, seconds: float) -> None:
         self.timing[key] = self.timing.get(key, 0.0) + seconds
@@ -308,9 +312,13 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                     "--policy.path=<checkpoint> (without --resume)"
                 )
             self.adapter.restore(saved, keep_stage_open=True)
-            # LeRobot's resume keeps the checkpoint's processors; the gradient passes read the same statistics.
-            self._keep_statistics(dataset_meta)
+            # LeRobot's resume keeps the checkpoint's processors; the gradient passes read the same statistics,
+            # and the stage's record of where they came from is the one it started with.
+            own = open_stage.consolidation.record.metadata.get("normalization")
+            self._settle_statistics(dataset_meta, saved)
             self._stage = StageProgress(skill, GradientPassData(config, dataset_meta), steps=open_stage.steps)
+            self._stage.normalization = own
+            self._stage.guard = DivergenceGuard.of(config, skill)
             logger.info("resuming skill %r at stage step %d (A kept, no pre-skill pass)", skill, self._stage.steps)
             return
         if skill in learned and not config.overwrite_skill:
@@ -319,24 +327,43 @@ class OrthoSkillPolicy(PreTrainedPolicy):
                 f"--policy.skill for this dataset, continue that skill's run with --resume=true, or pass "
                 "--policy.overwrite_skill=true to learn it again as a new expert"
             )
-        if saved is not None:
-            self._keep_statistics(dataset_meta)
+        normalization = self._settle_statistics(dataset_meta, saved)
         data = GradientPassData(config, dataset_meta)
         if saved is not None:
             self.adapter.restore(saved, keep_stage_open=False)
         if skill in learned:
             self._retire_skill(skill)
         self._begin_skill(skill, data)
+        self._stage.normalization = normalization
 
-    def _keep_statistics(self, dataset_meta: Any) -> None:
-        kept = keep_checkpoint_statistics(self.config, dataset_meta)
-        if kept:
+    def _settle_statistics(self, dataset_meta: Any, saved: AdapterSnapshot | None) -> dict[str, Any]:
+        """What the stage normalizes with, checked against its dataset before anything trains (see
+        :func:`.stage.settle_statistics`); planned statistics are the first stage's alone, so the flags that plan
+        them are not carried into its checkpoints' config."""
+        kept_origin = None
+        if saved is not None:
+            records = [r.metadata for r in saved.skills] + (
+                [saved.stage.consolidation.record.metadata] if saved.stage else []
+            )
+            kept_origin = next((m["normalization"] for m in reversed(records) if "normalization" in m), None)
+        record = settle_statistics(
+            self.config, dataset_meta, from_checkpoint=saved is not None, kept_origin=kept_origin
+        )
+        self.config.stats_file, self.config.stats_datasets = None, None
+        if record["source"] == "checkpoint":
             logger.info(
                 "keeping the checkpoint's normalization statistics for %s (not %s's): every skill keeps the scaling "
                 "it was trained with (--policy.normalization_stats=dataset to use this dataset's)",
-                kept,
+                record["features"],
                 dataset_meta.repo_id,
             )
+        elif record["source"] in ("stats_file", "stats_datasets"):
+            logger.info(
+                "normalizing %s with planned statistics (%s): every later stage keeps them",
+                record["features"],
+                record.get("path") or record.get("datasets"),
+            )
+        return record
 
     def _begin_skill(self, skill: str, data: GradientPassData) -> None:
         logger.info("skill %r: pre-skill gradient pass over %s", skill, data.meta.repo_id)
@@ -347,7 +374,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         device = next(self.base.parameters()).device
         self.adapter.begin_skill(skill, lora_inits={k: v.to(device) for k, v in inits.items()})
         self.adapter.decoder.to(device)
-        self._stage = StageProgress(skill, data)
+        self._stage = StageProgress(skill, data, guard=DivergenceGuard.of(self.config, skill))
         self._stage.add_time("pre_gradient_pass", passed - started)
         self._stage.add_time("pre_svd", time.perf_counter() - passed)
         self._consolidation = None
@@ -395,6 +422,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         gradients = self._gradient_pass("post", self._stage.data, shard=False)
         passed = time.perf_counter()
         metadata = {"dataset": dataset_identity(self._stage.data.meta), "steps": self._stage.steps}
+        if self._stage.normalization is not None:
+            metadata["normalization"] = self._stage.normalization
         result = self.adapter.consolidate(gradients, metadata)
         # every save consolidates (a stage saving N times pays N post-skill passes): the totals say so
         self._stage.add_time("post_gradient_pass", passed - started)
@@ -416,11 +445,13 @@ class OrthoSkillPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------ LeRobot policy API
     def update(self) -> None:
-        """Called by lerobot-train after every optimizer step."""
+        """Called by lerobot-train after every optimizer step (and before the step's save)."""
         self._version += 1
         if self._stage is not None:
             self._stage.steps += 1
             self._stage.last_step_at = time.perf_counter()
+            if self._stage.guard is not None:  # a step that made the weights NaN/inf is stopped before its save
+                self._stage.guard.check_parameters(self.get_optim_params(), self._stage.steps)
 
     def reset(self) -> None:
         self.base.reset()
@@ -448,7 +479,10 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         if self.training and self._stage is not None and self._stage.first_step_at is None:
             self._stage.first_step_at = time.perf_counter()
         with self._routed(batch):
-            return self.base.forward(batch)
+            loss, output = self.base.forward(batch)
+        if self.training and self._stage is not None and self._stage.guard is not None:
+            self._stage.guard.observe(loss, self._stage.steps + 1)  # before backward: a diverged step never applies
+        return loss, output
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:

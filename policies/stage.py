@@ -21,10 +21,14 @@ was measured on, starting the workers cost more than they saved (benchmarks/perf
 
 from __future__ import annotations
 
+import copy
+import math
 import warnings
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from statistics import median
 from typing import Any
 
 import torch
@@ -36,7 +40,8 @@ from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot_orthoskill import distributed
 from lerobot_orthoskill.gradients import gradient_batches
 
-from .configuration_orthoskill import NormalizationStats, OrthoSkillConfig
+from . import dataset_stats
+from .configuration_orthoskill import NormalizationStats, OrthoSkillConfig, StatsCheck
 from .processor_orthoskill import make_training_preprocessor
 
 
@@ -118,38 +123,182 @@ def checkpoint_statistics(pretrained_path: str | Path, revision: str | None = No
     return stats
 
 
-def keep_checkpoint_statistics(config: OrthoSkillConfig, meta: Any) -> list[str]:
-    """A later stage of a base that normalizes with dataset statistics: give the stage the checkpoint's.
+class DatasetStatisticsError(ValueError):
+    """A stage's dataset does not fit the statistics the stage normalizes with (raised before anything trains)."""
+
+
+def _checked_features(config: OrthoSkillConfig, meta: Any) -> list[str]:
+    """The state and action features a NaN/inf in the dataset's statistics breaks, whatever their normalization."""
+    features = dataset_to_policy_features(meta.features)
+    wanted = (FeatureType.STATE, FeatureType.ACTION, FeatureType.ENV)
+    return sorted(set(normalized_features(config)) | {k for k, f in features.items() if f.type in wanted})
+
+
+def _planned_statistics(config: OrthoSkillConfig, meta: Any) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """The statistics ``--policy.stats_file`` / ``--policy.stats_datasets`` plan, and where they came from."""
+    if config.stats_file is not None:
+        origin = {"source": "stats_file", "path": str(config.stats_file)}
+        return dataset_stats.load_stats_file(config.stats_file), origin
+    planned, roots = dataset_stats.stats_of_datasets(config.stats_datasets, normalized_features(config), current=meta)
+    return planned, {"source": "stats_datasets", "datasets": roots}
+
+
+def _first_dataset(origin: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The record of the first stage's own dataset statistics behind ``origin`` (None: planned, or unknown)."""
+    return origin if origin and origin.get("source") == "dataset" else None
+
+
+def _report(
+    config: OrthoSkillConfig,
+    meta: Any,
+    found: list[dataset_stats.Mismatch],
+    against: str | None,
+    later_stage: bool,
+    origin: dict[str, Any] | None = None,
+) -> list[str]:
+    """Raise on refused mismatches (``stats_check=refuse``), warn on the rest; the lines, for the skill's record."""
+    if not found or config.stats_check is StatsCheck.SKIP:
+        return []
+    lines = [m.describe(config.stats_refuse_std if m.refused else config.stats_warn_std) for m in found]
+    refused = [line for m, line in zip(found, lines, strict=True) if m.refused]
+    head = f"dataset {meta.repo_id!r} (root {meta.root}) " + (
+        "cannot be normalized" if against is None else f"does not fit the normalization statistics of {against}"
+    )
+    if refused and config.stats_check is StatsCheck.REFUSE:
+        non_finite = any(m.kind == "not_finite" for m in found if m.refused)
+        ways = []
+        if non_finite:
+            ways.append("fix the recording: the dataset's values must be finite (recompute meta/stats.json after)")
+        if later_stage:
+            first = (origin or {}).get("root") or "<the first skill's dataset>"
+            ways += [
+                f"plan the scaling at the first skill: train it again with --policy.stats_datasets='[{first}, "
+                f"{meta.root}, ...]' (every skill you plan to teach) or --policy.stats_file=<stats.json> (for "
+                "the bundled robot: lerobot_orthoskill_envs.normalization.embodiment_stats_file()), then teach this "
+                "skill from that checkpoint",
+                "--policy.normalization_stats=dataset: normalize with this dataset's statistics (every earlier skill "
+                "then sees rescaled states and actions, and degrades)",
+            ]
+        elif not non_finite:
+            ways.append("plan statistics that cover this dataset (--policy.stats_file / --policy.stats_datasets)")
+        ways.append("--policy.stats_check=warn: train anyway, with the values above")
+        raise DatasetStatisticsError(
+            head
+            + ":\n  - "
+            + "\n  - ".join(refused)
+            + "\nWays out:\n  * "
+            + "\n  * ".join(ways)
+            + "\nNothing was trained or written."
+        )
+    warnings.warn(head + ": " + "; ".join(lines), stacklevel=3)
+    return lines
+
+
+def settle_statistics(
+    config: OrthoSkillConfig, meta: Any, *, from_checkpoint: bool, kept_origin: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Fix the statistics the stage normalizes with and check its dataset against them, before anything trains.
 
     ``lerobot-train`` hands ``make_policy`` the dataset's metadata and then builds the stage's processors from
-    ``dataset.meta.stats`` (the same object), replacing the checkpoint's statistics with this dataset's: every earlier
-    skill would then see its state and actions scaled differently than it was trained with. With
-    ``normalization_stats=checkpoint`` the normalized features' entries of ``meta.stats`` become the checkpoint's, so
-    the stage's processors, its gradient passes and its checkpoint keep one scaling for all skills. Returns the
-    features changed (none for an IDENTITY base)."""
+    ``dataset.meta.stats`` (the same object), so replacing the normalized features' entries there sets what the
+    stage's processors, its gradient passes and its checkpoint normalize with:
+
+    * a later stage (``from_checkpoint``) with ``normalization_stats=checkpoint`` keeps the checkpoint's, so every
+      earlier skill keeps the scaling it was trained with (``kept_origin``: where the checkpoint's came from);
+    * a first stage with ``stats_file`` / ``stats_datasets`` takes the planned ones, which every later stage keeps;
+    * otherwise the dataset's own, as ``lerobot-train`` does for any policy.
+
+    The dataset's statistics are compared with those first (:func:`dataset_stats.compare`). Returns the record of the
+    stage's normalization (kept in the skill's metadata, shown by ``orthoskill info``).
+    """
     features = normalized_features(config)
+    planned = config.stats_file is not None or bool(config.stats_datasets)
+    check = config.stats_check is not StatsCheck.SKIP
+
+    def mismatches(target: dict | None, keys: list[str]) -> list[dataset_stats.Mismatch]:
+        if not check:
+            return []
+        limits = {"refuse_std": config.stats_refuse_std, "warn_std": config.stats_warn_std}
+        return dataset_stats.compare(target, meta.stats or {}, keys, **limits)
+
+    # NaN/inf in the features not normalized with the kept statistics (all of them, until those are known)
+    found = mismatches(None, [k for k in _checked_features(config, meta) if k not in features])
     if not features:
-        return []
-    if config.normalization_stats is NormalizationStats.DATASET:
+        if planned:
+            warnings.warn(
+                f"the {config.base.type} base normalizes no state or action with dataset statistics: "
+                "--policy.stats_file / --policy.stats_datasets are not used",
+                stacklevel=3,
+            )
+        _report(config, meta, found + mismatches(None, features), None, from_checkpoint)
+        return {"source": "none", "features": []}
+    if from_checkpoint and planned:
+        raise ValueError(
+            "--policy.stats_file / --policy.stats_datasets plan the statistics at the first skill; this stage starts "
+            f"from the checkpoint {config.pretrained_path}, whose statistics every earlier skill was trained with. "
+            "Drop the flag (the checkpoint's are kept), or pass --policy.normalization_stats=dataset to replace them"
+        )
+    if from_checkpoint and config.normalization_stats is NormalizationStats.DATASET:
         warnings.warn(
             f"the {config.base.type} base normalizes {features} with dataset statistics, and "
             "--policy.normalization_stats=dataset replaces the checkpoint's statistics with this dataset's: earlier "
             "skills then see differently scaled inputs/actions. The default (checkpoint) keeps one set for all skills",
             stacklevel=3,
         )
-        return []
-    saved = checkpoint_statistics(config.pretrained_path, getattr(config, "pretrained_revision", None))
-    missing = [key for key in features if key not in saved]
-    if missing:
-        raise ValueError(
-            f"{config.pretrained_path} holds no normalization statistics for {missing} in its policy_preprocessor: "
-            "it cannot keep them for this stage. Pass --policy.normalization_stats=dataset to use this dataset's"
+        _report(config, meta, found + mismatches(None, features), None, True)
+        replaced = {"source": "dataset", "dataset": meta.repo_id, "root": str(meta.root), "replaced_checkpoint": True}
+        return {**replaced, "features": features}
+    if from_checkpoint:
+        target = checkpoint_statistics(config.pretrained_path, getattr(config, "pretrained_revision", None))
+        missing = [key for key in features if key not in target]
+        if missing:
+            raise ValueError(
+                f"{config.pretrained_path} holds no normalization statistics for {missing} in its "
+                "policy_preprocessor: it cannot keep them for this stage. Pass --policy.normalization_stats=dataset "
+                "to use this dataset's"
+            )
+        while kept_origin and kept_origin.get("source") == "checkpoint":  # the plan behind a chain of kept stages
+            kept_origin = kept_origin.get("origin")
+        if kept_origin:
+            kept_origin = {k: v for k, v in kept_origin.items() if k != "warnings"}
+        record = {"source": "checkpoint", "origin": kept_origin, "features": features}
+        against = f"the checkpoint {config.pretrained_path} (from {dataset_stats.origin_text(kept_origin)})"
+    elif planned:
+        target, record = _planned_statistics(config, meta)
+        modes = config.normalization_mapping
+        inputs = {**dict(config.input_features or {}), **dict(config.output_features or {})}
+        dataset_stats.check_covers(
+            target,
+            {key: inputs[key] for key in features},
+            {key: modes[inputs[key].type.value].value for key in features},
+            f"--policy.{record['source']}",
         )
+        record["features"] = features
+        against = dataset_stats.origin_text(record)
+    else:
+        _report(config, meta, found + mismatches(None, features), None, False)
+        return {"source": "dataset", "dataset": meta.repo_id, "root": str(meta.root), "features": features}
+    found += mismatches(target, features)
+    origin = record.get("origin") if from_checkpoint else None
+    record["warnings"] = _report(config, meta, found, against, from_checkpoint, _first_dataset(origin))
     if meta.stats is None:
         meta.stats = {}
     for key in features:
-        meta.stats[key] = saved[key]
-    return features
+        meta.stats[key] = dict(target[key])
+    return record
+
+
+def keep_checkpoint_statistics(config: OrthoSkillConfig, meta: Any) -> list[str]:
+    """``meta.stats`` normalized as a stage started from ``config.pretrained_path`` normalizes them (its kept
+    statistics, unchecked): the features replaced. For evaluation code that reads a later skill's data
+    the way the checkpoint's policy was trained on it."""
+    if not normalized_features(config) or config.normalization_stats is NormalizationStats.DATASET:
+        return []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        lenient = copy.copy(config)
+        lenient.stats_check, lenient.stats_file, lenient.stats_datasets = StatsCheck.SKIP, None, None
+        return settle_statistics(lenient, meta, from_checkpoint=True)["features"]
 
 
 @dataclass
@@ -267,3 +416,65 @@ class _Batches:
             batch = self.data.preprocessor(batch)
             torch.manual_seed(self.data.config.grad_seed + number)
             yield batch
+
+
+class StageDivergedError(RuntimeError):
+    """A stage's training diverged: it stops before the diverged step's update and save."""
+
+
+@dataclass
+class DivergenceGuard:
+    """Stops a stage whose training diverges, before the diverged step reaches its weights or a checkpoint.
+
+    ``observe`` sees each training loss before its backward pass. A NaN/inf loss stops the stage at once. So does a
+    median of the last ``window`` losses (from 3 on) above ``factor`` × the first step's loss: the loss of the weights
+    the stage started from, before any update (a median, so that one hard batch does not stop a healthy run).
+    ``check_parameters`` runs after each optimizer step (``policy.update``, before ``lerobot-train`` saves): a step
+    that left a trainable weight NaN/inf stops the stage too. Raising there ends ``lerobot-train`` with the error;
+    the checkpoint the stage started from and those it saved earlier are untouched.
+    """
+
+    skill: str
+    factor: float
+    window: int
+    lr: float
+    level: float | None = None
+    _recent: deque[float] = field(default_factory=deque, repr=False)
+
+    @classmethod
+    def of(cls, config: OrthoSkillConfig, skill: str) -> DivergenceGuard | None:
+        if not config.divergence_factor:
+            return None
+        return cls(skill, config.divergence_factor, config.divergence_window, config.optimizer_lr)
+
+    def _stop(self, step: int, what: str) -> None:
+        raise StageDivergedError(
+            f"skill {self.skill!r} diverged at step {step} of this run: {what}. The stage stopped before this "
+            "step's update was saved: no checkpoint was written from here, and the checkpoint the stage started "
+            "from (and any this run saved earlier) is intact. Lower the learning rate (--policy.optimizer_lr, now "
+            f"{self.lr:g}, or --optimizer.lr) or --policy.optimizer_grad_clip_norm, check the dataset for NaN/inf "
+            "values and its normalization (orthoskill info shows a checkpoint's), or set --policy.divergence_factor "
+            "(0 turns this guard off)"
+        )
+
+    def observe(self, loss: torch.Tensor | float, step: int) -> None:
+        value = float(loss.detach().float().mean()) if torch.is_tensor(loss) else float(loss)
+        if not math.isfinite(value):
+            self._stop(step, f"the training loss is {value}")
+        if self.level is None:
+            self.level = value
+        self._recent.append(value)
+        if len(self._recent) > self.window:
+            self._recent.popleft()
+        if len(self._recent) >= min(3, self.window):
+            recent = median(self._recent)
+            if recent > self.factor * self.level:
+                self._stop(
+                    step,
+                    f"the median of its last {len(self._recent)} training losses is {recent:.4g}, "
+                    f"{recent / self.level:.3g}× the first step's ({self.level:.4g}; the limit is {self.factor:g}×)",
+                )
+
+    def check_parameters(self, parameters: list[torch.Tensor], step: int) -> None:
+        if parameters and not bool(torch.stack([p.detach().abs().amax().float() for p in parameters]).isfinite().all()):
+            self._stop(step, "the optimizer step left trainable weights NaN/inf")

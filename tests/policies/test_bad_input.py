@@ -124,9 +124,16 @@ def test_empty_dataset_is_refused(world):
 
 
 def test_non_finite_data_is_refused_before_anything_trains(world):
-    with pytest.raises(ValueError, match=r"pre-skill gradient pass over 'orthoskill/nan'.*NaN/inf"):
+    # the dataset's statistics show it first (every base, every stage); with that check skipped, the gradient pass
+    refused = r"dataset 'orthoskill/nan' .* cannot be normalized:\n  - action dims 0-\d+ hold NaN or inf"
+    with pytest.raises(ValueError, match=refused):
         OrthoSkillPolicy(
             OrthoSkillConfig(base_path=str(world["base"]), skill="x", **FAST), dataset_meta=meta(world["root"], "nan")
+        )
+    with pytest.raises(ValueError, match=r"pre-skill gradient pass over 'orthoskill/nan'.*NaN/inf"):
+        OrthoSkillPolicy(
+            OrthoSkillConfig(base_path=str(world["base"]), skill="x", stats_check="skip", **FAST),
+            dataset_meta=meta(world["root"], "nan"),
         )
 
 
