@@ -8,12 +8,14 @@ open), skill B drives 7–14 (:func:`write_skills`). Runs, all at :data:`TRAIN`'
 
 * ``default``: A with its own statistics, then B from it: refused before training (the error is recorded);
 * ``planned``: A with ``--policy.stats_datasets=[A, B]``, then B from it (both skills' statistics, kept);
+* ``planned_activation_bases``: the same with ``--policy.basis_source=activation`` (bases grown from the layers'
+  inputs);
 * ``b_alone_planned``: orthoskill on B from the base with the same planned statistics (B with nothing to keep);
 * ``b_alone_own``: orthoskill on B from the base with B's own statistics (LeRobot's default for a first stage);
 * ``plain``: LeRobot's plain full fine-tuning of the base on B (``--policy.path=<base>``).
 
 Each B run saves every ``--every`` steps; :func:`action_mse` measures each checkpoint on A and B in the datasets'
-own units, so checkpoints normalized with different statistics compare; for ``planned`` also A's error with its
+own units, so checkpoints normalized with different statistics compare; for the planned runs also A's error with its
 own expert forced (oracle routing) and the share of each skill's routing decisions that pick its own expert.
 ``tests/policies/test_stats_check.py`` runs the same scenario at 300 steps.
 """
@@ -165,11 +167,13 @@ def measure(kind: str, workdir: Path, steps: int, every: int) -> dict:
         f"--output_dir={out / 'b_refused'}", f"--steps={steps}", log=workdir / "b_refused.log", check=False,
     )  # fmt: skip
     error = refused.stderr[refused.stderr.rfind("DatasetStatisticsError") :].strip()
-    _train(kind, *first, "--policy.skill=skill_a", planned, *dataset_args(data, "skill_a"),
-           f"--output_dir={out / 'planned_a'}", f"--steps={steps}", log=workdir / "planned_a.log")  # fmt: skip
+    for run, extra in (("planned_a", []), ("planned_a_activation_bases", ["--policy.basis_source=activation"])):
+        _train(kind, *first, *extra, "--policy.skill=skill_a", planned, *dataset_args(data, "skill_a"),
+               f"--output_dir={out / run}", f"--steps={steps}", log=workdir / f"{run}.log")  # fmt: skip
     saves = [f"--steps={steps}", f"--save_freq={every}"]
     b_runs = {
         "planned": [f"--policy.path={last('planned_a')}", "--policy.skill=skill_b"],
+        "planned_activation_bases": [f"--policy.path={last('planned_a_activation_bases')}", "--policy.skill=skill_b"],
         "b_alone_planned": [*first, "--policy.skill=skill_b", planned],
         "b_alone_own": [*first, "--policy.skill=skill_b"],
         "plain": [f"--policy.path={base}"],
@@ -185,7 +189,7 @@ def measure(kind: str, workdir: Path, steps: int, every: int) -> dict:
             curves[run][step] = {
                 name: action_mse(checkpoint, data / name, f"orthoskill/{name}", kind) for name in SKILLS
             }
-            if run == "planned":  # is A's error the router's (frames sent to B's expert) or the features'?
+            if run.startswith("planned"):  # is A's error the router's (frames sent to B's expert) or the features'?
                 a, b = (data / name for name in SKILLS)
                 curves[run][step] |= {
                     "skill_a_oracle_expert": action_mse(checkpoint, a, "orthoskill/skill_a", kind, expert=0),
@@ -195,7 +199,10 @@ def measure(kind: str, workdir: Path, steps: int, every: int) -> dict:
         print(kind, run, json.dumps(curves[run]), flush=True)
     return {
         "default_stage_b": {"refused": refused.returncode != 0, "error": error[:2000]},
-        "a_after_stage_a": action_mse(last("planned_a"), data / "skill_a", "orthoskill/skill_a", kind),
+        "a_after_stage_a": {
+            run: action_mse(last(run), data / "skill_a", "orthoskill/skill_a", kind)
+            for run in ("planned_a", "planned_a_activation_bases")
+        },
         "b_zero_level": zero_level(data, "skill_b"),
         "action_mse_by_step": curves,
     }

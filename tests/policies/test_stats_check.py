@@ -228,6 +228,20 @@ def runs(request, tmp_path_factory):
         f"--output_dir={out / 'pb'}",
         f"--steps={STEPS}",
     )
+    # 2b. Planned from a file (LeRobot's layout) that A's actions pass mildly: trains, with a warning on record.
+    mild = json.loads((data / "skill_a" / "meta" / "stats.json").read_text())
+    action = mild["action"]
+    action["max"][0] = action["max"][0] - 3.0 * action["std"][0]  # A's dim 0 reaches 3 stds past this max
+    (root / "mild_stats.json").write_text(json.dumps({k: mild[k] for k in ("action", "observation.state")}))
+    warned = _train(
+        kind,
+        *first,
+        "--policy.skill=skill_a",
+        f"--policy.stats_file={root / 'mild_stats.json'}",
+        *dataset_args(data, "skill_a"),
+        f"--output_dir={out / 'mild'}",
+        "--steps=10",
+    )
     # 3. The reference: the same learner on B alone from the base, with the same statistics (nothing to keep).
     alone = [*first, "--policy.skill=skill_b", planned, *dataset_args(data, "skill_b"), f"--output_dir={out / 'b'}"]
     _train(kind, *alone, f"--steps={STEPS}")
@@ -271,6 +285,7 @@ def runs(request, tmp_path_factory):
         "data": data,
         "out": out,
         "refused": refused,
+        "warned": warned,
         "stage_a": stage_a,
         "stage_b": stage_b,
         "nan_refused": nan_refused,
@@ -315,6 +330,15 @@ def test_with_planned_statistics_b_learns_as_training_on_b_alone_does_and_a_is_k
     # 0.154, A 0.0566 -> 0.0603. What B lacks against "alone" is the room A's bases keep (the method's protection).
     assert b_after <= 1.6 * b_alone and b_after <= 0.75 * b_zero
     assert a_after <= 1.1 * a_first + 1e-3
+
+
+@pytest.mark.slow
+def test_a_mild_excess_over_a_planned_file_warns_and_trains(runs):
+    assert "lie up to 3.0 kept std outside the kept range (warning at 2" in runs["warned"].stderr
+    record = json.loads((last_checkpoint(runs["out"] / "mild") / "orthoskill_state.json").read_text())["stage"]
+    normalization = record["record"]["metadata"]["normalization"]
+    assert normalization["source"] == "stats_file" and normalization["path"].endswith("mild_stats.json")
+    assert len(normalization["warnings"]) == 1 and "action dims 0 " in normalization["warnings"][0]
 
 
 @pytest.mark.slow
