@@ -19,3 +19,24 @@ def xvla_batch(policy, batch_size=4, seed=0, tasks=None):
         "task": tasks or ["pick up the apple and place it on the plate"] * batch_size,
     }
     return pre(raw)
+
+
+#: What the checkpoint tests build a policy with: small and fast.
+FAST = {"lora_rank": 4, "n_basis": 4, "grad_max_batches": 2, "device": "cpu"}
+
+
+def save_mid_skill(root, folder):
+    """A tiny X-VLA orthoskill policy mid-skill "flip" (its state holds consolidated bases), saved to
+    ``root / folder``; the base and the dataset are written under ``root``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
+    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
+    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
+
+    base = write_xvla_base(build_tiny_xvla(root), root / "base")
+    write_skill_dataset(root / "data" / "flip", "flip", episodes=2, frames=12)
+    meta = LeRobotDatasetMetadata("orthoskill/flip", root=root / "data" / "flip")
+    policy = OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base), skill="flip", **FAST), dataset_meta=meta)
+    policy.save_pretrained(root / folder)
+    return policy

@@ -13,16 +13,13 @@ import sys
 import textwrap
 
 import pytest
-from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+from xvla_helpers import save_mid_skill
 
 from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, OrthoSkillStateError, file_digest
 from lerobot_policy_orthoskill.checkpoint import MODEL_FILE, STAGING_PREFIX
 from lerobot_policy_orthoskill.cli import main as orthoskill_main
-from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
 
-FAST = {"lora_rank": 4, "n_basis": 4, "grad_max_batches": 2, "device": "cpu"}
 TENSOR_FILES = (MODEL_FILE, STATE_TENSORS)
 
 
@@ -31,11 +28,7 @@ def saves(tmp_path_factory):
     """Two saves of one model: ``a`` (mid-skill "flip": consolidated bases in the state) and ``b`` (a reload of
     ``a`` saved again: the same model under another save id), and a folder holding ``a`` plus its processors."""
     root = tmp_path_factory.mktemp("integrity")
-    base = write_xvla_base(build_tiny_xvla(root), root / "base")
-    write_skill_dataset(root / "data" / "flip", "flip", episodes=2, frames=12)
-    meta = LeRobotDatasetMetadata("orthoskill/flip", root=root / "data" / "flip")
-    policy = OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base), skill="flip", **FAST), dataset_meta=meta)
-    policy.save_pretrained(root / "a")
+    save_mid_skill(root, "a")
     OrthoSkillPolicy.from_pretrained(root / "a").save_pretrained(root / "b")
     return {"root": root, "a": root / "a", "b": root / "b"}
 

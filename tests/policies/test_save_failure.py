@@ -18,8 +18,8 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from safetensors import SafetensorError
+from xvla_helpers import save_mid_skill
 
 from lerobot_orthoskill.state import (
     STATE_JSON,
@@ -30,11 +30,8 @@ from lerobot_orthoskill.state import (
 )
 from lerobot_policy_orthoskill.checkpoint import MODEL_FILE
 from lerobot_policy_orthoskill.cli import main as orthoskill_main
-from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
 
-FAST = {"lora_rank": 4, "n_basis": 4, "grad_max_batches": 2, "device": "cpu"}  # as test_checkpoint_integrity
 INTACT = r"Nothing in that folder was replaced: the previous checkpoint there \(if any\) is intact and still loads"
 
 
@@ -45,11 +42,7 @@ def previous(tmp_path_factory):
     from lerobot.policies.factory import make_pre_post_processors
 
     root = tmp_path_factory.mktemp("save_failure")
-    base = write_xvla_base(build_tiny_xvla(root), root / "base")
-    write_skill_dataset(root / "data" / "flip", "flip", episodes=2, frames=12)
-    meta = LeRobotDatasetMetadata("orthoskill/flip", root=root / "data" / "flip")
-    policy = OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base), skill="flip", **FAST), dataset_meta=meta)
-    policy.save_pretrained(root / "a")
+    policy = save_mid_skill(root, "a")
     pre, post = make_pre_post_processors(policy.config, dataset_stats=None)
     pre.save_pretrained(root / "a")
     post.save_pretrained(root / "a")
@@ -179,7 +172,7 @@ def old_files(folder: Path) -> dict[str, bytes]:
 )
 def test_an_os_error_while_writing_is_a_save_error_that_replaces_nothing(tmp_path, code, words, fix):
     if code is None:
-        pytest.skip("no EDQUOT on this platform")
+        pytest.skip("errno has no EDQUOT on this platform (Windows): no disk quota error to translate")
     before = old_files(tmp_path)
     with pytest.raises(CheckpointSaveError) as info, AtomicFileGroup(tmp_path) as group:
         group.write_bytes("a.bin", b"new a")
