@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from .lerobot_train_compat import decode_only_queried_columns
+
 
 def env_config(task: str, image_size: int, obs_type: str, spread: float = 1.0):
     from lerobot_orthoskill_envs.configs import OrthoSkillEnv
@@ -129,7 +131,8 @@ def heldout_action_error(
     meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
     dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
     index = np.linspace(0, len(dataset) - 1, min(frames, len(dataset))).round().astype(int)
-    batch = default_collate([dataset[int(i)] for i in index])
+    with decode_only_queried_columns():  # the same items, decoding only the cameras they use
+        batch = default_collate([dataset[int(i)] for i in index])
     target, pad = batch["action"], batch.get("action_is_pad")
     observation = {k: v for k, v in batch.items() if not k.startswith("action")}
     with torch.no_grad(), torch.random.fork_rng():

@@ -144,12 +144,10 @@ def install_penalty() -> None:
 
 
 def main() -> None:
-    from .lerobot_train_compat import drop_foreign_peft_keys
+    """The bench's lerobot-train launcher (:mod:`.lerobot_train_compat`) with the configured penalty."""
+    from .lerobot_train_compat import main as lerobot_train_main
 
-    drop_foreign_peft_keys()
     install_penalty()
-    from lerobot.scripts.lerobot_train import main as lerobot_train_main
-
     lerobot_train_main()
 
 

@@ -1,4 +1,5 @@
-"""One stage = one ``lerobot-train`` run, exactly the command a user types (see :mod:`.methods`).
+"""One stage = one ``lerobot-train`` run with exactly the arguments a user types (see :mod:`.methods`), through the
+bench's launcher (:mod:`.lerobot_train_compat`: LeRobot's own main with two LeRobot 0.6.1 fixes).
 
 A stage's folder holds lerobot-train's ``--output_dir`` and, once the run finished, ``stage.json``. A stage
 without it (a killed run) is started again from scratch: stages are short, and LeRobot's own ``--resume``
@@ -19,10 +20,10 @@ from .common import dump_json
 from .config import BenchConfig
 from .methods import Method
 
-LEROBOT_TRAIN = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
-# Non-LoRA PEFT methods need the compat entry point on LeRobot 0.6.1 (see lerobot_train_compat).
-LEROBOT_TRAIN_COMPAT = [sys.executable, "-m", "orthoskill_bench.lerobot_train_compat"]
-# EWC / O-LoRA stages: the same main plus the method's penalty (see regularizers).
+# Every stage runs LeRobot's own lerobot-train main through the bench's launcher, which applies two LeRobot 0.6.1
+# fixes: non-LoRA PEFT configs and the column-select frame reads (see lerobot_train_compat).
+LEROBOT_TRAIN = [sys.executable, "-m", "orthoskill_bench.lerobot_train_compat"]
+# EWC / O-LoRA stages: the same launcher plus the method's penalty (see regularizers).
 LEROBOT_TRAIN_REGULARIZED = [sys.executable, "-m", "orthoskill_bench.regularizers"]
 PROCESSOR_FILES = ("policy_preprocessor", "policy_postprocessor")
 
@@ -106,10 +107,7 @@ def run_lerobot_train(
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "WANDB_MODE": "disabled", **(extra_env or {})}
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
-    needs_compat = any(a.startswith("--peft.method_type=") and a.split("=", 1)[1].upper() != "LORA" for a in args)
-    command = LEROBOT_TRAIN_COMPAT if needs_compat else LEROBOT_TRAIN
-    if extra_env:
-        command = LEROBOT_TRAIN_REGULARIZED
+    command = LEROBOT_TRAIN_REGULARIZED if extra_env else LEROBOT_TRAIN
     with log.open("w") as out:
         result = subprocess.run([*command, *args], stdout=out, stderr=subprocess.STDOUT, env=env, check=False)
     if result.returncode != 0:
