@@ -14,13 +14,22 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_orthoskill_envs.spec import ObsType
-from lerobot_orthoskill_envs.tasks import SKILLS, WARMUP_TASKS
+from lerobot_orthoskill_envs.tasks import (
+    CPU_SKILLS,
+    CPU_WARMUP_TASKS,
+    PAPER_SKILLS,
+    PAPER_WARMUP_TASKS,
+    SKILLS,
+    WARMUP_TASKS,
+)
 
 from .methods import METHODS, resolve
 
-#: Three orderings of the four skills for ``full`` (the paper's real-world order first; the others put a
-#: different skill first and last, as the paper's three simulated orderings do for its three skills).
-ORDERINGS = (("flip", "pick", "push", "press"), ("press", "push", "pick", "flip"), ("pick", "flip", "press", "push"))
+#: Three orderings of the paper's four real-world skills for ``full`` (the paper's real-world order first; the others
+#: put a different skill first and last, as the paper's three simulated orderings do for its three skills).
+ORDERINGS = (PAPER_SKILLS, ("press", "push", "pick", "flip"), ("pick", "flip", "press", "push"))
+#: The CPU suite's ordering (the default): each skill's conflicting partner two stages after it.
+CPU_ORDERING = CPU_SKILLS
 
 #: The observation types a run can use (``--obs_type``), each with the one its demos are recorded with: the
 #: recorder always stores ``observation.environment_state`` (the policy reads ``observation.state`` only), so a
@@ -35,6 +44,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # cores, recording included: every baseline of the paper's main table, one ordering, 20 rollouts per cell.
     "quick": {
         "orderings": [list(ORDERINGS[0])],
+        "warmup_tasks": list(PAPER_WARMUP_TASKS),
         "methods": [
             "orthoskill",
             "keeplora",
@@ -71,7 +81,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # CI's run of the main job: every code path of the default (all its methods, two skills) in a few minutes on
     # 2 CPU cores; its numbers mean nothing (a handful of demos, steps and rollouts).
     "smoke": {
-        "orderings": [["press", "push"]],
+        "orderings": [list(CPU_ORDERING[:2])],
+        "warmup_tasks": list(CPU_WARMUP_TASKS),
         "methods": None,  # the default's (filled in below)
         "obs_type": ObsType.PIXELS_AGENT_POS_OBJECTS,
         "spread": 0.5,
@@ -93,9 +104,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         "heldout_frames": 8,
         "grad_max_batches": 2,
     },
-    # Every method, the three orderings, more data, steps and rollouts: hours on CPU, a GPU recommended.
+    # The paper's four real-world skills (compound tasks), every method, the three orderings, 3000-step stages:
+    # hours on CPU, a GPU recommended (benchmarks/gpu.sh --full).
     "full": {
         "orderings": [list(o) for o in ORDERINGS],
+        "warmup_tasks": list(PAPER_WARMUP_TASKS),
         "methods": sorted(METHODS),
         "obs_type": ObsType.PIXELS_AGENT_POS_OBJECTS,
         "spread": 1.0,
@@ -120,6 +133,14 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 PRESETS["smoke"]["methods"] = list(PRESETS["quick"]["methods"])
+# The CPU suite (four short primitives in two conflicting pairs) at the default's budget: being sized (issue 27,
+# benchmarks/studies/suite_sizing.py, docs/results/learnability/cpu_suite.json); it becomes the default once its
+# single-skill and joint rows reach 80 % on every skill.
+PRESETS["cpu_suite"] = {
+    **PRESETS["quick"],
+    "orderings": [list(CPU_ORDERING)],
+    "warmup_tasks": list(CPU_WARMUP_TASKS),
+}
 
 
 @dataclass
@@ -146,7 +167,7 @@ class BenchConfig:
     # labelled with the clean action (orthoskill-record --action-noise); the warm-up demos are plain
     action_noise: float | None = None
     heldout_episodes: int | None = None  # held-out demos per skill (offline retention matrix)
-    warmup_tasks: list[str] | None = None  # what the base is warmed up on (default: every bundled warm-up task)
+    warmup_tasks: list[str] | None = None  # what the base is warmed up on (the preset's warm-up tasks)
     warmup_episodes: int | None = None  # demos per warm-up task
     warmup_steps: int | None = None
     warmup_lr: float | None = None  # peak learning rate of the warm-up (the stages use --lr)
@@ -167,11 +188,17 @@ class BenchConfig:
     eval_seed: int = 100_000  # first sim seed of the evaluation (disjoint from the demo seeds)
     device: str = "cpu"
     rerun: bool = True  # also write a rerun recording of sample rollouts
-    num_workers: int = 1  # lerobot-train dataloader workers per stage
+    # lerobot-train dataloader workers per stage. 0: the stage reads its frames itself; with the launcher's
+    # column-select reads that is cheaper than a spawned worker, which costs ~10 s to start and a core beside two
+    # chains (benchmarks/results/training_step.json, levers: 213 against 197 samples/s for two stages side by side)
+    num_workers: int = 0
     jobs: int = 2  # method chains trained at the same time (each stage is its own lerobot-train process)
     # torch threads of each lerobot-train stage and of the evaluations: part of the settings (not taken from the
     # machine) so that a result depends on the settings alone; jobs × threads ≈ the machine's cores
     threads: int = 1
+    # install the committed copy of this run's warm base (benchmarks/warm_bases/<hash of base_key>, see
+    # orthoskill_bench.warm_base) instead of warming it up with lerobot-train; false: train it here
+    use_committed_base: bool = True
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -180,8 +207,6 @@ class BenchConfig:
             if getattr(self, key) is None:
                 setattr(self, key, value)
         resolve(self.methods)
-        if self.warmup_tasks is None:
-            self.warmup_tasks = list(WARMUP_TASKS)
         unknown = [t for t in self.warmup_tasks if t not in WARMUP_TASKS]
         if unknown or not self.warmup_tasks:
             raise ValueError(

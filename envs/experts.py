@@ -198,6 +198,49 @@ class PushExpert(WaypointExpert):
         return self.robot.pose_action(np.array([*row, self._height]) - self._offset, self._rotation, self.hand)
 
 
+class PressInOrderExpert(PressExpert):
+    """Press's approach and press on both buttons, in the task's order."""
+
+    def plan(self):
+        self.buttons = tuple(self.env.task.order)
+        return super().plan()
+
+
+class SlideExpert(WaypointExpert):
+    """Lower the finger row beside the block, on the side away from the goal, just above the table; then sweep it
+    across, closed-loop: each step the row aims ``lead`` past the block's trailing face, along the slide."""
+
+    half = 0.03  # the block's half size
+    lead = 0.03
+    overshoot = 0.02  # slide this much past the success distance, then lift away
+    hand = PushExpert.hand  # the thumb swung over the palm (straight, it catches the block)
+
+    def plan(self):
+        reach, row = self.finger_offsets()
+        task = self.env.task
+        self._direction = np.array([0.0, task.direction])
+        # the finger row (tool x) across the slide; the palm side (tool y) facing it
+        rotation = yawed(np.arctan2(self._direction[1], self._direction[0]) + np.pi / 2)
+        if rotation[:2, 1] @ self._direction < 0:
+            rotation = yawed(np.arctan2(self._direction[1], self._direction[0]) - np.pi / 2)
+        self._rotation, self._offset, self._height = rotation, rotation[:, 1] * row, 0.012 + reach
+        self._goal = task._progress["start"][1] + task.direction * (task.distance + self.overshoot)
+        block = self.env.data.body("block").xpos[:2].copy()
+        start = np.array([*(block - self._direction * (self.half + 0.04)), self._height]) - self._offset
+        return [
+            Waypoint(start + np.array([0, 0, 0.1]), rotation, self.hand, 12),
+            Waypoint(start, rotation, self.hand, 8),
+        ]
+
+    def feedback(self, step):
+        block = self.env.data.body("block").xpos[:2].copy()
+        if self.env.task.direction * (block[1] - self._goal) >= 0:  # far enough: lift away
+            position = self.robot.tcp_pose(self.env.data)[0] + np.array([0, 0, 0.05])
+            return self.robot.pose_action(position, self._rotation, self.hand)
+        row = block - self._direction * (self.half - self.lead)
+        return self.robot.pose_action(np.array([*row, self._height]) - self._offset, self._rotation, self.hand)
+
+
 class PickExpert(WaypointExpert):
     """A tilted top-down enveloping grasp: fingers and thumb straddle the apple, close, lift; then carry so the
     *apple* (not the tcp) ends over the plate, lower it to ~2 cm above the plate and let go.
@@ -325,17 +368,24 @@ class LiftExpert(PickExpert):
 
 
 class TapExpert(PressExpert):
-    """Press's approach and press on the blue button only."""
+    """Press's approach and press on the task's one button only."""
 
-    buttons = ("button_b",)
+    def plan(self):
+        self.buttons = (self.env.task.button,)
+        return super().plan()
 
 
 EXPERTS = {
     "lift": LiftExpert,
     "tap": TapExpert,
+    "tap_red": TapExpert,
     "reach": ReachExpert,
     "touch": TouchExpert,
     "press": PressExpert,
+    "press_red_first": PressInOrderExpert,
+    "press_blue_first": PressInOrderExpert,
+    "slide_left": SlideExpert,
+    "slide_right": SlideExpert,
     "push": PushExpert,
     "pick": PickExpert,
     "flip": FlipExpert,

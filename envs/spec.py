@@ -57,16 +57,21 @@ def choice[E: StrEnum](enum: type[E], value: str, what: str, allowed: tuple[E, .
     return member
 
 
-#: Episode limit (env steps at 10 Hz) of every bundled task: the four skills, then the warm-ups.
+#: Episode limit (env steps at 10 Hz) of every bundled task: the paper's four skills, the CPU suite, the warm-ups.
 EPISODE_LIMITS: dict[str, int] = {
     "flip": 130,
     "pick": 130,
     "push": 100,
     "press": 80,
+    "press_red_first": 80,
+    "press_blue_first": 80,
+    "slide_left": 50,
+    "slide_right": 50,
     "reach": 40,
     "touch": 50,
     "lift": 60,
     "tap": 40,
+    "tap_red": 40,
 }
 #: The language instruction of every bundled task (``task`` in its datasets, ``task_description`` in its env).
 INSTRUCTIONS: dict[str, str] = {
@@ -74,15 +79,32 @@ INSTRUCTIONS: dict[str, str] = {
     "pick": "pick up apple and place it on plate",
     "push": "push tripod onto sponge",
     "press": "press two buttons in sequence red then blue",
+    "press_red_first": "press the red button first then the other",
+    "press_blue_first": "press the blue button first then the other",
+    "slide_left": "slide the block to the left",
+    "slide_right": "slide the block to the right",
     "reach": "reach the green target",
     "touch": "touch the orange block with the fingers",
     "lift": "lift the apple",
     "tap": "tap the blue button",
+    "tap_red": "tap the red button",
 }
-SKILLS = ("flip", "pick", "push", "press")
-#: What a base is warmed up on before continual learning: none of the four skills, but the motions they are made
+#: The paper's four real-world skills (compound: grasp, carry and place; two buttons in sequence; reorienting a cup),
+#: the ``full`` preset, sized for a GPU.
+PAPER_SKILLS = ("flip", "pick", "push", "press")
+#: The CPU suite, the default preset: short primitives (pressing, a lateral slide) in two conflicting pairs that share
+#: a scene and its layouts and differ in one word of their instruction (which button first; which way), ordered so
+#: that each skill's partner comes two stages after it.
+CPU_SKILLS = ("press_red_first", "slide_left", "press_blue_first", "slide_right")
+SKILLS = PAPER_SKILLS + CPU_SKILLS
+#: What a base is warmed up on before continual learning: none of the skills, but the motions they are made
 #: of (reaching, touching, grasping and lifting, pressing a button), as a pretrained VLA would know them.
-WARMUP_TASKS = ("reach", "touch", "lift", "tap")
+WARMUP_TASKS = ("reach", "touch", "lift", "tap", "tap_red")
+#: The ``full`` preset's warm-up (the paper's skills), as before the CPU suite.
+PAPER_WARMUP_TASKS = ("reach", "touch", "lift", "tap")
+#: The CPU suite's warm-up: ``tap_red`` joins ``tap`` so that the base has seen one scene with two instructions (a
+#: pretrained VLA follows its instruction; a base warmed up on one task per scene learns to ignore it).
+CPU_WARMUP_TASKS = WARMUP_TASKS
 TASK_NAMES = tuple(EPISODE_LIMITS)
 
 

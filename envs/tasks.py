@@ -1,7 +1,9 @@
 """The tasks: scene, instruction, seeded initial conditions, success from physics state, object state.
 
-Skills (the paper's four real-world skills): ``flip``, ``pick``, ``push``, ``press``. Warm-up tasks (none of
-the four, for warming a base up before continual learning): ``reach``, ``touch``.
+Skills: the paper's four real-world skills ``flip``, ``pick``, ``push``, ``press`` (the ``full`` preset), and the
+CPU suite ``press_red_first``, ``press_blue_first`` (press's scene), ``slide_left``, ``slide_right`` (a loose block),
+short primitives in two conflicting pairs (the default preset). Warm-up tasks (none of the skills, for warming a base
+up before continual learning): ``reach``, ``touch``, ``lift``, ``tap``, ``tap_red``.
 
 ``environment_state`` has a fixed layout for every task (so multi-task data stacks):
 ``[object₁ pos(3) quat(4), object₂ pos(3) quat(4), aux(2)]`` — see each task's ``objects`` and ``aux``.
@@ -17,9 +19,13 @@ import numpy as np
 
 from .robot import quat_to_matrix
 from .spec import (  # noqa: F401 (re-exported)
+    CPU_SKILLS,
+    CPU_WARMUP_TASKS,
     ENV_STATE_DIM,
     EPISODE_LIMITS,
     INSTRUCTIONS,
+    PAPER_SKILLS,
+    PAPER_WARMUP_TASKS,
     SKILLS,
     WARMUP_TASKS,
     check_spread,
@@ -252,6 +258,112 @@ class Flip(Task):
         return bool(self.upright(data) > 0.95 and data.body("cup").xpos[2] < 0.07 and _at_rest(data, dof))
 
 
+# ---------------------------------------------------------------------- the CPU suite: one primitive each
+@dataclass
+class PressInOrder(Press):
+    """Press both buttons, ``order[0]`` first, with the fingers open; pressing ``order[1]`` (deeper than 2 mm) before
+    ``order[0]`` fails the episode (stricter than ``press``, which a late second press still completes).
+
+    Press's scene and layouts: ``press_red_first`` and ``press_blue_first`` differ only in their instruction.
+    """
+
+    order: tuple[str, str] = ("button_a", "button_b")
+
+    @property
+    def scene(self) -> Path:
+        return SCENES / "press.xml"
+
+    def update(self, model, data, closure):
+        first, second = self.order
+        progress = self._progress
+        if closure.max() > self.max_closure and (self.depth(data, first) > 0.002 or self.depth(data, second) > 0.002):
+            progress["closed"] = True
+        if self.depth(data, second) > 0.002 and not progress.get("first"):
+            progress["wrong"] = True
+        if self.depth(data, first) > self.pressed_depth:
+            progress["first"] = True
+        if self.depth(data, second) > self.pressed_depth and progress.get("first"):
+            progress["second"] = True
+
+    def success(self, model, data):
+        progress = self._progress
+        return bool(
+            progress.get("first")
+            and progress.get("second")
+            and not progress.get("wrong")
+            and not progress.get("closed")
+        )
+
+    def aux(self, model, data):
+        return np.array([float(self._progress.get("first", False)), float(self._progress.get("second", False))])
+
+
+@dataclass
+class PressRedFirst(PressInOrder):
+    name: str = "press_red_first"
+    instruction: str = INSTRUCTIONS["press_red_first"]
+    max_steps: int = EPISODE_LIMITS["press_red_first"]
+    order: tuple[str, str] = ("button_a", "button_b")
+
+
+@dataclass
+class PressBlueFirst(PressInOrder):
+    name: str = "press_blue_first"
+    instruction: str = INSTRUCTIONS["press_blue_first"]
+    max_steps: int = EPISODE_LIMITS["press_blue_first"]
+    order: tuple[str, str] = ("button_b", "button_a")
+
+
+@dataclass
+class Slide(Task):
+    """Slide the block along the table, to the robot's left (+y) or right (−y), by at least ``distance``, staying
+    upright and within ``max_drift`` of its line; ``slide_left`` and ``slide_right`` share one scene and its layouts.
+    """
+
+    objects: tuple[str, ...] = ("block",)
+    direction: float = 1.0  # +1: left (+y), −1: right
+    distance: float = 0.06
+    max_drift: float = 0.03
+
+    @property
+    def scene(self) -> Path:
+        return SCENES / "slide.xml"
+
+    def reset(self, model, data, rng):
+        super().reset(model, data, rng)
+        # the same draws for both directions, with room for the slide on either side
+        start = self.uniform(rng, [0.38, -0.12], [0.52, 0.12])
+        _place_free(model, data, "block", start, 0.03)
+        self._progress = {"start": start}
+
+    def moved(self, data) -> np.ndarray:
+        return data.body("block").xpos[:2] - self._progress["start"]
+
+    def success(self, model, data):
+        moved = self.moved(data)
+        upright = quat_to_matrix(data.body("block").xquat)[2, 2] > 0.95
+        on_table = data.body("block").xpos[2] < 0.04
+        return bool(
+            self.direction * moved[1] >= self.distance and abs(moved[0]) <= self.max_drift and upright and on_table
+        )
+
+
+@dataclass
+class SlideLeft(Slide):
+    name: str = "slide_left"
+    instruction: str = INSTRUCTIONS["slide_left"]
+    max_steps: int = EPISODE_LIMITS["slide_left"]
+    direction: float = 1.0
+
+
+@dataclass
+class SlideRight(Slide):
+    name: str = "slide_right"
+    instruction: str = INSTRUCTIONS["slide_right"]
+    max_steps: int = EPISODE_LIMITS["slide_right"]
+    direction: float = -1.0
+
+
 # ---------------------------------------------------------------------- warm-up primitives in the skills' scenes
 @dataclass
 class Lift(Pick):
@@ -272,27 +384,47 @@ class Lift(Pick):
 
 @dataclass
 class Tap(Press):
-    """Warm-up: press the blue button alone, fingers open (press's scene; no sequence)."""
+    """Warm-up: press the blue button alone, fingers open (press's scene; no sequence; the other button does
+    nothing)."""
 
     name: str = "tap"
     instruction: str = INSTRUCTIONS["tap"]
     max_steps: int = EPISODE_LIMITS["tap"]
+    button: str = "button_b"
 
     @property
     def scene(self) -> Path:
         return SCENES / "press.xml"
 
     def update(self, model, data, closure):
-        if closure.max() > self.max_closure and self.depth(data, "button_b") > 0.002:
+        if closure.max() > self.max_closure and self.depth(data, self.button) > 0.002:
             self._progress["closed"] = True
-        if self.depth(data, "button_b") > self.pressed_depth:
-            self._progress["b"] = True
+        if self.depth(data, self.button) > self.pressed_depth:
+            self._progress[self.button[-1]] = True
 
     def success(self, model, data):
-        return bool(self._progress.get("b") and not self._progress.get("closed"))
+        return bool(self._progress.get(self.button[-1]) and not self._progress.get("closed"))
 
 
-TASKS: dict[str, type[Task]] = {t.name: t for t in (Flip, Pick, Push, Press, Reach, Touch, Lift, Tap)}  # type: ignore[misc]
+@dataclass
+class TapRed(Tap):
+    """Warm-up: ``tap`` on the red button. With ``tap`` it is the warm-up's pair in one scene told apart by one word
+    of the instruction, so the warm base reads its instruction, as a pretrained VLA does."""
+
+    name: str = "tap_red"
+    instruction: str = INSTRUCTIONS["tap_red"]
+    max_steps: int = EPISODE_LIMITS["tap_red"]
+    button: str = "button_a"
+
+
+TASKS: dict[str, type[Task]] = {
+    t.name: t  # type: ignore[misc]
+    for t in (
+        *(Flip, Pick, Push, Press),
+        *(PressRedFirst, PressBlueFirst, SlideLeft, SlideRight),
+        *(Reach, Touch, Lift, Tap, TapRed),
+    )
+}
 if set(TASKS) != set(EPISODE_LIMITS):  # the env ids are registered from spec.py, before this module is imported
     raise RuntimeError(f"spec.EPISODE_LIMITS lists {sorted(EPISODE_LIMITS)} but the tasks are {sorted(TASKS)}")
 

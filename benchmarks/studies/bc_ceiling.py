@@ -11,7 +11,9 @@ cannot answer on 2 CPU cores in reasonable time:
 
 * are the demos learnable at all, and how many samples (optimizer steps × batch) does it take to reach 80 %;
 * which data-side levers cut that number: noise-injected demos (DART: execute the expert's action plus Gaussian
-  position noise, label the clean action), or a warm start from the warm-up tasks (reach, touch, lift, tap).
+  position noise, label the clean action), or a warm start from the warm-up tasks (reach, touch, lift, tap);
+* (``cpu_*``) whether each skill of the CPU suite is learned within the default stage's budget. The MLP reads no
+  instruction, so it screens each skill alone; a conflicting pair together is the X-VLA's to learn.
 
 Demos are recorded here (state and action arrays only, cached under ``--workdir``); results go to
 ``docs/results/learnability/bc_ceiling.json``. ``--threads`` (default 1) is torch's thread count: run two
@@ -66,6 +68,17 @@ for _skill in ("pick", "flip"):
             "batch": _batch,
             "noise": 0.0,
             "warm": True,
+        }
+#: the CPU suite (issue 27's screen): the default stage's budgets, on the default's DART demos (1 cm)
+CPU_SKILLS = ("press_red_first", "press_blue_first", "slide_left", "slide_right")
+for _skill in CPU_SKILLS:
+    for _steps in (200, 400, 800):
+        EXPERIMENTS[f"cpu_{_skill}_{_steps}x16_dart0.01"] = {
+            "skill": _skill,
+            "steps": _steps,
+            "batch": 16,
+            "noise": 0.01,
+            "warm": False,
         }
 WARM_STEPS, WARM_BATCH = 10000, 64
 

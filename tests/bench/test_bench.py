@@ -14,7 +14,7 @@ from orthoskill_bench.config import PRESETS, BenchConfig
 from orthoskill_bench.methods import METHODS
 
 TINY = [
-    "--orderings=[[press,push]]",
+    "--orderings=[[press_red_first,slide_left]]",
     "--methods=[orthoskill,keeplora,seqlora,ewc,olora,joint,single,base]",
     "--episodes=2",
     "--heldout_episodes=1",
@@ -69,7 +69,7 @@ def test_matrices_have_the_paper_layout(bench):
     for name, entry in summary.items():  # every success rate carries its 95 % Wilson interval
         low, high = entry["final_sr_ci"]["ci95"]
         assert 0 <= low <= entry["final_sr_ci"]["rate"] <= high <= 1, name
-    assert set(summary["single"]["per_skill_sr"]) == {"press", "push"}
+    assert set(summary["single"]["per_skill_sr"]) == {"press_red_first", "slide_left"}
     for name in ("orthoskill", "keeplora", "seqlora", "ewc", "olora"):
         for key in ("success_matrices", "retention_matrices"):
             (matrix,) = summary[name][key]
@@ -83,11 +83,11 @@ def test_matrices_have_the_paper_layout(bench):
     sor = summary["orthoskill"]["sor_curves"][0]
     assert set(sor) == {"vlm", "action_head"} and all(len(v) == 2 for v in sor.values())
     assert sor["vlm"][1] >= sor["vlm"][0]  # bases only grow
-    assert set(summary["joint"]["per_skill_sr"]) == {"press", "push"}
+    assert set(summary["joint"]["per_skill_sr"]) == {"press_red_first", "slide_left"}
 
 
 def test_a_second_run_reuses_everything_and_a_lost_stage_is_redone(bench):
-    stage = next((bench / "runs").glob("*/seqlora/order0/2_push"))
+    stage = next((bench / "runs").glob("*/seqlora/order0/2_slide_left"))
     kept = {p: p.stat().st_mtime for p in (bench / "runs").rglob("stage.json") if p.parent != stage}
     (stage / "stage.json").unlink()  # as if the run was killed during this stage
     assert main([f"--workdir={bench}", *TINY]) == 0
@@ -100,6 +100,19 @@ def test_config_presets_and_errors():
     assert quick.preset == "quick" and {"orthoskill", "keeplora", "seqlora", "peft_osf", "joint"} <= set(quick.methods)
     assert len(quick.orderings) == 1 and len(BenchConfig(preset="full").orderings) == 3
     assert set(BenchConfig(preset="full").methods) == set(METHODS)
+    # `cpu_suite` runs the CPU suite at the default's budget; `full` the paper's four real-world skills with their
+    # warm-up, unchanged
+    from lerobot_orthoskill_envs.spec import CPU_SKILLS, CPU_WARMUP_TASKS, PAPER_SKILLS, PAPER_WARMUP_TASKS
+
+    full, suite = BenchConfig(preset="full"), BenchConfig(preset="cpu_suite")
+    assert suite.skills == list(CPU_SKILLS) and suite.warmup_tasks == list(CPU_WARMUP_TASKS)
+    assert full.skills == list(PAPER_SKILLS) and full.warmup_tasks == list(PAPER_WARMUP_TASKS)
+    assert quick.skills == list(PAPER_SKILLS) and quick.warmup_tasks == list(PAPER_WARMUP_TASKS)  # until it is sized
+    assert {k: v for k, v in PRESETS["cpu_suite"].items() if k not in ("orderings", "warmup_tasks")} == {
+        k: v for k, v in PRESETS["quick"].items() if k not in ("orderings", "warmup_tasks")
+    }
+    assert full.stage_steps == 3000 and all(set(o) == set(PAPER_SKILLS) for o in full.orderings)
+    assert set(BenchConfig(preset="smoke").skills) <= set(CPU_SKILLS)
     assert BenchConfig(stage_steps=7).stage_steps == 7 and BenchConfig().stage_steps == PRESETS["quick"]["stage_steps"]
     with pytest.raises(ValueError, match="--preset"):
         BenchConfig(preset="huge")
@@ -180,15 +193,15 @@ def test_libero_protocol_is_the_papers():
 def test_the_regularizer_states_are_written_and_read_by_the_next_stage(bench):
     from safetensors.torch import load_file
 
-    ewc = load_file(next((bench / "runs").glob("*/ewc/order0/1_press")) / "regularizer.safetensors")
-    olora = load_file(next((bench / "runs").glob("*/olora/order0/2_push")) / "regularizer.safetensors")
+    ewc = load_file(next((bench / "runs").glob("*/ewc/order0/1_press_red_first")) / "regularizer.safetensors")
+    olora = load_file(next((bench / "runs").glob("*/olora/order0/2_slide_left")) / "regularizer.safetensors")
     fisher = [k for k in ewc if k.startswith("fisher/")]
     assert fisher and all(f"anchor/{k[7:]}" in ewc for k in fisher) and all(bool((ewc[k] >= 0).all()) for k in fisher)
     past = [k for k in olora if k.startswith("past_A/")]
     assert past and all(olora[k].shape[0] == 2 * 8 for k in past)  # two skills' A, rank 8 each
-    second = json.loads((next((bench / "runs").glob("*/ewc/order0/2_push")) / "stage.json").read_text())
+    second = json.loads((next((bench / "runs").glob("*/ewc/order0/2_slide_left")) / "stage.json").read_text())
     assert second["entry"] == "orthoskill_bench.regularizers"
-    assert second["env"]["ORTHOSKILL_BENCH_REGULARIZER_STATE"].endswith("1_press/regularizer.safetensors")
+    assert second["env"]["ORTHOSKILL_BENCH_REGULARIZER_STATE"].endswith("1_press_red_first/regularizer.safetensors")
 
 
 def test_penalties_vanish_at_the_anchor_and_grow_away_from_it():
@@ -224,15 +237,17 @@ def test_command_line_lists_parse_even_if_draccus_was_left_in_json_mode(capsys):
 
 def test_the_lora_stage_from_the_base_is_trained_once_and_shared(bench):
     """SeqLoRA's, EWC's and O-LoRA's first stages and the single-skill row are one recipe: one lerobot-train run."""
-    (shared,) = (bench / "runs").glob("*/shared/lora_press")
+    (shared,) = (bench / "runs").glob("*/shared/lora_press_red_first")
     assert (shared / "stage.json").exists()
     runs = bench / "runs" / shared.parent.parent.name
     raw = results(bench)["raw"]
     firsts = {raw["continual"][m][0]["stages"][0]["checkpoint"] for m in ("seqlora", "ewc", "olora")}
     assert firsts == {str(shared / "run" / "checkpoints" / "last" / "pretrained_model")}
-    assert raw["single"]["single"]["checkpoint"]["press"] in firsts
-    assert not (runs / "seqlora" / "order0" / "1_press" / "train.log").exists()
-    assert (runs / "ewc" / "order0" / "1_press" / "regularizer.safetensors").exists()  # EWC's own state after it
+    assert raw["single"]["single"]["checkpoint"]["press_red_first"] in firsts
+    assert not (runs / "seqlora" / "order0" / "1_press_red_first" / "train.log").exists()
+    assert (
+        runs / "ewc" / "order0" / "1_press_red_first" / "regularizer.safetensors"
+    ).exists()  # EWC's own state after it
 
 
 def test_wilson_intervals_and_separated_pairs():
@@ -265,9 +280,12 @@ def test_obs_type_is_an_enum_checked_once_and_keys_the_caches_as_a_string_did():
         BenchConfig(obs_type="pixels_agent_pos_env_state")  # an env observation, but not one a run can use
     with pytest.raises(SystemExit), draccus.config_type("yaml"):  # argparse: "invalid choice ... (choose from ...)"
         draccus.parse(BenchConfig, args=["--obs_type=bogus"])
-    # the hashes of the settings name the cached demos: the same as when obs_type was a str
+    # the hashes of the settings name the cached demos: the same as with obs_type as a str (pinned for the CPU
+    # suite's smoke preset; a change here means every cached dataset, and the committed warm bases, are remade)
     smoke = BenchConfig(preset="smoke")
-    assert (config_hash(data_key(smoke)), config_hash(warmup_data_key(smoke))) == ("186290dc5815", "c0ae7cbafc19")
+    as_str = [{**key(smoke), "obs_type": smoke.obs_type.value} for key in (data_key, warmup_data_key)]
+    assert [config_hash(key) for key in as_str] == [config_hash(data_key(smoke)), config_hash(warmup_data_key(smoke))]
+    assert (config_hash(data_key(smoke)), config_hash(warmup_data_key(smoke))) == ("8d2c6d716f11", "b61f7092e9c8")
 
 
 def test_atomic_writes_leave_the_previous_file_and_no_temporaries_on_error(tmp_path, monkeypatch):

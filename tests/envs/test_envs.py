@@ -29,7 +29,10 @@ from lerobot_orthoskill_envs.tasks import TASKS
 
 ALL_TASKS = sorted(TASKS)
 #: Tasks whose scripted expert meets the ≥ 90 % bar (README table); the others are still being tuned.
-EXPERT_TASKS = ("flip", "pick", "press", "push", "reach", "touch", "lift", "tap")
+EXPERT_TASKS = (
+    *("flip", "pick", "press", "push", "reach", "touch", "lift", "tap"),
+    *("press_red_first", "press_blue_first", "slide_left", "slide_right", "tap_red"),
+)
 
 
 def make(task, **kwargs):
@@ -301,6 +304,74 @@ def test_the_warm_up_primitives_are_not_the_skills():
     success, _steps = run_expert(env, 0)
     apple, plate = env.unwrapped.data.body("apple").xpos, env.unwrapped.data.body("plate").xpos
     assert success and apple[2] > 0.12 and np.linalg.norm(apple[:2] - plate[:2]) > 0.07  # lifted, not placed
+    env.close()
+
+
+@pytest.mark.parametrize(("task", "partner"), [("press_red_first", "press_blue_first"), ("slide_left", "slide_right")])
+def test_the_cpu_suite_pairs_share_a_scene_and_layouts_and_one_partners_expert_fails_the_other(task, partner):
+    """The two skills of a pair differ only in the instruction: same scene, same object layout at every seed; the
+    partner's expert (the other button first, the other way) fails the task, and so does doing nothing."""
+    env, other = make(task, spread=0.5), make(partner, spread=0.5)
+    assert env.unwrapped.task.scene == other.unwrapped.task.scene
+    assert env.unwrapped.task_description != other.unwrapped.task_description
+    for seed in (0, 1, 2):
+        first, _ = env.reset(seed=seed)
+        second, _ = other.reset(seed=seed)
+        np.testing.assert_array_equal(first["agent_pos"], second["agent_pos"])
+        np.testing.assert_array_equal(first["pixels"]["third_person"], second["pixels"]["third_person"])
+        partner_expert = EXPERTS[partner](other)  # planned from the partner's task, executed in this env
+        other.reset(seed=seed)
+        partner_expert.reset()
+        env.reset(seed=seed)
+        for step in range(env.unwrapped.task.max_steps):
+            _, _, terminated, _, info = env.step(partner_expert.act(step))
+            assert not info["is_success"], f"{partner}'s expert solved {task} at seed {seed}"
+            if terminated:
+                break
+        env.reset(seed=seed)
+        hold = env.unwrapped.robot.pose_action(*env.unwrapped.robot.tcp_pose(env.unwrapped.data), np.zeros(6))
+        for _ in range(env.unwrapped.task.max_steps):
+            assert not env.step(hold)[4]["is_success"]
+    env.close(), other.close()
+
+
+def test_the_cpu_suite_detectors():
+    """press_red_first: red down, then blue, the hand open; blue first is a failure from then on. slide: ≥ 6 cm the
+    right way, upright, on its line."""
+    from lerobot_orthoskill_envs.tasks import make_task
+
+    env = make("press_red_first").unwrapped
+    task, model, data = env.task, env.model, env.data
+    red, blue = (model.joint(b).qposadr[0] for b in ("button_a", "button_b"))
+
+    def press(*depths, closure=0.0):
+        for a, b in depths:
+            data.qpos[red], data.qpos[blue] = -a, -b
+            task.update(model, data, np.full(6, closure))
+        return task.success(model, data)
+
+    env.reset(seed=0)
+    assert not press((0.008, 0.0)) and press((0.0, 0.0), (0.0, 0.008))  # red, then blue
+    env.reset(seed=0)
+    assert not press((0.0, 0.003), (0.008, 0.0), (0.0, 0.008))  # blue touched first: failed for good
+    env.reset(seed=0)
+    assert not press((0.008, 0.0), (0.0, 0.008), closure=0.5)  # pressed with a closed hand
+    env.close()
+
+    env = make("slide_left").unwrapped
+    env.reset(seed=0)
+    task, model, data = env.task, env.model, env.data
+    adr = model.joint("block").qposadr[0]
+    start = data.qpos[adr : adr + 2].copy()
+    for shift, expected in (((0, 0.059), False), ((0, 0.061), True), ((0.04, 0.07), False), ((0, -0.07), False)):
+        data.qpos[adr : adr + 2] = start + np.asarray(shift)
+        mujoco.mj_forward(model, data)
+        assert task.success(model, data) is expected, shift
+    data.qpos[adr : adr + 2] = start + np.array([0, 0.07])
+    data.qpos[adr + 3 : adr + 7] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]  # tipped over
+    mujoco.mj_forward(model, data)
+    assert not task.success(model, data)
+    assert make_task("slide_right").direction == -1.0
     env.close()
 
 

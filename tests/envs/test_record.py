@@ -34,7 +34,7 @@ def test_recorded_datasets_round_trip_with_the_declared_features(recorded):
     assert frame["observation.state"].shape == (22,) and frame["observation.environment_state"].shape == (16,)
     assert frame["action"].shape == (15,) and torch.isfinite(frame["action"]).all()
     warmup = LeRobotDataset("orthoskill/warmup", root=recorded / "warmup")
-    assert warmup.meta.total_episodes == 8 and len(warmup.meta.tasks) == 4  # reach, touch, lift, tap
+    assert warmup.meta.total_episodes == 10 and len(warmup.meta.tasks) == 5  # reach, touch, lift, tap, tap_red
 
 
 def test_objects_datasets_carry_the_object_poses_in_the_state(tmp_path):
