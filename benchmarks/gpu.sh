@@ -12,14 +12,24 @@
 #
 #   bash benchmarks/gpu.sh                          # on the GPU machine
 #   bash benchmarks/gpu.sh --device=cpu --quick     # every script's smoke run on CPU (what the tests run)
+#   bash benchmarks/gpu.sh --full                   # orthoskill-bench's `full` preset instead (see below)
 #
 # Options: --device=cuda|cpu, --quick (each script's smoke run), --out-dir=DIR (default benchmarks/results),
-# --workdir=DIR (the bench cache for the stages; default outputs/orthoskill-bench-gpu).
+# --workdir=DIR (the bench cache for the stages; default outputs/orthoskill-bench-gpu), --full.
+#
+# --full runs `orthoskill-bench --preset=full` (the paper's four real-world skills, every method, three orderings,
+# 3000-step stages, 64x64 images) on the device, 8 method chains at a time with 2 torch threads each for the
+# evaluations' 16 CPU cores, its report in docs/results/full/. Expected time, estimated (not yet measured, no GPU
+# lent so far): ~105 stages of 3000 steps (9 continual methods x 3 orderings x 4 skills, less the shared first
+# LoRA stages; the joint run 12 000) at an assumed ~25 tiny-X-VLA steps/s per chain on one H100, 8 chains at once,
+# is ~1 h of training; the ~300 evaluation cells (20 rollouts of up to 130 steps each, MuJoCo on the CPU) add
+# ~1-2 h. It is resumable: rerun the same command after a stop.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 DEVICE=cuda
 QUICK=()
+FULL=0
 OUT_DIR=benchmarks/results
 WORKDIR=outputs/orthoskill-bench-gpu
 for arg in "$@"; do
@@ -28,7 +38,8 @@ for arg in "$@"; do
     --quick) QUICK=(--quick) ;;
     --out-dir=*) OUT_DIR="${arg#*=}" ;;
     --workdir=*) WORKDIR="${arg#*=}" ;;
-    *) echo "gpu.sh: unknown argument '$arg' (use --device=cuda|cpu, --quick, --out-dir=DIR, --workdir=DIR)" >&2; exit 2 ;;
+    --full) FULL=1 ;;
+    *) echo "gpu.sh: unknown argument '$arg' (use --device=cuda|cpu, --quick, --out-dir=DIR, --workdir=DIR, --full)" >&2; exit 2 ;;
   esac
 done
 if [[ "$DEVICE" == cuda* ]] && ! python -c 'import torch, sys; sys.exit(not torch.cuda.is_available())'; then
@@ -39,6 +50,14 @@ SUFFIX="${DEVICE%%:*}"
 [ ${#QUICK[@]} -gt 0 ] && SUFFIX="${SUFFIX}_quick"
 mkdir -p "$OUT_DIR"
 export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 TQDM_DISABLE=1 PYTHONUNBUFFERED=1
+
+if [ "$FULL" = 1 ]; then
+  started=$SECONDS
+  orthoskill-bench --preset=full --device="$DEVICE" --jobs=8 --threads=2 --workdir="$WORKDIR-full" \
+    --report_dir=docs/results/full
+  echo "gpu.sh: orthoskill-bench --preset=full took $((SECONDS - started)) s; report in docs/results/full/"
+  exit 0
+fi
 
 run() {  # name, then the module's arguments; prints how long each benchmark took
   local name="$1"; shift

@@ -21,7 +21,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from . import regularizers
+from . import regularizers, warm_base
 from .common import dump_json
 from .config import BenchConfig, base_key, config_hash, training_key
 from .data import BenchData, prepare_data
@@ -64,10 +64,16 @@ def build_bench_xvla(cfg: BenchConfig, workdir: Path, seed: int, size: str = "ti
 
 def prepare_base(cfg: BenchConfig, data: BenchData) -> Path:
     """A small LeRobot X-VLA (random init, local tokenizer), warmed up with plain ``lerobot-train`` on the
-    warm-up tasks — the stand-in for a pretrained base; every method starts from this checkpoint."""
+    warm-up tasks — the stand-in for a pretrained base; every method starts from this checkpoint. A committed copy
+    of this very base (:mod:`.warm_base`, keyed by the same hash) is installed instead of training it, unless
+    ``--use_committed_base=false``."""
     from orthoskill_bench.fixtures.tiny_bases import write_xvla_base
 
     folder = cfg.workdir / "base" / config_hash(base_key(cfg))
+    if cfg.use_committed_base:
+        warm_base.install(cfg, folder, data)  # (nothing where the base is already here, or no valid copy exists)
+    else:
+        warm_base.discard(folder)  # a base installed here earlier is trained over; one trained here stays
     init = folder / "init"
     if not (init / "config.json").exists():
         policy = build_bench_xvla(cfg, folder, cfg.seed)
@@ -310,12 +316,17 @@ class Pipeline:
 
         # what still runs here (the base's layer names; the report's latency and rollouts), like threads_per_job
         torch.set_num_threads(cfg.threads)
-        # the warm base trains (one lerobot-train process) while the skills' demos are recorded beside it
         warmup = prepare_data(cfg, progress=self.progress, part="warmup")
-        with ThreadPoolExecutor(max_workers=1) as background:
-            base = background.submit(prepare_base, cfg, warmup)
-            self.data = prepare_data(cfg, progress=self.progress, part="skills", workers=max(1, cfg.jobs - 1))
-            self.base = base.result()
+        if cfg.use_committed_base:
+            warm_base.install(cfg, data=warmup)
+        if (warm_base.base_folder(cfg) / "warmup" / "stage.json").exists():  # installed, or trained earlier
+            self.base = prepare_base(cfg, warmup)
+            self.data = prepare_data(cfg, progress=self.progress, part="skills", workers=max(1, cfg.jobs))
+        else:  # the warm base trains (one lerobot-train process) while the skills' demos are recorded beside it
+            with ThreadPoolExecutor(max_workers=1) as background:
+                base = background.submit(prepare_base, cfg, warmup)
+                self.data = prepare_data(cfg, progress=self.progress, part="skills", workers=max(1, cfg.jobs - 1))
+                self.base = base.result()
         self.targets = adapted_layer_regex(self.base)
         methods = resolve(cfg.methods)
         jobs = [(m, i, o) for m in methods if m.continual for i, o in enumerate(cfg.orderings)]
@@ -376,8 +387,11 @@ def stage_batches(cfg: BenchConfig, checkpoint: Path, dataset: tuple[str, Path],
     frames = LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(policy_cfg, meta))
     from lerobot_orthoskill.gradients import gradient_batches
 
+    from .lerobot_train_compat import decode_only_queried_columns
+
     batches = gradient_batches(len(frames), cfg.grad_batch_size, cfg.seed, max_batches=cfg.grad_max_batches)
-    return [preprocessor(default_collate([frames[i] for i in batch])) for batch in batches]
+    with decode_only_queried_columns():  # (the items are the same, read 2× faster)
+        return [preprocessor(default_collate([frames[i] for i in batch])) for batch in batches]
 
 
 def _orthoskill_info(checkpoint: Path) -> dict[str, Any] | None:

@@ -10,6 +10,16 @@ window's mean ``updt_s`` (forward, backward, clip, optimizer step) and ``data_s`
 first window is warm-up and dropped. The ratio is orthoskill over LoRA per pair, then the median. The gradient passes
 and SVDs are bookkeeping, outside the training loop (``perf.bookkeeping``). Then, in this process, a
 ``torch.profiler`` trace of ``--profile-steps`` training steps of each says where the step's time goes.
+
+``--levers`` instead measures what the benchmark's cheaper-stage levers give one default stage (orthoskill's first
+stage of the quick preset, gradient passes and save included), each configuration run alone on the machine:
+LeRobot's plain ``lerobot-train`` against the bench's launcher (the column-select frame reads), one dataloader
+worker against none, one stage against two side by side (the bench's ``--jobs=2``). For each it records samples per
+second of wall time and of CPU time (the process tree's user + system seconds, ``getrusage`` of the children), the
+stage's fixed cost (its wall time less the training loop's), and the load average; the result is merged into
+``--out`` under ``levers``::
+
+    MUJOCO_GL=egl python -m orthoskill_bench.perf.training_step --levers --out benchmarks/results/training_step.json
 """
 
 from __future__ import annotations
@@ -148,6 +158,103 @@ def profile_steps(stage: dict, steps: int, top: int) -> dict:
     return result
 
 
+#: (name, entry module, dataloader workers, stages side by side)
+LEVERS = (
+    ("lerobot_train_workers1", "lerobot.scripts.lerobot_train", 1, 1),
+    ("launcher_workers1", "orthoskill_bench.lerobot_train_compat", 1, 1),
+    ("launcher_workers0", "orthoskill_bench.lerobot_train_compat", 0, 1),
+    ("lerobot_train_workers1_x2", "lerobot.scripts.lerobot_train", 1, 2),
+    ("launcher_workers1_x2", "orthoskill_bench.lerobot_train_compat", 1, 2),
+    ("launcher_workers0_x2", "orthoskill_bench.lerobot_train_compat", 0, 2),
+)
+
+
+def _timed_stages(entry: str, commands: list[list[str]], logs: list[Path]) -> dict:
+    """Run the stages side by side (one torch thread each); wall and CPU seconds of the whole group."""
+    import resource
+    import subprocess
+    import time
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1", "WANDB_MODE": "disabled"}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    started = time.perf_counter()
+    handles = [log.open("w") for log in logs]
+    procs = [
+        subprocess.Popen([sys.executable, "-m", entry, *c], stdout=h, stderr=subprocess.STDOUT, env=env)
+        for c, h in zip(commands, handles, strict=True)
+    ]
+    load = []
+    while any(p.poll() is None for p in procs):
+        load.append(os.getloadavg()[0])
+        time.sleep(1)
+    wall = time.perf_counter() - started
+    for h in handles:
+        h.close()
+    if any(p.returncode for p in procs):
+        raise RuntimeError(f"a stage failed: see {logs}")
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    # (wall_s is read to within the 1 s poll)
+    return {"wall_s": wall, "cpu_s": cpu, "load_avg_1min_median": statistics.median(load) if load else None}
+
+
+def measure_levers(workdir: Path, steps: int, log_freq: int, preset: str = "quick") -> dict:
+    """What each lever gives one default stage (see the module docstring)."""
+    from orthoskill_bench.config import BenchConfig
+    from orthoskill_bench.data import prepare_data
+    from orthoskill_bench.methods import METHODS as ALL
+    from orthoskill_bench.run import prepare_base
+    from orthoskill_bench.train import adapted_layer_regex, common_args, stage_args
+
+    cfg = BenchConfig(preset=preset, workdir=workdir)
+    data = prepare_data(cfg)
+    base = prepare_base(cfg, data)
+    skill = cfg.skills[0]
+    targets = adapted_layer_regex(base)
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="levers_") as tmp:
+        for name, entry, workers, side_by_side in LEVERS:
+            commands, logs = [], []
+            for k in range(side_by_side):
+                run = Path(tmp) / f"{name}_{k}"
+                args = [
+                    *common_args(cfg, data.train(skill), run, steps),
+                    *stage_args(cfg, ALL["orthoskill"], skill, None, base, targets),
+                ]
+                args = [a for a in args if not a.startswith(("--log_freq=", "--num_workers="))]
+                commands.append([*args, f"--log_freq={log_freq}", f"--num_workers={workers}"])
+                logs.append(Path(tmp) / f"{name}_{k}.log")
+            timing = _timed_stages(entry, commands, logs)
+            loops = [step_times(log.read_text()) for log in logs]
+            samples = steps * cfg.batch_size * side_by_side
+            loop_s = statistics.mean(steps / loop["steps_per_s"] for loop in loops)
+            results[name] = {
+                "entry": entry,
+                "num_workers": workers,
+                "stages_side_by_side": side_by_side,
+                **timing,
+                "samples": samples,
+                "samples_per_wall_s": samples / timing["wall_s"],
+                "samples_per_cpu_s": samples / timing["cpu_s"],
+                "training_loop_s": loop_s,
+                "fixed_s_per_stage": timing["wall_s"] - loop_s,
+                "loop": loops,
+            }
+            print(name, {k: round(v, 2) for k, v in results[name].items() if isinstance(v, float)}, flush=True)
+    base_name = LEVERS[0][0]
+    for name in results:
+        results[name]["cpu_speedup_vs_lerobot_train"] = (
+            results[name]["samples_per_cpu_s"] / results[base_name]["samples_per_cpu_s"]
+        )
+        results[name]["wall_speedup_vs_lerobot_train"] = (
+            results[name]["samples_per_wall_s"] / results[base_name]["samples_per_wall_s"]
+        )
+    return {
+        "stage": {"preset": preset, "skill": skill, "method": "orthoskill", "steps": steps, "batch": cfg.batch_size},
+        "configurations": results,
+    }
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--workdir", type=Path, default=Path("outputs/orthoskill-bench"))
@@ -161,7 +268,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--quick", action="store_true", help="the smoke preset's data, tiny base, 30 steps, once")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/training_step.json"))
+    parser.add_argument("--levers", action="store_true", help="measure the cheaper-stage levers instead (see above)")
     args = parser.parse_args(argv)
+    if args.levers:
+        import json
+
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        payload = json.loads(args.out.read_text()) if args.out.exists() else {}
+        steps = 30 if args.quick else args.steps
+        preset = "smoke" if args.quick else args.preset
+        payload["levers"] = {
+            "command": "python -m orthoskill_bench.perf.training_step "
+            + " ".join(argv if argv is not None else sys.argv[1:]),
+            "machine": {"cpu_count": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__},
+            **measure_levers(args.workdir.resolve(), steps, args.log_freq, preset),
+        }
+        write_json(args.out, payload)
+        return
     if args.quick:
         args.preset, args.sizes, args.steps, args.log_freq, args.repeats, args.profile_steps = (
             "smoke",
