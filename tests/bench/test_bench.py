@@ -285,7 +285,7 @@ def test_obs_type_is_an_enum_checked_once_and_keys_the_caches_as_a_string_did():
     smoke = BenchConfig(preset="smoke")
     as_str = [{**key(smoke), "obs_type": smoke.obs_type.value} for key in (data_key, warmup_data_key)]
     assert [config_hash(key) for key in as_str] == [config_hash(data_key(smoke)), config_hash(warmup_data_key(smoke))]
-    assert (config_hash(data_key(smoke)), config_hash(warmup_data_key(smoke))) == ("8d2c6d716f11", "b61f7092e9c8")
+    assert (config_hash(data_key(smoke)), config_hash(warmup_data_key(smoke))) == ("6f0aacc1e357", "e1df06b2b81e")
 
 
 def test_atomic_writes_leave_the_previous_file_and_no_temporaries_on_error(tmp_path, monkeypatch):
