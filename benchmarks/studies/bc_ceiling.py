@@ -35,7 +35,7 @@ import numpy as np
 
 from orthoskill_bench.common import atomic_write_bytes, write_json
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]  # the repository (this file is benchmarks/studies/…)
 SKILLS = ("flip", "pick", "push", "press")
 WARMUP = ("reach", "touch", "lift", "tap")
 CHUNK, EXECUTED, STATE_DIM, ACTION_DIM = 10, 5, 38, 15

@@ -359,7 +359,7 @@ def main() -> None:
     parser.add_argument("--experiments", nargs="*", default=[], help=f"any of: {', '.join(EXPERIMENTS)}")
     parser.add_argument("--workdir", type=Path, default=Path("outputs/orthoskill-bench"))
     parser.add_argument(
-        "--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "results" / "learnability"
+        "--out", type=Path, default=Path(__file__).resolve().parents[2] / "docs" / "results" / "learnability"
     )
     parser.add_argument("--rollouts", type=int, default=20)
     parser.add_argument("--threads", type=int, default=1)

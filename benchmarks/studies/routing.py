@@ -41,7 +41,7 @@ import torch
 
 from orthoskill_bench.common import SIZES, start_stage, write_json
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]  # the repository (this file is benchmarks/studies/…)
 SKILLS = ("flip", "pick", "push", "press")
 EXTRA = ("reach", "touch")  # warm-up tasks taken as skills five and six
 CHECKPOINTS = (2, 4, 6)

@@ -32,7 +32,7 @@ import torch
 
 from orthoskill_bench.common import write_json
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]  # the repository (this file is benchmarks/studies/…)
 
 
 def stage_checkpoints(run: Path) -> dict[str, Path]:

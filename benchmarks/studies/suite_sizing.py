@@ -27,7 +27,7 @@ from typing import Any
 
 from orthoskill_bench.common import write_json
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]  # the repository (this file is benchmarks/studies/…)
 ROWS = ["seqlora", "joint", "single", "base"]
 TARGETS = {"single_min": 0.8, "joint_min": 0.8, "base_max": 0.2, "forgetting_min": 0.3, "forgotten_skills": 2}
 
