@@ -1,4 +1,5 @@
-"""``orthoskill-bench`` configuration: a draccus dataclass like LeRobot's, with two presets.
+"""``orthoskill-bench`` configuration: a draccus dataclass like LeRobot's, with its presets (quick, smoke, full and
+cpu_suite).
 
 Fields left at ``None`` take the preset's value (``--preset=quick`` by default), so
 ``orthoskill-bench --preset=full --stage_steps=5000`` changes one thing of a preset.
@@ -28,7 +29,7 @@ from .methods import METHODS, resolve
 #: Three orderings of the paper's four real-world skills for ``full`` (the paper's real-world order first; the others
 #: put a different skill first and last, as the paper's three simulated orderings do for its three skills).
 ORDERINGS = (PAPER_SKILLS, ("press", "push", "pick", "flip"), ("pick", "flip", "press", "push"))
-#: The CPU suite's ordering (the default): each skill's conflicting partner two stages after it.
+#: The CPU suite's ordering (the cpu_suite preset): each skill's conflicting partner two stages after it.
 CPU_ORDERING = CPU_SKILLS
 
 #: The observation types a run can use (``--obs_type``), each with the one its demos are recorded with: the
