@@ -341,4 +341,7 @@ def training_key(cfg: BenchConfig) -> dict[str, Any]:
         "grad_batch_size": cfg.grad_batch_size,
         "seed": cfg.seed,
         "threads": cfg.threads,
+        # the peft stages' recipe: since the decoder-reach study they train the velocity decoder too, so stages
+        # cached under the older recipe (same settings, frozen decoder) must not be reused
+        "peft_decoder": "trained",
     }

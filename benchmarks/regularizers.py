@@ -4,7 +4,8 @@ Both run each stage through ``lerobot-train`` (LeRobot's main, via :func:`main` 
 training loss gains the method's penalty, read from the previous stage's regularizer state
 (``regularizer.safetensors``, written by the benchmark after each stage):
 
-* **EWC** (Kirkpatrick et al.) on SeqLoRA's single adapter: ``λ/2 Σ F (θ − θ*)²`` over the LoRA parameters, ``F``
+* **EWC** (Kirkpatrick et al.) on SeqLoRA's single adapter: ``λ/2 Σ F (θ − θ*)²`` over the trained parameters (the
+  LoRA parameters and the velocity decoder trained in full, peft's ``modules_to_save``), ``F``
   the diagonal empirical Fisher (squared gradients of the flow-matching loss, averaged over the stage's
   batches) summed over the past skills, ``θ*`` the parameters after the last skill (online EWC). Paper Table 5:
   λ = 30 000, Fisher over the stage's data (here the same batches as orthoskill's gradient passes).
@@ -12,8 +13,9 @@ training loss gains the method's penalty, read from the previous stage's regular
   current ``A`` and the ``A`` of every past skill (kept in the state after their adapters are merged). Paper
   Table 5: λ = 100.
 
-Parameter keys are the LoRA parameter names relative to the policy, without PEFT's wrapper prefix and adapter
-name (``model.vlm….q_proj.lora_A.weight``), so the files match however the model was loaded.
+Parameter keys are the trained parameters' names relative to the policy, without PEFT's wrapper prefix and adapter
+name (``model.vlm….q_proj.lora_A.weight``, ``model.transformer.action_decoder.fc.weight``), so the files match
+however the model was loaded.
 """
 
 from __future__ import annotations
@@ -37,19 +39,24 @@ ENV_KIND, ENV_STATE, ENV_LAMBDA = (
 
 
 def lora_key(name: str) -> str:
-    """``base_model.model.x.lora_A.default.weight`` → ``x.lora_A.weight``."""
+    """``base_model.model.x.lora_A.default.weight`` → ``x.lora_A.weight``;
+    ``base_model.model.d.modules_to_save.default.fc.weight`` → ``d.fc.weight``."""
     name = name.removeprefix("base_model.model.")
+    name = re.sub(r"\.modules_to_save\.[^.]+\.", ".", name)
     return re.sub(r"\.(lora_[AB])\.[^.]+\.weight$", r".\1.weight", name)
 
 
 def lora_parameters(model: torch.nn.Module, trainable_only: bool = True) -> dict[str, torch.nn.Parameter]:
+    """The adapter's parameters: LoRA's and those of the modules peft trains in full (``modules_to_save``)."""
     return {
-        lora_key(n): p for n, p in model.named_parameters() if ".lora_" in n and (p.requires_grad or not trainable_only)
+        lora_key(n): p
+        for n, p in model.named_parameters()
+        if (".lora_" in n or ".modules_to_save." in n) and (p.requires_grad or not trainable_only)
     }
 
 
 def penalty(kind: str, params: dict[str, torch.Tensor], state: dict[str, torch.Tensor], lam: float) -> torch.Tensor:
-    """The method's penalty on the current LoRA parameters (0 when there is no past skill)."""
+    """The method's penalty on the adapter's current parameters (0 when there is no past skill)."""
     kind = parse_regularizer(kind)
     total = next(iter(params.values())).new_zeros(())
     if kind is Regularizer.EWC:
@@ -86,7 +93,7 @@ def olora_state(previous: dict[str, torch.Tensor], checkpoint: Path) -> dict[str
 def ewc_state(
     previous: dict[str, torch.Tensor], policy: torch.nn.Module, batches, seed: int = 0
 ) -> dict[str, torch.Tensor]:
-    """EWC after a stage: add this skill's diagonal empirical Fisher (squared loss gradients of the LoRA
+    """EWC after a stage: add this skill's diagonal empirical Fisher (squared loss gradients of the adapter's
     parameters, averaged over ``batches``, already preprocessed) and move the anchor to the current values."""
     from lerobot_orthoskill.gradients import accumulate_gradients
 

@@ -50,6 +50,19 @@ def adapted_layer_regex(base: Path) -> str:
     return "^(" + "|".join(n.replace(".", r"\.") for n in names) + ")$"
 
 
+def velocity_decoder() -> str:
+    """The X-VLA module the peft baselines train in full (``--peft.full_training_modules``, peft's
+    ``modules_to_save``): the final velocity decoder, the module orthoskill's MoE gives each skill an expert of.
+
+    It is a ``DomainAwareLinear``, not an ``nn.Linear``, so peft cannot put LoRA on it; left frozen, a skill whose
+    actions the warm base's decoder cannot express is never learned (``slide_right``: 0/20 with LoRA alone,
+    20/20 with the decoder trained too; ``docs/results/learnability/``). Only the frozen-decoder variants of the
+    plugin (KeepLoRA, Separated-Frozen) keep it frozen, as their definition says."""
+    from lerobot_policy_orthoskill.role_maps import BUILTIN_ROLES
+
+    return BUILTIN_ROLES["xvla"].role_map.decoder
+
+
 def common_args(
     cfg: BenchConfig, dataset: tuple[str, Path], output_dir: Path, steps: int, lr: float | None = None
 ) -> list[str]:
@@ -94,7 +107,11 @@ def stage_args(
                 f"--policy.grad_seed={cfg.seed}",
             ]
         return [f"--policy.path={previous}", f"--policy.skill={skill}"]
-    peft = [f"--peft.method_type={method.peft_type}", f"--peft.target_modules={targets}"]
+    peft = [
+        f"--peft.method_type={method.peft_type}",
+        f"--peft.target_modules={targets}",
+        f'--peft.full_training_modules=["{velocity_decoder()}"]',
+    ]
     if method.peft_type == "LORA":
         peft += [f"--peft.r={cfg.lora_rank}", f"--peft.lora_alpha={cfg.lora_rank}"]
     return [f"--policy.path={previous or base}", *peft]

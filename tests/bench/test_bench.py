@@ -199,6 +199,8 @@ def test_the_regularizer_states_are_written_and_read_by_the_next_stage(bench):
     assert fisher and all(f"anchor/{k[7:]}" in ewc for k in fisher) and all(bool((ewc[k] >= 0).all()) for k in fisher)
     past = [k for k in olora if k.startswith("past_A/")]
     assert past and all(olora[k].shape[0] == 2 * 8 for k in past)  # two skills' A, rank 8 each
+    # EWC anchors the velocity decoder too: the peft baselines train it in full (peft's modules_to_save)
+    assert "fisher/model.transformer.action_decoder.fc.weight" in ewc
     second = json.loads((next((bench / "runs").glob("*/ewc/order0/2_slide_left")) / "stage.json").read_text())
     assert second["entry"] == "orthoskill_bench.regularizers"
     assert second["env"]["ORTHOSKILL_BENCH_REGULARIZER_STATE"].endswith("1_press_red_first/regularizer.safetensors")
@@ -211,6 +213,8 @@ def test_penalties_vanish_at_the_anchor_and_grow_away_from_it():
 
     assert reg.lora_key("base_model.model.vlm.q.lora_A.default.weight") == "vlm.q.lora_A.weight"
     assert reg.lora_key("base_model.model.vlm.q.lora_B.weight") == "vlm.q.lora_B.weight"
+    decoder = "base_model.model.model.transformer.action_decoder.modules_to_save.default.fc.weight"
+    assert reg.lora_key(decoder) == "model.transformer.action_decoder.fc.weight"
     theta = {"l.lora_A.weight": torch.ones(2, 4), "l.lora_B.weight": torch.ones(4, 2)}
     state = {f"fisher/{k}": torch.full_like(v, 2.0) for k, v in theta.items()} | {
         f"anchor/{k}": v.clone() for k, v in theta.items()
@@ -248,6 +252,52 @@ def test_the_lora_stage_from_the_base_is_trained_once_and_shared(bench):
     assert (
         runs / "ewc" / "order0" / "1_press_red_first" / "regularizer.safetensors"
     ).exists()  # EWC's own state after it
+
+
+def test_the_peft_baselines_train_the_velocity_decoder_and_carry_it_to_the_next_skill(bench):
+    """The decoder is peft's ``modules_to_save`` in every peft stage (LoRA cannot adapt it), and SeqLoRA's second
+    stage trains on from the first one's copy."""
+    import torch
+    from safetensors.torch import load_file
+
+    key = "base_model.model.model.transformer.action_decoder.fc.weight"
+    runs = next((bench / "runs").glob("*/shared/lora_press_red_first")).parent.parent
+    first = load_file(
+        runs
+        / "shared"
+        / "lora_press_red_first"
+        / "run"
+        / "checkpoints"
+        / "last"
+        / "pretrained_model"
+        / "adapter_model.safetensors"
+    )
+    second = load_file(
+        runs
+        / "seqlora"
+        / "order0"
+        / "2_slide_left"
+        / "run"
+        / "checkpoints"
+        / "last"
+        / "pretrained_model"
+        / "adapter_model.safetensors"
+    )
+    assert key in first and key in second and not torch.equal(first[key], second[key])
+    config = json.loads(
+        (
+            runs
+            / "seqlora"
+            / "order0"
+            / "2_slide_left"
+            / "run"
+            / "checkpoints"
+            / "last"
+            / "pretrained_model"
+            / "adapter_config.json"
+        ).read_text()
+    )
+    assert config["modules_to_save"] == ["model.transformer.action_decoder"]
 
 
 def test_wilson_intervals_and_separated_pairs():
