@@ -1,5 +1,4 @@
-"""``orthoskill-bench`` configuration: a draccus dataclass like LeRobot's, with its presets (quick, smoke, full and
-cpu_suite).
+"""``orthoskill-bench`` configuration: a draccus dataclass like LeRobot's, with its presets (quick, smoke and full).
 
 Fields left at ``None`` take the preset's value (``--preset=quick`` by default), so
 ``orthoskill-bench --preset=full --stage_steps=5000`` changes one thing of a preset.
@@ -29,7 +28,7 @@ from .methods import METHODS, resolve
 #: Three orderings of the paper's four real-world skills for ``full`` (the paper's real-world order first; the others
 #: put a different skill first and last, as the paper's three simulated orderings do for its three skills).
 ORDERINGS = (PAPER_SKILLS, ("press", "push", "pick", "flip"), ("pick", "flip", "press", "push"))
-#: The CPU suite's ordering (the cpu_suite preset): each skill's conflicting partner two stages after it.
+#: The CPU suite's ordering (the quick default): each skill's conflicting partner two stages after it.
 CPU_ORDERING = CPU_SKILLS
 
 #: The observation types a run can use (``--obs_type``), each with the one its demos are recorded with: the
@@ -41,11 +40,12 @@ RECORDED_OBS_TYPE: dict[ObsType, ObsType] = {
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # The CPU default, sized from the learnability study (docs/results/learnability/) for one cold run on 2 CPU
-    # cores, recording included: every baseline of the paper's main table, one ordering, 20 rollouts per cell.
+    # The CPU default: the CPU suite (four short primitives in two conflicting pairs), sized by measurement
+    # (studies/suite_sizing.py, docs/results/learnability/) for one cold run on 2 CPU cores, recording included:
+    # every baseline of the paper's main table, one ordering, 20 rollouts per cell.
     "quick": {
-        "orderings": [list(ORDERINGS[0])],
-        "warmup_tasks": list(PAPER_WARMUP_TASKS),
+        "orderings": [list(CPU_ORDERING)],
+        "warmup_tasks": list(CPU_WARMUP_TASKS),
         "methods": [
             "orthoskill",
             "keeplora",
@@ -68,7 +68,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         "warmup_episodes": 50,
         "warmup_steps": 3000,
         "warmup_lr": 1e-3,
-        "stage_steps": 400,
+        # the suite sizing: single-skill LoRA 16/13/11/20 of 20 at 400 steps, 17/20/19/20 at 800
+        "stage_steps": 800,
+        # the joint ceiling (every parameter, the warm-up's lr): at 1 × K × 800 steps press_blue_first 15/20, at 2 ×
+        # 20/20 on all four (suite sizing)
+        "joint_step_factor": 2,
         "batch_size": 16,
         "lr": 1e-2,  # LoRA learns faster at 1e-2 than at 3e-3 on all four skills (learnability study, second pass)
         "chunk_size": 10,
@@ -95,6 +99,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "warmup_steps": 20,
         "warmup_lr": 1e-3,
         "stage_steps": 10,
+        "joint_step_factor": 1,
         "batch_size": 4,
         "lr": 1e-3,
         "chunk_size": 10,
@@ -121,6 +126,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "warmup_steps": 5000,
         "warmup_lr": 1e-3,
         "stage_steps": 3000,
+        "joint_step_factor": 1,
         "batch_size": 16,
         "lr": 3e-3,
         "chunk_size": 10,
@@ -134,14 +140,6 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 PRESETS["smoke"]["methods"] = list(PRESETS["quick"]["methods"])
-# The CPU suite (four short primitives in two conflicting pairs) at the default's budget: being sized (issue 27,
-# benchmarks/studies/suite_sizing.py, docs/results/learnability/cpu_suite.json); it becomes the default once its
-# single-skill and joint rows reach 80 % on every skill.
-PRESETS["cpu_suite"] = {
-    **PRESETS["quick"],
-    "orderings": [list(CPU_ORDERING)],
-    "warmup_tasks": list(CPU_WARMUP_TASKS),
-}
 
 
 @dataclass
@@ -172,7 +170,8 @@ class BenchConfig:
     warmup_episodes: int | None = None  # demos per warm-up task
     warmup_steps: int | None = None
     warmup_lr: float | None = None  # peak learning rate of the warm-up (the stages use --lr)
-    stage_steps: int | None = None  # lerobot-train steps per skill (joint: K × this)
+    stage_steps: int | None = None  # lerobot-train steps per skill
+    joint_step_factor: int | None = None  # the joint ceiling trains joint_step_factor × K × stage_steps
     batch_size: int | None = None
     lr: float | None = None
     chunk_size: int | None = None  # the base's action chunk (steps predicted per call)
@@ -242,6 +241,7 @@ class BenchConfig:
             "warmup_episodes",
             "warmup_steps",
             "stage_steps",
+            "joint_step_factor",
             "batch_size",
             "chunk_size",
             "n_action_steps",
@@ -344,4 +344,5 @@ def training_key(cfg: BenchConfig) -> dict[str, Any]:
         # the peft stages' recipe: since the decoder-reach study they train the velocity decoder too, so stages
         # cached under the older recipe (same settings, frozen decoder) must not be reused
         "peft_decoder": "trained",
+        "joint": f"full_finetune x{cfg.joint_step_factor}",  # (LoRA for K × the stage steps before the suite sizing)
     }

@@ -18,7 +18,8 @@ Only the recipe differs:
 ``peft_osf``                  LeRobot's ``--peft.method_type=OSF`` (peft's Orthogonal Subspace Fine-tuning)
 ``ewc``                       SeqLoRA + EWC penalty (λ 30 000, Fisher over the stage's data; :mod:`.regularizers`)
 ``olora``                     IncLoRA + O-LoRA orthogonality loss on the ``A`` matrices (λ 100)
-``joint``                     not continual: LoRA on all skills' data at once, K × the stage steps (the ceiling)
+``joint``                     not continual: every parameter on all skills' data at once, ``joint_step_factor`` × K
+                              × the stage steps, at the warm-up's lr (the ceiling: more capacity than a stage)
 ``single``                    not continual: LoRA on each skill alone from the warm base (the per-skill ceiling)
 ``base``                      the warm base alone, no skill training (the floor)
 ============================  =================================================================================
@@ -85,7 +86,7 @@ METHODS: dict[str, Method] = {
             regularizer=Regularizer.OLORA,
             reg_lambda=100.0,
         ),
-        Method("joint", "Joint multi-task (upper bound)", "joint", peft_type="LORA"),
+        Method("joint", "Joint multi-task (upper bound)", "joint"),
         Method("single", "Single skill (each alone from the warm base)", "single", peft_type="LORA"),
         Method("base", "Warm base (floor)", "base"),
     )

@@ -283,8 +283,14 @@ class Pipeline:
         cfg, skills = self.cfg, self.cfg.skills
         folder = self.runs / method.name
         if method.family == "joint":
-            args = common_args(cfg, self.data.joint, folder / "run", cfg.stage_steps * len(skills))
-            args += stage_args(cfg, METHODS["seqlora"], "joint", None, self.base, self.targets)
+            # the ceiling: the warm-up's own recipe (every parameter, its lr) continued on all skills' data for
+            # joint_step_factor × K × the stage steps; LoRA at the stages' lr for K × the stage steps did not read
+            # the press pair's instruction (suite sizing)
+            steps = cfg.joint_step_factor * cfg.stage_steps * len(skills)
+            args = [
+                f"--policy.path={self.base}",
+                *common_args(cfg, self.data.joint, folder / "run", steps, cfg.warmup_lr),
+            ]
             record = train_stage(folder, args, self.threads_per_job())
             checkpoint, seconds = Path(record["checkpoint"]), record["seconds"]
         else:

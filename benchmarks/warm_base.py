@@ -24,7 +24,7 @@ trains as before — a committed base is a cache, and a cache that cannot be tru
 failed run; or the warm-up demos recorded here differ from those it was trained on (the warm-up tasks changed
 without changing base_key), with a warning, likewise.
 
-    python -m orthoskill_bench.warm_base --preset=cpu_suite        # train (or reuse) that preset's base, export it
+    python -m orthoskill_bench.warm_base --preset=quick        # train (or reuse) that preset's base, export it
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
     MUJOCO_GL=egl python -m orthoskill_bench.studies.decoder_reach                  # slide_right and slide_left
     MUJOCO_GL=egl python -m orthoskill_bench.studies.decoder_reach --report         # the table only
 
-One skill's stage from the ``cpu_suite`` preset's warm base, on its demos, at the preset's steps, batch and
+One skill's stage from the ``quick`` preset (the default)'s warm base, on its demos, at the preset's steps, batch and
 schedule, in four recipes that differ in what is trained:
 
 * ``lora_frozen_decoder``: LoRA on the adapted layers only (the recipe before this study);
@@ -117,7 +117,7 @@ def main() -> None:
         from orthoskill_bench.run import prepare_base
 
         torch.set_num_threads(args.threads)
-        cfg = BenchConfig(preset="cpu_suite", workdir=args.workdir.resolve(), rerun=False)
+        cfg = BenchConfig(preset="quick", workdir=args.workdir.resolve(), rerun=False)
         data = prepare_data(cfg)
         base = prepare_base(cfg, data)
         for skill in args.skills:

@@ -2,18 +2,21 @@
 
     MUJOCO_GL=egl python -m orthoskill_bench.studies.suite_sizing --stage-steps 200 400    # one run per budget
     MUJOCO_GL=egl python -m orthoskill_bench.studies.suite_sizing --report                 # the table only
+    python -m orthoskill_bench.studies.suite_sizing --from-results outputs/orthoskill-bench/report/results.json
 
-Each budget is one ``orthoskill-bench`` run of the ``cpu_suite`` preset (the CPU suite, its demos, its warm base,
-the default's stage recipe) restricted to four rows, with every other setting the preset's: the warm base alone,
-each skill learned alone from it (single), all skills at once (joint, the ceiling), and SeqLoRA (plain LoRA, one
-skill after the other).
+Each budget is one ``orthoskill-bench`` run of the ``quick`` preset (the default: the CPU suite, its demos, its warm
+base, its stage recipe) restricted to four rows, with every other setting the preset's: the warm base alone, each
+skill learned alone from it (single), all skills at once (joint, the ceiling), and SeqLoRA (plain LoRA, one skill
+after the other).
 No other method runs: the suite and its budget are chosen from these rows only, never from OrthoSkill's numbers or
 any other method's. The targets (issue 27, item 3):
 
 * single ≥ 0.80 and joint ≥ 0.80 on every skill; the warm base ≤ 0.20 on every skill;
 * SeqLoRA ends ≥ 0.30 below its own just-learned level (R[k][k] − R[K][k]) on at least two earlier skills.
 
-Runs share ``--workdir`` (demos and warm base are made once), and write ``docs/results/learnability/cpu_suite.json``.
+``--from-results`` reads the four rows from a finished default run instead (its ``results.json``: the same rows at
+its own budget, none trained again). Runs share ``--workdir`` (demos and warm base are made once), and write
+``docs/results/learnability/cpu_suite.json``.
 """
 
 from __future__ import annotations
@@ -79,7 +82,7 @@ def run_budget(steps: int, workdir: Path, jobs: int) -> dict[str, Any]:
     from orthoskill_bench.config import BenchConfig
     from orthoskill_bench.run import Pipeline
 
-    cfg = BenchConfig(preset="cpu_suite", workdir=workdir, methods=ROWS, stage_steps=steps, jobs=jobs, rerun=False)
+    cfg = BenchConfig(preset="quick", workdir=workdir, methods=ROWS, stage_steps=steps, jobs=jobs, rerun=False)
     results = Pipeline(cfg).run()
     return {
         "stage_steps": steps,
@@ -90,12 +93,26 @@ def run_budget(steps: int, workdir: Path, jobs: int) -> dict[str, Any]:
     }
 
 
+def budget_from_results(report: dict[str, Any], source: str) -> dict[str, Any]:
+    """The four rows of a finished ``orthoskill-bench`` run (its ``results.json``), as :func:`run_budget` gives them."""
+    settings = report["config"]
+    skills = settings["orderings"][0]
+    return {
+        "stage_steps": settings["stage_steps"],
+        "settings": {k: v for k, v in settings.items() if k not in ("workdir", "report_dir")},
+        "ordering": skills,
+        "seconds": report["raw"].get("seconds"),
+        "from_results": source,
+        **rows_of(report["raw"], skills),
+    }
+
+
 def table(payload: dict[str, Any]) -> str:
     lines = [
         "| stage steps | row | " + " | ".join(payload["skills"]) + " | check |",
         "|---|---|" + "---|" * len(payload["skills"]) + "---|",
     ]
-    for steps, run in sorted(payload["budgets"].items(), key=lambda kv: int(kv[0])):
+    for steps, run in sorted(payload["budgets"].items(), key=lambda kv: (int(kv[1].get("stage_steps", kv[0])), kv[0])):
         for row in ("base", "single", "joint"):
             cells = [f"{run[row][s]['successes']}/{run[row][s]['rollouts']}" for s in payload["skills"]]
             lines.append(
@@ -116,8 +133,15 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "learnability" / "cpu_suite.json")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--report", action="store_true", help="print the table of what --out holds")
+    parser.add_argument("--from-results", type=Path, help="an orthoskill-bench results.json to read the rows from")
     args = parser.parse_args()
     payload = json.loads(args.out.read_text()) if args.out.exists() else {"budgets": {}}
+    if args.from_results:
+        run = budget_from_results(json.loads(args.from_results.read_text()), str(args.from_results))
+        payload["budgets"][f"{run['stage_steps']} (default run)"] = run
+        payload.update(skills=run["ordering"], targets=TARGETS)
+        write_json(args.out, payload)
+        print(table(payload), flush=True)
     for steps in args.stage_steps:
         run = run_budget(steps, args.workdir.resolve(), args.jobs)
         payload["budgets"][str(steps)] = run

@@ -100,17 +100,12 @@ def test_config_presets_and_errors():
     assert quick.preset == "quick" and {"orthoskill", "keeplora", "seqlora", "peft_osf", "joint"} <= set(quick.methods)
     assert len(quick.orderings) == 1 and len(BenchConfig(preset="full").orderings) == 3
     assert set(BenchConfig(preset="full").methods) == set(METHODS)
-    # `cpu_suite` runs the CPU suite at the default's budget; `full` the paper's four real-world skills with their
-    # warm-up, unchanged
+    # the default runs the CPU suite; `full` the paper's four real-world skills with their warm-up, unchanged
     from lerobot_orthoskill_envs.spec import CPU_SKILLS, CPU_WARMUP_TASKS, PAPER_SKILLS, PAPER_WARMUP_TASKS
 
-    full, suite = BenchConfig(preset="full"), BenchConfig(preset="cpu_suite")
-    assert suite.skills == list(CPU_SKILLS) and suite.warmup_tasks == list(CPU_WARMUP_TASKS)
+    full = BenchConfig(preset="full")
+    assert quick.skills == list(CPU_SKILLS) and quick.warmup_tasks == list(CPU_WARMUP_TASKS)
     assert full.skills == list(PAPER_SKILLS) and full.warmup_tasks == list(PAPER_WARMUP_TASKS)
-    assert quick.skills == list(PAPER_SKILLS) and quick.warmup_tasks == list(PAPER_WARMUP_TASKS)  # until it is sized
-    assert {k: v for k, v in PRESETS["cpu_suite"].items() if k not in ("orderings", "warmup_tasks")} == {
-        k: v for k, v in PRESETS["quick"].items() if k not in ("orderings", "warmup_tasks")
-    }
     assert full.stage_steps == 3000 and all(set(o) == set(PAPER_SKILLS) for o in full.orderings)
     assert set(BenchConfig(preset="smoke").skills) <= set(CPU_SKILLS)
     assert BenchConfig(stage_steps=7).stage_steps == 7 and BenchConfig().stage_steps == PRESETS["quick"]["stage_steps"]

@@ -20,7 +20,7 @@ class Data:
 @pytest.fixture
 def recipes(monkeypatch, tmp_path):
     monkeypatch.setattr(train, "adapted_layer_regex", lambda base: "^(layer)$")
-    cfg = BenchConfig(preset="cpu_suite", workdir=tmp_path)
+    cfg = BenchConfig(preset="quick", workdir=tmp_path)
     return cfg, {
         r: decoder_reach.recipe_args(r, cfg, Data(), Path("/base"), "slide_right", tmp_path)
         for r in decoder_reach.RECIPES
@@ -29,7 +29,7 @@ def recipes(monkeypatch, tmp_path):
 
 def test_the_peft_stage_trains_the_velocity_decoder(recipes):
     cfg, _ = recipes
-    for name in ("seqlora", "inclora", "peft_osf", "ewc", "olora", "joint", "single"):
+    for name in ("seqlora", "inclora", "peft_osf", "ewc", "olora", "single"):
         args = train.stage_args(cfg, METHODS[name], "slide_right", None, Path("/base"), "^(layer)$")
         assert '--peft.full_training_modules=["model.transformer.action_decoder"]' in args, name
     orthoskill = train.stage_args(cfg, METHODS["keeplora"], "slide_right", None, Path("/base"), "")

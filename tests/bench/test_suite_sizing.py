@@ -38,3 +38,13 @@ def test_the_rows_and_checks_follow_the_targets():
     assert failing["checks"] == {"single": False, "joint": True, "base": False, "seqlora_forgets": False}
     text = table({"skills": SKILLS, "budgets": {"400": rows, "800": failing}})
     assert "| 400 | single | 20/20 | 16/20 | 18/20 | 19/20 | pass |" in text and text.count("FAIL") == 3
+
+
+def test_a_finished_runs_results_give_the_same_rows():
+    from orthoskill_bench.studies.suite_sizing import budget_from_results
+
+    raw = result([20, 16, 18, 19], [17, 16, 20, 18], [4, 0, 1, 0], [[20], [4, 19], [18, 2, 20], [3, 18, 1, 20]])
+    report = {"config": {"orderings": [SKILLS], "stage_steps": 800, "workdir": "w"}, "raw": {**raw, "seconds": 9.0}}
+    run = budget_from_results(report, "results.json")
+    assert run["stage_steps"] == 800 and run["ordering"] == SKILLS and "workdir" not in run["settings"]
+    assert run["seqlora_forgetting"] == rows_of(raw, SKILLS)["seqlora_forgetting"] and run["seconds"] == 9.0

@@ -54,10 +54,10 @@ def test_every_committed_base_passes_its_checks():
     folders = sorted(p for p in warm_base.COMMITTED_DIR.glob("*") if p.is_dir())
     for folder in folders:
         assert warm_base.check(folder, folder.name)[1] == [], folder
-    # the CPU suite's base is among them, so its runs skip the warm-up (re-export it with
-    # `python -m orthoskill_bench.warm_base --preset=cpu_suite` when a setting or the vocabulary changes its hash)
-    suite = warm_base.recipe_hash(BenchConfig(preset="cpu_suite"))
-    assert suite in {folder.name for folder in folders}, f"no committed warm base for the cpu_suite preset ({suite})"
+    # the default's base is among them, so its runs skip the warm-up (re-export it with
+    # `python -m orthoskill_bench.warm_base --preset=quick` when a setting or the vocabulary changes its hash)
+    default = warm_base.recipe_hash(BenchConfig(preset="quick"))
+    assert default in {folder.name for folder in folders}, f"no committed warm base for the quick preset ({default})"
 
 
 # ---------------------------------------------------------------------- fast: a stand-in for the trained base
