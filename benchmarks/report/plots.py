@@ -48,7 +48,7 @@ def plot_all(summary: dict[str, Any], out: Path) -> list[str]:
                         color="w" if kind == "success" else "k",
                     )
             ax.set_title(entry["label"], fontsize=8)
-            ax.set_xticks(range(len(order)), order, fontsize=7)
+            ax.set_xticks(range(len(order)), order, fontsize=7, rotation=30, ha="right")  # the suite's names are long
             ax.set_yticks(range(len(order)), [f"after {s}" for s in order], fontsize=7)
         fig.suptitle(
             "sim success R[i][j]" if kind == "success" else "held-out action FVU (lower is better)", fontsize=9
