@@ -29,22 +29,16 @@ from pathlib import Path
 from typing import Any
 
 from orthoskill_bench.common import write_json
+from orthoskill_bench.report import wilson_interval
 
 REPO = Path(__file__).resolve().parents[2]  # the repository (this file is benchmarks/studies/…)
 ROWS = ["seqlora", "joint", "single", "base"]
 TARGETS = {"single_min": 0.8, "joint_min": 0.8, "base_max": 0.2, "forgetting_min": 0.3, "forgotten_skills": 2}
 
 
-def wilson(wins: int, n: int) -> list[float]:
-    from scipy.stats import binomtest
-
-    low, high = binomtest(wins, n).proportion_ci(0.95, method="wilson")
-    return [float(low), float(high)]
-
-
 def cell(sim: dict[str, Any]) -> dict[str, Any]:
     wins, n = sum(sim["successes"]), len(sim["successes"])
-    return {"success_rate": wins / n, "successes": wins, "rollouts": n, "ci95": wilson(wins, n)}
+    return {"success_rate": wins / n, "successes": wins, "rollouts": n, "ci95": list(wilson_interval(wins, n))}
 
 
 def rows_of(results: dict[str, Any], skills: list[str]) -> dict[str, Any]:

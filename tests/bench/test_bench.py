@@ -255,43 +255,15 @@ def test_the_peft_baselines_train_the_velocity_decoder_and_carry_it_to_the_next_
     import torch
     from safetensors.torch import load_file
 
+    from orthoskill_bench.train import last_checkpoint
+
     key = "base_model.model.model.transformer.action_decoder.fc.weight"
     runs = next((bench / "runs").glob("*/shared/lora_press_red_first")).parent.parent
-    first = load_file(
-        runs
-        / "shared"
-        / "lora_press_red_first"
-        / "run"
-        / "checkpoints"
-        / "last"
-        / "pretrained_model"
-        / "adapter_model.safetensors"
-    )
-    second = load_file(
-        runs
-        / "seqlora"
-        / "order0"
-        / "2_slide_left"
-        / "run"
-        / "checkpoints"
-        / "last"
-        / "pretrained_model"
-        / "adapter_model.safetensors"
-    )
-    assert key in first and key in second and not torch.equal(first[key], second[key])
-    config = json.loads(
-        (
-            runs
-            / "seqlora"
-            / "order0"
-            / "2_slide_left"
-            / "run"
-            / "checkpoints"
-            / "last"
-            / "pretrained_model"
-            / "adapter_config.json"
-        ).read_text()
-    )
+    first = last_checkpoint(runs / "shared" / "lora_press_red_first" / "run")
+    second = last_checkpoint(runs / "seqlora" / "order0" / "2_slide_left" / "run")
+    first_adapter, second_adapter = (load_file(c / "adapter_model.safetensors") for c in (first, second))
+    assert key in first_adapter and key in second_adapter and not torch.equal(first_adapter[key], second_adapter[key])
+    config = json.loads((second / "adapter_config.json").read_text())
     assert config["modules_to_save"] == ["model.transformer.action_decoder"]
 
 
