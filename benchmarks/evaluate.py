@@ -30,7 +30,9 @@ def load_policy(checkpoint: str | Path, env_cfg, device: str = "cpu", overrides:
     inference-time fields of its config first, as ``--policy.<field>=…`` would (e.g. ``n_action_steps``)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_policy, make_pre_post_processors
+    from lerobot.utils.import_utils import register_third_party_plugins
 
+    register_third_party_plugins()  # as lerobot-eval does: an orthoskill checkpoint needs the plugin's config class
     cfg = PreTrainedConfig.from_pretrained(checkpoint)
     cfg.pretrained_path = Path(checkpoint)
     cfg.device = device

@@ -14,6 +14,9 @@ stages through :mod:`.regularizers`, whose main adds the method's penalty and th
   ``hf_dataset[key][indices]``; under the dataset's custom transform ``datasets`` decodes every column of those
   rows before it picks the key, so an item with a 10-step action chunk and two PNG cameras costs 22 image
   decodes where 2 are used. The upstream one-line fix selects the column first. Items are bit-identical.
+  ``select_columns`` itself builds a new ``Dataset`` (a deep copy of its metadata: 55 % of an item's read once the
+  decodes are gone), so the launcher makes each column's selection once per dataset and reuses it
+  (:func:`_column`): 4.0 → 2.0 → 0.8 ms per item on the bench's press data, items bit-identical.
 
 The plugin itself patches nothing: only the benchmark's runs read this way.
 """
@@ -25,6 +28,7 @@ import copyreg
 import dataclasses
 import hashlib
 import inspect
+import weakref
 from collections.abc import Iterator
 
 import torch
@@ -50,7 +54,20 @@ def drop_foreign_peft_keys() -> None:
 #: sha256 of ``inspect.getsource(DatasetReader._query_hf_dataset)`` in LeRobot 0.6.1, the method copied below.
 QUERY_SOURCE_SHA256 = "336ace4535aca2dd49f3ec1169383df7b9210bd4972f60291c85d5bc66309837"
 ORIGINAL_LINE = "result[key] = torch.stack(self.hf_dataset[key][relative_indices])"
-FIXED_LINE = "result[key] = torch.stack(self.hf_dataset.select_columns(key)[relative_indices][key])"
+FIXED_LINE = "result[key] = torch.stack(_column(self.hf_dataset, key)[relative_indices][key])"
+
+#: Each ``datasets.Dataset``'s one-column selections, made once (freed with the dataset).
+_COLUMNS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _column(hf_dataset, key: str):
+    """``hf_dataset.select_columns(key)``, made once per dataset and key: a selection is a new ``Dataset`` (its
+    metadata deep-copied), which cost more than the read itself. The view keeps the dataset's format and transform
+    as they were when it was made; LeRobot sets them once, when it loads the dataset."""
+    columns = _COLUMNS.setdefault(hf_dataset, {})
+    if key not in columns:
+        columns[key] = hf_dataset.select_columns(key)
+    return columns[key]
 
 
 # LeRobot 0.6.1's method, copied exactly (line wrapping aside) but for FIXED_LINE; tests/bench/test_launcher.py
@@ -65,7 +82,7 @@ def _query_hf_dataset(self, query_indices: dict[str, list[int]]) -> dict:
             q_idx if self._absolute_to_relative_idx is None else [self._absolute_to_relative_idx[idx] for idx in q_idx]
         )
         try:
-            result[key] = torch.stack(self.hf_dataset.select_columns(key)[relative_indices][key])
+            result[key] = torch.stack(_column(self.hf_dataset, key)[relative_indices][key])
         except (KeyError, TypeError, IndexError):
             result[key] = torch.stack(self.hf_dataset[relative_indices][key])
     return result

@@ -34,7 +34,7 @@ from .lora import OrthogonalLoraLinear, orthogonal_lora_init
 from .options import BasisSource, LoraInitSvd, RoutingFeatures, choice
 from .roles import BudgetConfig, LayerSpec, Role, RoleMap, discover_layers, layers_by_role
 from .routing import FeatureMoments
-from .subspace import SkillSubspace, input_space_gradient, subspace_occupancy_ratio
+from .subspace import SkillSubspace, energy_share, input_space_gradient, subspace_occupancy_ratio
 from .surgery import get_submodule, replace_submodule
 
 logger = logging.getLogger(__name__)
@@ -257,6 +257,32 @@ class OrthoSkillAdapter:
                 input_space_gradient(gradient), basis, self.rank, self.lora_init_svd
             )
         return inits
+
+    @torch.no_grad()
+    def gradient_headroom(
+        self, gradients: Mapping[str, Tensor], lora_inits: Mapping[str, Tensor]
+    ) -> dict[str, dict[str, float]]:
+        """Where a new skill's pre-skill gradient ``G′`` lies, per role (the mean over its layers):
+        ``in_old_subspaces``, the share of its energy inside the old skills' bases ``M`` (the part the projection
+        takes away), and ``in_lora``, the share inside the frozen ``A`` (the part ``B`` can follow). A skill whose
+        gradient lies mostly in ``M`` (a skill on the same inputs as an old one, told apart by little) has little
+        room to learn in: this is the plasticity the method trades for keeping old skills."""
+        by_role: dict[str, dict[str, float]] = {}
+        for role, specs in layers_by_role(self.layers).items():
+            shares = [
+                (
+                    energy_share(input_space_gradient(gradients[s.name]), self.subspaces[s.name].basis),
+                    energy_share(input_space_gradient(gradients[s.name]), lora_inits[s.name]),
+                )
+                for s in specs
+                if gradients[s.name].square().sum() > 0  # layers the loss never reaches say nothing
+            ]
+            if shares:
+                by_role[role.value] = {
+                    "in_old_subspaces": sum(old for old, _ in shares) / len(shares),
+                    "in_lora": sum(lora for _, lora in shares) / len(shares),
+                }
+        return by_role
 
     def begin_skill(
         self,

@@ -48,6 +48,17 @@ def project_off(matrix: Tensor, basis: Tensor) -> Tensor:
     return matrix - basis @ (basis.T @ matrix)
 
 
+def energy_share(matrix: Tensor, basis: Tensor) -> float:
+    """``‖Mᵀ X‖² / ‖X‖²``: the share of ``matrix``'s energy (d_in × n) inside ``span(basis)`` (orthonormal
+    columns); 0 for an empty basis or a zero matrix."""
+    matrix = matrix.to(torch.float32)
+    total = matrix.square().sum()
+    if basis.shape[1] == 0 or total <= 0:
+        return 0.0
+    basis = basis.to(device=matrix.device, dtype=torch.float32)
+    return float((basis.T @ matrix).square().sum() / total)
+
+
 def orthonormalize_against(columns: Tensor, basis: Tensor, min_norm: float = _NEW_DIRECTION_MIN_NORM) -> Tensor:
     """Orthonormal columns spanning the part of ``columns`` outside ``basis``.
 

@@ -80,6 +80,8 @@ class StageProgress:
     post_passes: int = 0
     # what the stage normalizes with and where it came from (stage.settle_statistics), kept in the skill's record
     normalization: dict[str, Any] | None = None
+    # where the pre-skill gradient lay (OrthoSkillAdapter.gradient_headroom), kept in the skill's record
+    headroom: dict[str, dict[str, float]] | None = None
     guard: DivergenceGuard | None = None
 
     def add_time(self, key: str, seconds: float) -> None:
@@ -318,6 +320,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             self._settle_statistics(dataset_meta, saved)
             self._stage = StageProgress(skill, GradientPassData(config, dataset_meta), steps=open_stage.steps)
             self._stage.normalization = own
+            self._stage.headroom = open_stage.consolidation.record.metadata.get("pre_skill_gradient")
             self._stage.guard = DivergenceGuard.of(config, skill)
             logger.info("resuming skill %r at stage step %d (A kept, no pre-skill pass)", skill, self._stage.steps)
             return
@@ -377,6 +380,15 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         self._stage = StageProgress(skill, data, guard=DivergenceGuard.of(self.config, skill))
         self._stage.add_time("pre_gradient_pass", passed - started)
         self._stage.add_time("pre_svd", time.perf_counter() - passed)
+        self._stage.headroom = self.adapter.gradient_headroom(gradients, inits)
+        for role, share in self._stage.headroom.items():
+            logger.info(
+                "skill %r, %s: %.0f%% of its gradient's energy lies in the old skills' subspaces, %.0f%% in the new A",
+                skill,
+                role,
+                100 * share["in_old_subspaces"],
+                100 * share["in_lora"],
+            )
         self._consolidation = None
 
     def _retire_skill(self, skill: str) -> None:
@@ -424,6 +436,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         metadata = {"dataset": dataset_identity(self._stage.data.meta), "steps": self._stage.steps}
         if self._stage.normalization is not None:
             metadata["normalization"] = self._stage.normalization
+        if self._stage.headroom is not None:
+            metadata["pre_skill_gradient"] = self._stage.headroom
         result = self.adapter.consolidate(gradients, metadata)
         # every save consolidates (a stage saving N times pays N post-skill passes): the totals say so
         self._stage.add_time("post_gradient_pass", passed - started)

@@ -13,8 +13,9 @@ and SVDs are bookkeeping, outside the training loop (``perf.bookkeeping``). Then
 
 ``--levers`` instead measures what the benchmark's cheaper-stage levers give one default stage (orthoskill's first
 stage of the quick preset, gradient passes and save included), each configuration run alone on the machine:
-LeRobot's plain ``lerobot-train`` against the bench's launcher (the column-select frame reads), one dataloader
-worker against none, one stage against two side by side (the bench's ``--jobs=2``). For each it records samples per
+LeRobot's plain ``lerobot-train`` against the bench's launcher (the column-select frame reads, each column's
+selection made once; ``select_each_read``: the one-line fix alone, a selection per read), one dataloader worker
+against none, one stage against two side by side (the bench's ``--jobs=2``). For each it records samples per
 second of wall time and of CPU time (the process tree's user + system seconds, ``getrusage`` of the children), the
 stage's fixed cost (its wall time less the training loop's), and the load average; the result is merged into
 ``--out`` under ``levers``::
@@ -162,9 +163,11 @@ def profile_steps(stage: dict, steps: int, top: int) -> dict:
 LEVERS = (
     ("lerobot_train_workers1", "lerobot.scripts.lerobot_train", 1, 1),
     ("launcher_workers1", "orthoskill_bench.lerobot_train_compat", 1, 1),
+    ("select_each_read_workers0", "orthoskill_bench.perf.launcher_select_each_read", 0, 1),
     ("launcher_workers0", "orthoskill_bench.lerobot_train_compat", 0, 1),
     ("lerobot_train_workers1_x2", "lerobot.scripts.lerobot_train", 1, 2),
     ("launcher_workers1_x2", "orthoskill_bench.lerobot_train_compat", 1, 2),
+    ("select_each_read_workers0_x2", "orthoskill_bench.perf.launcher_select_each_read", 0, 2),
     ("launcher_workers0_x2", "orthoskill_bench.lerobot_train_compat", 0, 2),
 )
 

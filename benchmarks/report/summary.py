@@ -198,10 +198,12 @@ def honesty_notes(summary: dict) -> list[str]:
             mse = other["retention"]["final_fvu"]["mean"] - ours["retention"]["final_fvu"]["mean"]
             rise = other["retention"]["mean_increase"]["mean"] - ours["retention"]["mean_increase"]["mean"]
             (lo_a, hi_a), (lo_b, hi_b) = ours["final_sr_ci"]["ci95"], other["final_sr_ci"]["ci95"]
-            separated = "outside" if lo_a > hi_b or lo_b > hi_a else "within"
+            if lo_a > hi_b or lo_b > hi_a:
+                on_sr = f"{verdict(sr, 'Final SR')} ({sr * 100:+.1f} points, outside the 95 % intervals)"
+            else:  # overlapping intervals: the rollouts cannot tell the two apart, whatever the sign
+                on_sr = f"cannot be told apart from it on Final SR ({sr * 100:+.1f} points, within the 95 % intervals)"
             notes.append(
-                f"- OrthoSkill vs {other['label']}: {verdict(sr, 'Final SR')} ({sr * 100:+.1f} points, "
-                f"{separated} the 95 % intervals), "
+                f"- OrthoSkill vs {other['label']}: {on_sr}, "
                 f"{verdict(mse, 'final held-out FVU')} ({-mse:+.4g}), "
                 f"{verdict(rise, 'forgetting of old skills (FVU rise)')} ({-rise:+.4g})."
             )

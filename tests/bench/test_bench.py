@@ -281,6 +281,34 @@ def test_wilson_intervals_and_separated_pairs():
     assert separated_pairs(methods) == [("a", "b")]
 
 
+def test_the_verdict_on_final_sr_calls_overlapping_intervals_a_draw():
+    from orthoskill_bench.report.summary import honesty_notes
+
+    def method(label, sr, ci):
+        retention = {"final_fvu": {"mean": 0.1}, "mean_increase": {"mean": 0.1}}
+        return {
+            "label": label,
+            "metrics": {"final_sr": {"mean": sr}},
+            "final_sr_ci": {"ci95": ci},
+            "retention": retention,
+        }
+
+    notes = honesty_notes(
+        {
+            "methods": {
+                "orthoskill": method("OrthoSkill", 0.3125, [0.22, 0.42]),
+                "seqlora": method("SeqLoRA", 0.25, [0.17, 0.36]),
+                "keeplora": method("KeepLoRA", 0.0375, [0.01, 0.10]),
+            }
+        }
+    )
+    seq = next(n for n in notes if "vs SeqLoRA" in n)
+    keep = next(n for n in notes if "vs KeepLoRA" in n)
+    assert "cannot be told apart from it on Final SR (+6.2 points, within the 95 % intervals)" in seq
+    assert "beats it on Final SR" not in seq
+    assert "beats it on Final SR (+27.5 points, outside the 95 % intervals)" in keep
+
+
 def test_obs_type_is_an_enum_checked_once_and_keys_the_caches_as_a_string_did():
     import draccus
 

@@ -84,6 +84,27 @@ def test_items_are_bit_identical_and_decode_two_images_instead_of_22(dataset):
     assert bool(dataset[11]["action_is_pad"][1:].all())  # the padded chunk was among them
 
 
+def test_each_column_is_selected_once_per_dataset(dataset, monkeypatch):
+    """A column selection is a new ``Dataset`` (its metadata deep-copied): the fix makes it once and reuses it."""
+    calls = []
+    original = datasets.Dataset.select_columns
+
+    def counted(self, *args, **kwargs):
+        calls.append(args)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(datasets.Dataset, "select_columns", counted)
+    launcher._COLUMNS.clear()
+    with decode_only_queried_columns():
+        first = dataset[3]
+        made = len(calls)
+        later = [dataset[i] for i in (3, 7, 11, 12)]
+    assert made == 1 and len(calls) == made  # the action chunk's column, once
+    assert_same_item(first, later[0])
+    for index, item in zip((3, 7, 11, 12), later, strict=True):
+        assert_same_item(item, dataset[index])  # and what LeRobot's own method reads
+
+
 def test_spawned_dataloader_workers_read_with_the_fix(dataset):
     """lerobot-train's workers are spawned (LeRobot's default ``dataloader_multiprocessing_context``): the dataset
     reaches them pickled, and the fix with it."""
@@ -189,3 +210,25 @@ def test_every_stage_the_bench_launches_goes_through_the_launcher(monkeypatch, t
     monkeypatch.setattr(train.subprocess, "run", run)
     record = train.train_stage(tmp_path / "stage", args, extra_env=env)
     assert record["entry"] == entry and commands == [[sys.executable, "-m", entry, *args]]
+
+
+def test_the_levers_one_line_entry_selects_the_column_at_every_read(dataset, monkeypatch):
+    """``perf.launcher_select_each_read`` (what ``training_step --levers`` compares the launcher with) reads as the
+    upstream one-line fix does: a new selection per read, the same items."""
+    from lerobot.scripts import lerobot_train
+
+    from orthoskill_bench.perf import launcher_select_each_read
+
+    reads = []
+
+    def lerobot_main():
+        launcher._COLUMNS.clear()
+        with DecodeCounter() as counter:
+            reads.extend([dataset[5], dataset[5]])
+        assert counter.calls == 2 * len(CAMERAS) and not launcher._COLUMNS  # nothing kept between reads
+
+    monkeypatch.setattr(lerobot_train, "main", lerobot_main)
+    monkeypatch.setattr(launcher, "_column", launcher._column)  # restored after the test
+    launcher_select_each_read.main()
+    assert len(reads) == 2
+    assert_same_item(reads[0], dataset[5])

@@ -262,3 +262,30 @@ def test_the_state_round_trips_with_its_own_save_id_and_refuses_damage(tmp_path)
     (tmp_path / STATE_TENSORS).write_bytes(bytes(data))
     with pytest.raises(OrthoSkillStateError, match=f"{STATE_TENSORS} is corrupted: its content does not match"):
         AdapterState.read(tmp_path / STATE_JSON, tmp_path / STATE_TENSORS)
+
+
+def test_gradient_headroom_says_how_much_of_a_new_skill_lies_in_old_subspaces():
+    model, adapter = make()
+    first = skill_data(0)
+    learn(model, adapter, "first", first)
+    # the same skill's data again: its gradient lies mostly where the first skill's bases are; fresh data less so
+    again = adapter.learn_skill_gradients("pre", first, loss_fn(model), progress=False)
+    other_data = [
+        (x @ torch.linalg.qr(torch.randn(16, 16, generator=torch.Generator().manual_seed(5)))[0], y)
+        for x, y in skill_data(1)
+    ]
+    other = adapter.learn_skill_gradients("pre", other_data, loss_fn(model), progress=False)
+    same_room = adapter.gradient_headroom(again, adapter.lora_inits(again))
+    other_room = adapter.gradient_headroom(other, adapter.lora_inits(other))
+    assert set(same_room) == {"vlm", "action_head"}
+    for role in same_room:
+        assert 0.0 <= other_room[role]["in_old_subspaces"] < same_room[role]["in_old_subspaces"] <= 1.0
+        # A is orthogonal to M, so the two shares never add up to more than the whole gradient
+        assert same_room[role]["in_old_subspaces"] + same_room[role]["in_lora"] <= 1.0 + 1e-5
+        assert other_room[role]["in_lora"] > 0.0
+    fresh_model, fresh = make()  # no skill yet: nothing is taken away
+    gradients = fresh.learn_skill_gradients("pre", first, loss_fn(fresh_model), progress=False)
+    assert all(
+        share["in_old_subspaces"] == 0.0
+        for share in fresh.gradient_headroom(gradients, fresh.lora_inits(gradients)).values()
+    )
