@@ -1,0 +1,303 @@
+"""OrthoSkill's plasticity and stability on the default suite (issue 27, item 5): what limits a new skill, what an
+old one loses, and which of the method's knobs moves either.
+
+    MUJOCO_GL=egl python -m orthoskill_bench.studies.plasticity                 # every variant (~35 min, 2 cores)
+    MUJOCO_GL=egl python -m orthoskill_bench.studies.plasticity --report        # the tables only
+
+OrthoSkill's chain over the first three skills of the ``quick`` preset's ordering (press_red_first, slide_left,
+press_blue_first: two conflicting skills in one scene with a skill of the other scene between them), from the
+preset's warm base, on its demos, at its steps, batch, schedule and evaluation seeds, in variants that change one
+thing each:
+
+* ``paper``: the benchmark's OrthoSkill (gradient bases, ε 0.99 / 0.9999, rank 8, lr 1e-2);
+* ``activation``: bases grown from the layers' inputs (``--policy.basis_source=activation``, GPM-style);
+* ``activation_head099``: the same at ε_head 0.99 (the plugin's thresholds for activation bases);
+* ``passes64``: gradient passes over 64 batches of 8 frames (the plugin's default) where the preset reads 16;
+* ``rank16``: LoRA rank 16;
+* ``lr3x``: three times the learning rate;
+* ``alone``: one stage of press_blue_first from the warm base (no old subspace): the frozen ``A`` and the
+  ``B``-only update at k = 1.
+
+After every stage it evaluates every skill learned so far (20 rollouts each) and reads from the checkpoint where
+the stage's pre-skill gradient lay (``pre_skill_gradient`` in the skill's record: the share of its energy inside
+the old skills' bases, which the projection takes away, and inside the frozen ``A``) and each role's occupancy. On
+every skill's held-out frames it measures what the stage did to them (:func:`leak_report`). Writes
+``docs/results/plasticity/plasticity.json``; ``docs/results/plasticity/README.md`` reads it. Nothing here chooses a
+default: the benchmark's OrthoSkill row stays the paper's recipe.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+from orthoskill_bench.common import write_json
+from orthoskill_bench.studies.decoder_reach import loss_curve
+
+REPO = Path(__file__).resolve().parents[2]  # the repository (this file is benchmarks/studies/…)
+VARIANTS = ("paper", "activation", "activation_head099", "passes64", "rank16", "lr3x", "alone")
+CHAIN_LENGTH = 3
+ALONE_SKILL = "press_blue_first"
+
+
+def variant_plan(variant: str, cfg) -> tuple[Any, list[str], float, list[str]]:
+    """``(config, skills, lr, extra first-stage arguments)`` of one variant."""
+    from orthoskill_bench.config import CPU_ORDERING
+
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r} ({', '.join(VARIANTS)})")
+    skills = [ALONE_SKILL] if variant == "alone" else list(CPU_ORDERING[:CHAIN_LENGTH])
+    if variant == "rank16":
+        cfg = dataclasses.replace(cfg, lora_rank=16)
+    lr = 3 * cfg.lr if variant == "lr3x" else cfg.lr
+    extra = {
+        "activation": ["--policy.basis_source=activation"],
+        "activation_head099": ["--policy.basis_source=activation", "--policy.eps_head=0.99"],
+        "passes64": ["--policy.grad_max_batches=64"],
+    }.get(variant, [])
+    return cfg, skills, lr, extra
+
+
+def stage_record(checkpoint: Path) -> dict[str, Any]:
+    """The just-learned skill's record in a checkpoint: where its gradient lay, what it took, the occupancy."""
+    state = json.loads((Path(checkpoint) / "orthoskill_state.json").read_text())
+    # a stage's own checkpoint holds its skill open (closed by the next stage): its record is the stage's
+    record = state["stage"]["record"] if state.get("stage") else state["skills"][-1]
+    return {
+        "pre_skill_gradient": record["metadata"].get("pre_skill_gradient"),
+        "added_dims_by_role": record["added_dims_by_role"],
+        "sor_by_role": record["sor_by_role"],
+    }
+
+
+def variant_args(variant: str, cfg, data, base: Path, skill: str, previous: Path | None, out: Path) -> list[str]:
+    """``lerobot-train`` arguments of one stage of a variant: the benchmark's OrthoSkill stage, with what the variant
+    changes (on the first stage; later stages read it from the checkpoint they start from)."""
+    from orthoskill_bench.methods import METHODS
+    from orthoskill_bench.train import common_args, stage_args
+
+    cfg, _, lr, extra = variant_plan(variant, cfg)
+    args = [
+        *common_args(cfg, data.train(skill), out, cfg.stage_steps, lr=lr),
+        *stage_args(cfg, METHODS["orthoskill"], skill, previous, base, ""),
+    ]
+    if previous is None:
+        changed = {a.split("=", 1)[0] for a in extra}
+        args = [a for a in args if a.split("=", 1)[0] not in changed] + extra
+    return args
+
+
+def run_variant(variant: str, cfg, data, base: Path, workdir: Path, threads: int) -> dict[str, Any]:
+    from orthoskill_bench.evaluate import sim_success
+    from orthoskill_bench.train import train_stage
+
+    _, skills, _, _ = variant_plan(variant, cfg)
+    previous: Path | None = None
+    stages = []
+    for k, skill in enumerate(skills, start=1):
+        folder = workdir / "plasticity" / variant / f"{k}_{skill}"
+        args = variant_args(variant, cfg, data, base, skill, previous, folder / "run")
+        record = train_stage(folder, args, threads)
+        before, previous = previous, Path(record["checkpoint"])
+        measured = folder / "measured.json"  # the stage's evaluation, kept beside it (a rerun reuses both)
+        if measured.exists():
+            stages.append(json.loads(measured.read_text()))
+            continue
+        success = {}
+        for old in skills[:k]:
+            sim = sim_success(
+                previous,
+                old,
+                image_size=cfg.image_size,
+                obs_type=str(cfg.obs_type),
+                rollouts=cfg.eval_rollouts,
+                start_seed=cfg.eval_seed,
+                spread=cfg.spread,
+            )
+            success[old] = {"successes": sum(sim["successes"]), "rollouts": len(sim["successes"])}
+        stages.append(
+            {
+                "skill": skill,
+                "args": args,
+                "loss": loss_curve(folder / "train.log"),
+                "success": success,
+                "train_seconds": record["seconds"],
+                **stage_record(previous),
+                "leak": {} if before is None else leak_report(before, previous, skills[:k], cfg, data),
+            }
+        )
+        write_json(measured, stages[-1])
+    return {"variant": variant, "skills": skills, "stages": stages}
+
+
+def _heldout_batch(policy, pre, dataset_root: Path, repo_id: str, frames: int) -> dict[str, Any]:
+    """``frames`` evenly spaced held-out frames of a skill, preprocessed as the policy reads them (as
+    :func:`orthoskill_bench.evaluate.heldout_action_error` picks them)."""
+    import numpy as np
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from torch.utils.data import default_collate
+
+    from orthoskill_bench.lerobot_train_compat import decode_only_queried_columns
+
+    meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
+    dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    index = np.linspace(0, len(dataset) - 1, min(frames, len(dataset))).round().astype(int)
+    with decode_only_queried_columns():
+        batch = default_collate([dataset[int(i)] for i in index])
+    return pre({k: v for k, v in batch.items() if not k.startswith("action")})
+
+
+def layer_inputs(policy, batch: dict[str, Any], seed: int = 0) -> dict[str, Any]:
+    """Every adapted layer's inputs (rows) while the policy predicts the batch's action chunks (all denoising
+    steps), seeded."""
+    import torch
+
+    from lerobot_orthoskill.surgery import get_submodule
+
+    adapter, inputs, handles = policy.adapter, {}, []
+    for layer in adapter.layers:
+
+        def keep(module, args, name=layer.name):
+            inputs.setdefault(name, []).append(args[0].detach().reshape(-1, args[0].shape[-1]).float())
+
+        handles.append(get_submodule(adapter.model, layer.name).register_forward_pre_hook(keep))
+    try:
+        with torch.no_grad(), torch.random.fork_rng():
+            torch.manual_seed(seed)
+            policy.predict_action_chunk(batch)
+    finally:
+        for handle in handles:
+            handle.remove()
+    return {name: torch.cat(rows) for name, rows in inputs.items()}
+
+
+def leak_report(before: Path, after: Path, skills: list[str], cfg, data) -> dict[str, Any]:
+    """What one stage's update does to each skill's inputs, per role (means over the adapted layers):
+
+    * ``protected``: the share of the skill's input energy inside the bases ``M`` the stage started from;
+    * ``output_change``: ``‖X ΔWᵀ‖ / ‖X Wᵀ‖``, the stage's weight update ``ΔW`` against the layer's output, on the
+      skill's inputs ``X`` (read from the model before the stage).
+
+    For an old skill ``output_change`` is the leak the projection is meant to keep near 0; for the stage's own skill
+    it is how far the update moved the layers where it was meant to."""
+    from lerobot_orthoskill.roles import layers_by_role
+    from lerobot_orthoskill.subspace import energy_share
+    from lerobot_orthoskill.surgery import get_submodule
+    from orthoskill_bench.evaluate import env_config, load_policy
+
+    env_cfg = env_config(skills[0], cfg.image_size, str(cfg.obs_type), cfg.spread)
+    old, pre, _ = load_policy(before, env_cfg)
+    new, _, _ = load_policy(after, env_cfg)
+    report = {}
+    for skill in skills:
+        repo_id, root = data.heldout(skill)
+        inputs = layer_inputs(old, _heldout_batch(old, pre, root, repo_id, cfg.heldout_frames))
+        by_role = {}
+        for role, specs in layers_by_role(old.adapter.layers).items():
+            protected, change = [], []
+            for spec in specs:
+                x = inputs[spec.name]
+                weight = get_submodule(old.adapter.model, spec.name).weight.float()
+                delta = get_submodule(new.adapter.model, spec.name).weight.float() - weight
+                protected.append(energy_share(x.T, old.adapter.subspaces[spec.name].basis))
+                change.append(float((x @ delta.T).norm() / (x @ weight.T).norm().clamp_min(1e-12)))
+            if specs:
+                by_role[role.value] = {
+                    "protected": sum(protected) / len(protected),
+                    "output_change": sum(change) / len(change),
+                }
+        report[skill] = by_role
+    return report
+
+
+def _pct(wins: int, n: int) -> str:
+    return f"{100 * wins / n:.0f}"
+
+
+def table(payload: dict[str, Any]) -> str:
+    """One row per (variant, stage): success on each skill so far, final loss, where the gradient lay, occupancy."""
+    skills = payload.get("skills") or []
+    head = " | ".join(skills)
+    lines = [
+        f"| variant | after | {head} | final loss | G′ in old bases (VLM / head) | G′ in A (VLM / head) "
+        "| SOR after (VLM / head) |",
+        "|---|---|" + "---|" * len(skills) + "---|---|---|---|",
+    ]
+    for run in payload["runs"].values():
+        for stage in run["stages"]:
+            cells = [
+                _pct(stage["success"][s]["successes"], stage["success"][s]["rollouts"]) if s in stage["success"] else ""
+                for s in skills
+            ]
+            final = stage["loss"][max(stage["loss"], key=int)] if stage["loss"] else float("nan")
+            grad = stage["pre_skill_gradient"] or {}
+
+            def pair(key: str, grad=grad) -> str:
+                return " / ".join(f"{grad.get(role, {}).get(key, 0.0):.2f}" for role in ("vlm", "action_head"))
+
+            sor = " / ".join(f"{stage['sor_by_role'][role]:.2f}" for role in ("vlm", "action_head"))
+            lines.append(
+                f"| {run['variant']} | {stage['skill']} | {' | '.join(cells)} | {final:.3f} "
+                f"| {pair('in_old_subspaces')} | {pair('in_lora')} | {sor} |"
+            )
+    lines += [
+        "",
+        "| variant | after | skill | inputs in the bases (VLM / head) | output change ‖XΔW‖/‖XW‖ (VLM / head) |",
+        "|---|---|---|---|---|",
+    ]
+    for run in payload["runs"].values():
+        for stage in run["stages"]:
+            for skill, by_role in stage.get("leak", {}).items():
+                own = " (its own)" if skill == stage["skill"] else ""
+
+                def pair(key: str, by_role=by_role) -> str:
+                    return " / ".join(f"{by_role[role][key]:.2f}" for role in ("vlm", "action_head"))
+
+                lines.append(
+                    f"| {run['variant']} | {stage['skill']} | {skill}{own} | {pair('protected')} "
+                    f"| {pair('output_change')} |"
+                )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS))
+    parser.add_argument("--workdir", type=Path, default=REPO / "outputs" / "suite_sizing")
+    parser.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "plasticity" / "plasticity.json")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--report", action="store_true", help="print the table of what --out holds")
+    args = parser.parse_args()
+    payload = json.loads(args.out.read_text()) if args.out.exists() else {"runs": {}}
+    if not args.report:
+        import torch
+
+        from orthoskill_bench.config import CPU_ORDERING, BenchConfig
+        from orthoskill_bench.data import prepare_data
+        from orthoskill_bench.run import prepare_base
+
+        torch.set_num_threads(args.threads)
+        cfg = BenchConfig(preset="quick", workdir=args.workdir.resolve(), rerun=False)
+        data = prepare_data(cfg)
+        base = prepare_base(cfg, data)
+        for variant in args.variants:
+            payload["runs"][variant] = run_variant(variant, cfg, data, base, args.workdir.resolve(), args.threads)
+            payload.update(
+                skills=list(CPU_ORDERING[:CHAIN_LENGTH]),
+                stage_steps=cfg.stage_steps,
+                machine=f"{platform.machine()}, {os.cpu_count()} CPU cores",
+                threads=args.threads,
+                command="python -m orthoskill_bench.studies.plasticity",
+            )
+            write_json(args.out, payload)
+    print(table(payload))
+
+
+if __name__ == "__main__":
+    main()
