@@ -72,6 +72,10 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/envs.json"))
     args = parser.parse_args()
     results = {"machine": platform.processor() or platform.machine(), "image_size": args.image_size, "tasks": {}}
+    if args.out.exists():  # a rerun of some tasks keeps the others' records (at the same image size)
+        previous = json.loads(args.out.read_text())
+        if previous.get("image_size") == args.image_size:
+            results["tasks"] = {t: r for t, r in previous["tasks"].items() if t not in args.tasks}
     for task in args.tasks:
         env = gym.make(lerobot_orthoskill_envs.gym_id(task), image_size=args.image_size)
         times = step_times(env, args.steps)
@@ -82,6 +86,7 @@ def main() -> None:
         results["tasks"][task] = record
         print(task, json.dumps(record))
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    results["tasks"] = dict(sorted(results["tasks"].items()))
     args.out.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {args.out}")
 
