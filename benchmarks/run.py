@@ -183,12 +183,6 @@ class Pipeline:
             return fn(*args)
         return self.workers.submit(fn, *args).result()
 
-    def threads_per_job(self) -> int:
-        """Torch threads of each stage: fixed by the settings, not by the machine, because a different thread
-        count sums floats in another order and a marginal rollout can then flip (results must depend only on
-        the checkpoint, the seeds and the settings)."""
-        return self.cfg.threads
-
     def chain(self, method: Method, order_index: int, ordering: list[str]) -> dict[str, Any]:
         cfg, data = self.cfg, self.data
         folder = self.runs / method.name / f"order{order_index}"
@@ -210,7 +204,7 @@ class Pipeline:
                 record, evaluation = self.lora_from_base(skill)
                 stage.mkdir(parents=True, exist_ok=True)  # this method's own files after the stage (regularizer, merge)
             else:
-                record = train_stage(stage, args, self.threads_per_job(), extra_env)
+                record = train_stage(stage, args, self.cfg.threads, extra_env)
             checkpoint = Path(record["checkpoint"])
             if method.regularizer and not (stage / regularizers.STATE_FILE).exists():
                 self.in_worker(
@@ -256,7 +250,7 @@ class Pipeline:
         with lock:  # a second chain waits for the first one's run instead of racing it
             args = common_args(cfg, self.data.train(skill), folder / "run", cfg.stage_steps)
             args += stage_args(cfg, METHODS["seqlora"], skill, None, self.base, self.targets)
-            record = train_stage(folder, args, self.threads_per_job())
+            record = train_stage(folder, args, self.cfg.threads)
             evaluation = self.in_worker(
                 evaluate_checkpoint, cfg, Path(record["checkpoint"]), [skill], self.data, folder / "eval.json"
             )
@@ -291,7 +285,7 @@ class Pipeline:
                 f"--policy.path={self.base}",
                 *common_args(cfg, self.data.joint, folder / "run", steps, cfg.warmup_lr),
             ]
-            record = train_stage(folder, args, self.threads_per_job())
+            record = train_stage(folder, args, self.cfg.threads)
             checkpoint, seconds = Path(record["checkpoint"]), record["seconds"]
         else:
             folder.mkdir(parents=True, exist_ok=True)
@@ -320,7 +314,7 @@ class Pipeline:
         self.preload()
         import torch
 
-        # what still runs here (the base's layer names; the report's latency and rollouts), like threads_per_job
+        # what still runs here (the base's layer names; the report's latency and rollouts), at the stages' thread count
         torch.set_num_threads(cfg.threads)
         warmup = prepare_data(cfg, progress=self.progress, part="warmup")
         if cfg.use_committed_base:

@@ -36,8 +36,6 @@ class ControlMode(StrEnum):
     JOINT = "joint"
 
 
-OBS_TYPES = tuple(o.value for o in ObsType)
-CONTROL_MODES = tuple(c.value for c in ControlMode)
 #: The observation types ``orthoskill-record`` writes: every dataset carries ``observation.environment_state``.
 RECORD_OBS_TYPES = (ObsType.PIXELS_AGENT_POS_ENV_STATE, ObsType.PIXELS_AGENT_POS_OBJECTS)
 
@@ -105,7 +103,6 @@ PAPER_WARMUP_TASKS = ("reach", "touch", "lift", "tap")
 #: The CPU suite's warm-up: ``tap_red`` joins ``tap`` so that the base has seen one scene with two instructions (a
 #: pretrained VLA follows its instruction; a base warmed up on one task per scene learns to ignore it).
 CPU_WARMUP_TASKS = WARMUP_TASKS
-TASK_NAMES = tuple(EPISODE_LIMITS)
 
 
 def state_dim(obs_type: str) -> int:

@@ -38,9 +38,6 @@ from .options import FeatureSource, RoutingRule, choice
 from .routing import affine_scores_from_terms, affine_terms
 from .subspace import input_space_gradient
 
-#: What the affine rule reads: the decoder's input, or features set with ``set_routing_context``.
-FEATURE_SOURCES = tuple(FeatureSource)
-
 
 def linear_dims(module: nn.Module) -> tuple[int, int]:
     """``(in_features, out_features)`` of a linear-like decoder module."""

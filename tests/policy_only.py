@@ -1,7 +1,7 @@
-"""A policy-only install (``pip install -e .``, no extras) imports the plugin, is discovered by ``lerobot-train``
-and trains a stage on a tiny offline base, without MuJoCo, gymnasium-robotics, rerun or matplotlib.
+"""A policy-only install (the wheel, or ``pip install -e .``, no extras) imports the plugin, is discovered by
+``lerobot-train`` and trains a stage on a tiny offline base, without MuJoCo, gymnasium-robotics, rerun or matplotlib.
 
-    python tests/policy_only.py <workdir>            # CI: in a venv made with `pip install -e .` only
+    python tests/policy_only.py <workdir>            # CI: in a venv with the built wheel only, no extras
     python tests/policy_only.py <workdir> --block    # tests: hide the sim packages from this process
 
 Runs LeRobot's own ``lerobot-train`` main in this process, so ``--block`` covers everything it imports.
