@@ -106,6 +106,20 @@ def sim_success(
     }
 
 
+def heldout_batch(policy_config, dataset_root: str | Path, repo_id: str, frames: int) -> dict[str, Any]:
+    """``frames`` evenly spaced frames of a dataset, collated (actions included), with the chunks the policy's
+    config asks for."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from torch.utils.data import default_collate
+
+    meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
+    dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy_config, meta))
+    index = np.linspace(0, len(dataset) - 1, min(frames, len(dataset))).round().astype(int)
+    with decode_only_queried_columns():  # the same items, decoding only the cameras they use
+        return default_collate([dataset[int(i)] for i in index])
+
+
 def heldout_action_error(
     checkpoint: str | Path,
     dataset_root: str | Path,
@@ -124,17 +138,9 @@ def heldout_action_error(
     per-dim variance of the expert's chunks; 0 = exact, 1 = no better than always predicting their mean).
     Normalizing makes skills with large and small motions comparable in one matrix. Only valid (not padded)
     chunk steps count; sampling noise is seeded, so the number is a deterministic function of the checkpoint."""
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-    from torch.utils.data import default_collate
-
     env_cfg = env_config(task, image_size, obs_type, spread)
     policy, pre, post = load_policy(checkpoint, env_cfg, device)
-    meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
-    dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
-    index = np.linspace(0, len(dataset) - 1, min(frames, len(dataset))).round().astype(int)
-    with decode_only_queried_columns():  # the same items, decoding only the cameras they use
-        batch = default_collate([dataset[int(i)] for i in index])
+    batch = heldout_batch(policy.config, dataset_root, repo_id, frames)
     target, pad = batch["action"], batch.get("action_is_pad")
     observation = {k: v for k, v in batch.items() if not k.startswith("action")}
     with torch.no_grad(), torch.random.fork_rng():

@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import re
 from pathlib import Path
 from typing import Any
 
 from orthoskill_bench.common import write_json
+from orthoskill_bench.studies import machine, quick_stage_setup
 
 REPO = Path(__file__).resolve().parents[2]  # the repository (this file is benchmarks/studies/…)
 RECIPES = ("lora_frozen_decoder", "lora_frozen_decoder_lr3x", "lora_trained_decoder", "full_finetune")
@@ -110,16 +109,7 @@ def main() -> None:
     args = parser.parse_args()
     payload = json.loads(args.out.read_text()) if args.out.exists() else {"runs": {}}
     if not args.report:
-        import torch
-
-        from orthoskill_bench.config import BenchConfig
-        from orthoskill_bench.data import prepare_data
-        from orthoskill_bench.run import prepare_base
-
-        torch.set_num_threads(args.threads)
-        cfg = BenchConfig(preset="quick", workdir=args.workdir.resolve(), rerun=False)
-        data = prepare_data(cfg)
-        base = prepare_base(cfg, data)
+        cfg, data, base = quick_stage_setup(args.workdir, args.threads)
         for skill in args.skills:
             for recipe in args.recipes:
                 payload["runs"][f"{skill}/{recipe}"] = run_recipe(
@@ -127,7 +117,7 @@ def main() -> None:
                 )
                 payload.update(
                     stage_steps=cfg.stage_steps,
-                    machine=f"{platform.machine()}, {os.cpu_count()} CPU cores",
+                    machine=machine(),
                     threads=args.threads,
                     command="python -m orthoskill_bench.studies.decoder_reach",
                 )

@@ -31,12 +31,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 from pathlib import Path
 from typing import Any
 
 from orthoskill_bench.common import write_json
+from orthoskill_bench.studies import machine, quick_stage_setup
 from orthoskill_bench.studies.decoder_reach import loss_curve
 
 REPO = Path(__file__).resolve().parents[2]  # the repository (this file is benchmarks/studies/…)
@@ -135,24 +134,6 @@ def run_variant(variant: str, cfg, data, base: Path, workdir: Path, threads: int
     return {"variant": variant, "skills": skills, "stages": stages}
 
 
-def _heldout_batch(policy, pre, dataset_root: Path, repo_id: str, frames: int) -> dict[str, Any]:
-    """``frames`` evenly spaced held-out frames of a skill, preprocessed as the policy reads them (as
-    :func:`orthoskill_bench.evaluate.heldout_action_error` picks them)."""
-    import numpy as np
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-    from torch.utils.data import default_collate
-
-    from orthoskill_bench.lerobot_train_compat import decode_only_queried_columns
-
-    meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
-    dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
-    index = np.linspace(0, len(dataset) - 1, min(frames, len(dataset))).round().astype(int)
-    with decode_only_queried_columns():
-        batch = default_collate([dataset[int(i)] for i in index])
-    return pre({k: v for k, v in batch.items() if not k.startswith("action")})
-
-
 def layer_inputs(policy, batch: dict[str, Any], seed: int = 0) -> dict[str, Any]:
     """Every adapted layer's inputs (rows) while the policy predicts the batch's action chunks (all denoising
     steps), seeded."""
@@ -189,7 +170,7 @@ def leak_report(before: Path, after: Path, skills: list[str], cfg, data) -> dict
     from lerobot_orthoskill.roles import layers_by_role
     from lerobot_orthoskill.subspace import energy_share
     from lerobot_orthoskill.surgery import get_submodule
-    from orthoskill_bench.evaluate import env_config, load_policy
+    from orthoskill_bench.evaluate import env_config, heldout_batch, load_policy
 
     env_cfg = env_config(skills[0], cfg.image_size, str(cfg.obs_type), cfg.spread)
     old, pre, _ = load_policy(before, env_cfg)
@@ -197,7 +178,8 @@ def leak_report(before: Path, after: Path, skills: list[str], cfg, data) -> dict
     report = {}
     for skill in skills:
         repo_id, root = data.heldout(skill)
-        inputs = layer_inputs(old, _heldout_batch(old, pre, root, repo_id, cfg.heldout_frames))
+        batch = heldout_batch(old.config, root, repo_id, cfg.heldout_frames)
+        inputs = layer_inputs(old, pre({k: v for k, v in batch.items() if not k.startswith("action")}))
         by_role = {}
         for role, specs in layers_by_role(old.adapter.layers).items():
             protected, change = [], []
@@ -276,22 +258,15 @@ def main() -> None:
     args = parser.parse_args()
     payload = json.loads(args.out.read_text()) if args.out.exists() else {"runs": {}}
     if not args.report:
-        import torch
+        from orthoskill_bench.config import CPU_ORDERING
 
-        from orthoskill_bench.config import CPU_ORDERING, BenchConfig
-        from orthoskill_bench.data import prepare_data
-        from orthoskill_bench.run import prepare_base
-
-        torch.set_num_threads(args.threads)
-        cfg = BenchConfig(preset="quick", workdir=args.workdir.resolve(), rerun=False)
-        data = prepare_data(cfg)
-        base = prepare_base(cfg, data)
+        cfg, data, base = quick_stage_setup(args.workdir, args.threads)
         for variant in args.variants:
             payload["runs"][variant] = run_variant(variant, cfg, data, base, args.workdir.resolve(), args.threads)
             payload.update(
                 skills=list(CPU_ORDERING[:CHAIN_LENGTH]),
                 stage_steps=cfg.stage_steps,
-                machine=f"{platform.machine()}, {os.cpu_count()} CPU cores",
+                machine=machine(),
                 threads=args.threads,
                 command="python -m orthoskill_bench.studies.plasticity",
             )
