@@ -19,14 +19,10 @@ from pathlib import Path
 import draccus
 import draccus.utils
 
-from .config import BenchConfig
+from .config import preset_class
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .evaluate import inference_latency
-    from .report import honesty_notes, record_rollouts, summarize, summary_train_minutes, write_report
-    from .run import Pipeline
-
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     logging.basicConfig(level=logging.WARNING)
@@ -36,11 +32,16 @@ def main(argv: list[str] | None = None) -> int:
         # explicit: LeRobot's loaders switch draccus' global config type to JSON inside a context manager, which
         # is not thread-safe, so never rely on the process-wide default being YAML
         with draccus.config_type("yaml"):
-            cfg = draccus.parse(BenchConfig, args=argv)
+            cfg = draccus.parse(preset_class(argv), args=argv, prog="orthoskill-bench")
     except (ValueError, draccus.utils.ParsingError, draccus.utils.DecodingError) as err:
         cause = f" ({err.__cause__})" if err.__cause__ is not None else ""  # draccus wraps __post_init__'s message
         print(f"orthoskill-bench: error: {err}{cause}", file=sys.stderr)
         return 2
+    # (after the parse: --help and a bad option answer without loading torch)
+    from .evaluate import inference_latency
+    from .report import honesty_notes, record_rollouts, summarize, summary_train_minutes, write_report
+    from .run import Pipeline
+
     result = Pipeline(cfg).run()
     summary = summarize(result)
     extras: dict = {"cpu_count": os.cpu_count(), "train_minutes": summary_train_minutes(result)}

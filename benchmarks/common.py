@@ -46,9 +46,9 @@ def start_stage(skill: str, meta, base: Path | None = None, previous: Path | Non
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` whole or not at all: a temporary file beside it, renamed into place once
-    complete (the plugin's :class:`~lerobot_orthoskill.state.AtomicFileGroup`), so an interrupted write leaves the
+    complete (the plugin's :class:`~lerobot_orthoskill.files.AtomicFileGroup`), so an interrupted write leaves the
     previous file, or none, never half of one. Creates the parent folder."""
-    from lerobot_orthoskill.state import AtomicFileGroup
+    from lerobot_orthoskill.files import AtomicFileGroup
 
     with AtomicFileGroup(path.parent) as files:
         files.write_bytes(path.name, data)

@@ -1,17 +1,22 @@
-"""``orthoskill-bench`` configuration: a draccus dataclass like LeRobot's, with its presets (quick, smoke and full).
+"""``orthoskill-bench`` configuration: draccus dataclasses like LeRobot's, one per preset (quick, smoke and full).
 
-Fields left at ``None`` take the preset's value (``--preset=quick`` by default), so
+:class:`BenchConfig` holds the quick preset (the default); :class:`SmokeConfig` and :class:`FullConfig` override
+its defaults. ``--preset`` picks the class, the other options change its fields, so
 ``orthoskill-bench --preset=full --stage_steps=5000`` changes one thing of a preset.
 """
 
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from enum import StrEnum
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
+
+from draccus.wrappers.docstring import get_attribute_docstring, get_preferred_help_text
 
 from lerobot_orthoskill_envs.spec import ObsType
 from lerobot_orthoskill_envs.tasks import (
@@ -39,154 +44,67 @@ RECORDED_OBS_TYPE: dict[ObsType, ObsType] = {
     ObsType.PIXELS_AGENT_POS: ObsType.PIXELS_AGENT_POS_ENV_STATE,
 }
 
-PRESETS: dict[str, dict[str, Any]] = {
-    # The CPU default: the CPU suite (four short primitives in two conflicting pairs), sized by measurement
-    # (studies/suite_sizing.py, docs/results/learnability/) for one cold run on 2 CPU cores, recording included:
-    # every baseline of the paper's main table, one ordering, 20 rollouts per cell.
-    "quick": {
-        "orderings": [list(CPU_ORDERING)],
-        "warmup_tasks": list(CPU_WARMUP_TASKS),
-        "methods": [
-            "orthoskill",
-            "keeplora",
-            "seqlora",
-            "inclora",
-            "ewc",
-            "olora",
-            "peft_osf",
-            "joint",
-            "single",
-            "base",
-        ],
-        "obs_type": ObsType.PIXELS_AGENT_POS_OBJECTS,
-        "spread": 0.5,
-        # DART demos (learnability study, third pass): LoRA 600 steps, press 10 → 20 of 20, pick 3 → 6 of 20
-        "action_noise": 0.01,
-        "image_size": 32,
-        "episodes": 50,
-        "heldout_episodes": 3,
-        "warmup_episodes": 50,
-        "warmup_steps": 3000,
-        "warmup_lr": 1e-3,
-        # the suite sizing: single-skill LoRA 16/13/11/20 of 20 at 400 steps, 17/20/19/20 at 800
-        "stage_steps": 800,
-        # the joint ceiling (every parameter, the warm-up's lr): at 1 × K × 800 steps press_blue_first 15/20, at 2 ×
-        # 20/20 on all four (suite sizing)
-        "joint_step_factor": 2,
-        "batch_size": 16,
-        "lr": 1e-2,  # LoRA learns faster at 1e-2 than at 3e-3 on all four skills (learnability study, second pass)
-        "chunk_size": 10,
-        "n_action_steps": 5,
-        "lora_rank": 8,
-        "n_basis": 3,
-        "eval_rollouts": 20,
-        "heldout_frames": 48,
-        "grad_max_batches": 16,
-    },
-    # CI's run of the main job: every code path of the default (all its methods, two skills) in a few minutes on
-    # 2 CPU cores; its numbers mean nothing (a handful of demos, steps and rollouts).
-    "smoke": {
-        "orderings": [list(CPU_ORDERING[:2])],
-        "warmup_tasks": list(CPU_WARMUP_TASKS),
-        "methods": None,  # the default's (filled in below)
-        "obs_type": ObsType.PIXELS_AGENT_POS_OBJECTS,
-        "spread": 0.5,
-        "action_noise": 0.01,
-        "image_size": 32,
-        "episodes": 3,
-        "heldout_episodes": 1,
-        "warmup_episodes": 2,
-        "warmup_steps": 20,
-        "warmup_lr": 1e-3,
-        "stage_steps": 10,
-        "joint_step_factor": 1,
-        "batch_size": 4,
-        "lr": 1e-3,
-        "chunk_size": 10,
-        "n_action_steps": 5,
-        "lora_rank": 4,
-        "n_basis": 3,
-        "eval_rollouts": 2,
-        "heldout_frames": 8,
-        "grad_max_batches": 2,
-    },
-    # The paper's four real-world skills (compound tasks), every method, the three orderings, 3000-step stages:
-    # hours on CPU, a GPU recommended (benchmarks/gpu.sh --full).
-    "full": {
-        "orderings": [list(o) for o in ORDERINGS],
-        "warmup_tasks": list(PAPER_WARMUP_TASKS),
-        "methods": sorted(METHODS),
-        "obs_type": ObsType.PIXELS_AGENT_POS_OBJECTS,
-        "spread": 1.0,
-        "action_noise": 0.01,
-        "image_size": 64,
-        "episodes": 50,
-        "heldout_episodes": 10,
-        "warmup_episodes": 50,
-        "warmup_steps": 5000,
-        "warmup_lr": 1e-3,
-        "stage_steps": 3000,
-        "joint_step_factor": 1,
-        "batch_size": 16,
-        "lr": 3e-3,
-        "chunk_size": 10,
-        "n_action_steps": 5,
-        "lora_rank": 16,
-        "n_basis": 3,
-        "eval_rollouts": 20,
-        "heldout_frames": 256,
-        "grad_max_batches": 64,
-    },
-}
-
-PRESETS["smoke"]["methods"] = list(PRESETS["quick"]["methods"])
+#: The quick preset's methods: every baseline of the paper's main table (smoke runs the same).
+QUICK_METHODS = ("orthoskill", "keeplora", "seqlora", "inclora", "ewc", "olora", "peft_osf", "joint", "single", "base")
 
 
+# The quick preset, the CPU default: the CPU suite (four short primitives in two conflicting pairs), sized by
+# measurement (studies/suite_sizing.py, docs/results/learnability/) for one cold run on 2 CPU cores, recording
+# included: every baseline of the paper's main table, one ordering, 20 rollouts per cell.
 @dataclass
 class BenchConfig:
-    preset: str = "quick"
+    """The quick preset (the default): the CPU suite, every baseline, one ordering, 20 rollouts per cell."""
+
+    preset: str = "quick"  # quick (the default), smoke or full: the settings the other options change
     # Everything the run writes (datasets, checkpoints, evaluations) goes under here, keyed by config hashes,
     # so a killed run continues where it stopped and a changed setting reruns only what it affects.
     workdir: Path = Path("outputs/orthoskill-bench")
-    # Where report.md and the plots go (default: <workdir>/report).
+    # Where report.md and the plots go (None: <workdir>/report).
     report_dir: Path | None = None
-    methods: list[str] | None = None
-    orderings: list[list[str]] | None = None
+    methods: list[str] = field(default_factory=lambda: list(QUICK_METHODS))  # the methods compared (methods.py)
+    # skill orderings, each learnt as one continual chain per method; the metrics are averaged over them
+    orderings: list[list[str]] = field(default_factory=lambda: [list(CPU_ORDERING)])
     # "pixels_agent_pos_objects": both cameras + proprio with the object poses appended (X-VLA reads only
     # observation.state); "pixels_agent_pos": both cameras + proprio only.
-    obs_type: ObsType | None = field(
-        default=None, metadata={"custom_args": {"choices": [o.value for o in RECORDED_OBS_TYPE]}}
+    obs_type: ObsType = field(
+        default=ObsType.PIXELS_AGENT_POS_OBJECTS,
+        metadata={"custom_args": {"choices": [o.value for o in RECORDED_OBS_TYPE]}},
     )
-    image_size: int | None = None
+    image_size: int = 32  # side of both camera images (pixels)
     # share of each skill's initial-state ranges used, about their centres (the envs' --env.spread); warm-up
     # tasks always use their full ranges
-    spread: float | None = None
-    episodes: int | None = None  # training demos per skill
+    spread: float = 0.5
+    episodes: int = 50  # training demos per skill
     # DART: the skills' demos are recorded executing the expert's action plus this Gaussian tcp-position noise (m),
-    # labelled with the clean action (orthoskill-record --action-noise); the warm-up demos are plain
-    action_noise: float | None = None
-    heldout_episodes: int | None = None  # held-out demos per skill (offline retention matrix)
-    warmup_tasks: list[str] | None = None  # what the base is warmed up on (the preset's warm-up tasks)
-    warmup_episodes: int | None = None  # demos per warm-up task
-    warmup_steps: int | None = None
-    warmup_lr: float | None = None  # peak learning rate of the warm-up (the stages use --lr)
-    stage_steps: int | None = None  # lerobot-train steps per skill
-    joint_step_factor: int | None = None  # the joint ceiling trains joint_step_factor × K × stage_steps
-    batch_size: int | None = None
-    lr: float | None = None
-    chunk_size: int | None = None  # the base's action chunk (steps predicted per call)
-    n_action_steps: int | None = None  # steps of each chunk executed before the next call
-    lora_rank: int | None = None
-    n_basis: int | None = None
-    eval_rollouts: int | None = None  # sim episodes per (stage, skill)
-    heldout_frames: int | None = None
-    grad_max_batches: int | None = None  # orthoskill's gradient passes
+    # labelled with the clean action (orthoskill-record --action-noise); the warm-up demos are plain. 0.01: with
+    # LoRA at 600 steps press 10 → 20 of 20, pick 3 → 6 of 20 (learnability study, third pass)
+    action_noise: float = 0.01
+    heldout_episodes: int = 3  # held-out demos per skill (offline retention matrix)
+    warmup_tasks: list[str] = field(default_factory=lambda: list(CPU_WARMUP_TASKS))  # what the base is warmed up on
+    warmup_episodes: int = 50  # demos per warm-up task
+    warmup_steps: int = 3000  # lerobot-train steps of the base's warm-up
+    warmup_lr: float = 1e-3  # peak learning rate of the warm-up (the stages use --lr)
+    # suite sizing: single-skill LoRA 16/13/11/20 of 20 at 400 steps, 17/20/19/20 at 800
+    stage_steps: int = 800  # lerobot-train steps per skill
+    # the joint ceiling (every parameter, the warm-up's lr) at 1 × K × 800 steps: press_blue_first 15/20; at 2 ×: 20/20
+    # on all four (suite sizing)
+    joint_step_factor: int = 2  # the joint ceiling trains joint_step_factor × K × stage_steps
+    batch_size: int = 16  # frames per lerobot-train batch (warm-up and stages)
+    # LoRA learns faster at 1e-2 than at 3e-3 on all four skills (learnability study, second pass)
+    lr: float = 1e-2  # peak learning rate of each stage
+    chunk_size: int = 10  # the base's action chunk (steps predicted per call)
+    n_action_steps: int = 5  # steps of each chunk executed before the next call
+    lora_rank: int = 8  # rank of the methods' LoRA adapters
+    n_basis: int = 3  # orthoskill's routing basis size per skill (--policy.n_basis)
+    eval_rollouts: int = 20  # sim episodes per (stage, skill)
+    heldout_frames: int = 48  # held-out frames per skill of the offline retention error (FVU)
+    grad_max_batches: int = 16  # orthoskill's gradient passes
     # frames per batch of orthoskill's gradient passes and of EWC's Fisher: both read the same frames
     # (lerobot_orthoskill.gradients.gradient_batches with this size, the seed and grad_max_batches)
     grad_batch_size: int = 8
-    seed: int = 0
+    seed: int = 0  # seed of the demos, the bases, the stages and the gradient batches
     eval_seed: int = 100_000  # first sim seed of the evaluation (disjoint from the demo seeds)
-    device: str = "cpu"
+    device: str = "cpu"  # torch device of the training and the evaluations
     rerun: bool = True  # also write a rerun recording of sample rollouts
     # lerobot-train dataloader workers per stage. 0: the stage reads its frames itself; with the launcher's
     # column-select reads that is cheaper than a spawned worker, which costs ~10 s to start and a core beside two
@@ -200,12 +118,18 @@ class BenchConfig:
     # orthoskill_bench.warm_base) instead of warming it up with lerobot-train; false: train it here
     use_committed_base: bool = True
 
+    def __new__(cls, *args: Any, **kwargs: Any) -> BenchConfig:
+        # BenchConfig(preset="smoke", ...) is a SmokeConfig: the preset's values for the fields not given
+        name = kwargs.get("preset", args[0] if args else None)
+        target = PRESETS.get(name, cls) if isinstance(name, str) else cls
+        return super().__new__(target if issubclass(target, cls) else cls)
+
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
             raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
-        for key, value in PRESETS[self.preset].items():
-            if getattr(self, key) is None:
-                setattr(self, key, value)
+        own = type(self).__dataclass_fields__["preset"].default  # (a SmokeConfig(preset="full") would mislabel)
+        if self.preset != own:
+            raise ValueError(f"{type(self).__name__} holds the {own!r} preset, got --preset={self.preset!r}")
         resolve(self.methods)
         unknown = [t for t in self.warmup_tasks if t not in WARMUP_TASKS]
         if unknown or not self.warmup_tasks:
@@ -272,6 +196,86 @@ class BenchConfig:
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
         return {k: str(v) if isinstance(v, Path | StrEnum) else v for k, v in data.items()}
+
+
+#: The presets by name (``--preset``): each a BenchConfig class whose field defaults are its settings.
+PRESETS: dict[str, type[BenchConfig]] = {"quick": BenchConfig}
+
+
+def _preset(name: str):
+    """Register a preset class; its overridden fields keep BenchConfig's ``--help`` text (draccus reads a field's
+    help from the comments of the class that declares it)."""
+
+    def register(cls: type[BenchConfig]) -> type[BenchConfig]:
+        for f in fields(cls):
+            if f.name in inspect.get_annotations(cls):
+                text = get_preferred_help_text(get_attribute_docstring(BenchConfig, f.name))
+                custom = dict(f.metadata.get("custom_args", {}))
+                if text and "help" not in custom:
+                    f.metadata = MappingProxyType({**f.metadata, "custom_args": {**custom, "help": text}})
+        PRESETS[name] = cls
+        return cls
+
+    return register
+
+
+# CI's run of the main job: every code path of the default (all its methods, two skills) in a few minutes on 2 CPU
+# cores; its numbers mean nothing (a handful of demos, steps and rollouts). The rest: the default's.
+@_preset("smoke")
+@dataclass
+class SmokeConfig(BenchConfig):
+    """The smoke preset (CI): every code path of the default in minutes on 2 CPU cores; its numbers mean nothing."""
+
+    preset: str = "smoke"
+    orderings: list[list[str]] = field(default_factory=lambda: [list(CPU_ORDERING[:2])])
+    episodes: int = 3
+    heldout_episodes: int = 1
+    warmup_episodes: int = 2
+    warmup_steps: int = 20
+    stage_steps: int = 10
+    joint_step_factor: int = 1
+    batch_size: int = 4
+    lr: float = 1e-3
+    lora_rank: int = 4
+    eval_rollouts: int = 2
+    heldout_frames: int = 8
+    grad_max_batches: int = 2
+
+
+# The paper's four real-world skills (compound tasks), every method, the three orderings, 3000-step stages: hours
+# on CPU, a GPU recommended (benchmarks/gpu.sh --full). The rest: the default's.
+@_preset("full")
+@dataclass
+class FullConfig(BenchConfig):
+    """The full preset: the paper's four skills, every method, three orderings; hours on CPU (benchmarks/gpu.sh)."""
+
+    preset: str = "full"
+    methods: list[str] = field(default_factory=lambda: sorted(METHODS))
+    orderings: list[list[str]] = field(default_factory=lambda: [list(o) for o in ORDERINGS])
+    warmup_tasks: list[str] = field(default_factory=lambda: list(PAPER_WARMUP_TASKS))
+    spread: float = 1.0
+    image_size: int = 64
+    heldout_episodes: int = 10
+    warmup_steps: int = 5000
+    stage_steps: int = 3000
+    joint_step_factor: int = 1
+    lr: float = 3e-3
+    lora_rank: int = 16
+    heldout_frames: int = 256
+    grad_max_batches: int = 64
+
+
+def preset_class(argv: list[str]) -> type[BenchConfig]:
+    """The preset class ``argv`` names (``--preset=NAME`` or ``--preset NAME``; the last wins, as in argparse), for
+    ``draccus.parse(preset_class(argv), args=argv)``: its ``--help`` shows that preset's values. An unknown name
+    gives BenchConfig, whose check names the presets."""
+    name = "quick"
+    for i, arg in enumerate(argv):
+        if arg.startswith("--preset="):
+            name = arg.split("=", 1)[1]
+        elif arg == "--preset" and i + 1 < len(argv):
+            name = argv[i + 1]
+    return PRESETS.get(name, BenchConfig)
 
 
 def config_hash(payload: Any) -> str:

@@ -92,7 +92,7 @@ def run(
     role_map, min_dims = resolve_roles("xvla", policy)
     # the plugin's default router: the affine rule on the frozen features (the first adapted layer's input)
     adapter = OrthoSkillAdapter.from_role_map(
-        policy, role_map, min_dims, rank=rank, n_basis=n_basis, routing_features="frozen"
+        policy, role_map, min_dims, rank=rank, n_basis=n_basis, routing_features="probe"
     )
     action_dim = cfg.output_features["action"].shape[0]
     generator = torch.Generator().manual_seed(seed)

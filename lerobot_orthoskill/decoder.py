@@ -13,8 +13,8 @@ paper's energies ``‖x_t U_i‖²`` summed, the affine residuals averaged) and 
 per-token votes would let a few ambiguous tokens split a chunk between experts. Scores are computed in
 float32 with one matmul against all stacked bases.
 
-What the affine rule reads. ``feature_source="decoder"``: the decoder's own input, at every call (every
-denoising step). ``feature_source="external"``: features handed over with :meth:`set_routing_context`
+What the affine rule reads. ``routing_features="decoder"``: the decoder's own input, at every call (every
+denoising step). ``routing_features="probe"``: features handed over with :meth:`set_routing_context`
 before the decoder runs (the adapter hands over the input of a frozen layer at the start of the network,
 which no skill's training changes; see :class:`~lerobot_orthoskill.OrthoSkillAdapter`); the decision is
 made once per context, so every denoising step of a chunk uses the same expert.
@@ -34,8 +34,13 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from .options import FeatureSource, RoutingRule, choice
-from .routing import affine_scores_from_terms, affine_terms
+from .options import RoutingFeatures, RoutingRule, choice
+from .routing import (
+    affine_scores_from_terms,
+    affine_terms,
+    routing_basis_from_gradient,
+    routing_energies_side_by_side,
+)
 from .subspace import input_space_gradient
 
 
@@ -50,51 +55,11 @@ def linear_dims(module: nn.Module) -> tuple[int, int]:
     )
 
 
-def routing_basis_from_gradient(gradient: Tensor, n_basis: int, rel_tol: float = 1e-6) -> Tensor:
-    """Top-``n_basis`` left singular vectors of the expert gradient (paper layout ``d_in × d_out``).
-
-    Directions whose singular value is below ``rel_tol·σ_max`` carry no skill signal; they are zeroed
-    rather than kept as arbitrary unit vectors that would add spurious routing energy.
-    """
-    gradient = gradient.to(torch.float32)
-    if not torch.isfinite(gradient).all():
-        raise ValueError("decoder expert gradient has non-finite entries; check the loss and the data")
-    u, s, _ = torch.linalg.svd(gradient, full_matrices=False)
-    basis = torch.zeros(gradient.shape[0], n_basis, dtype=torch.float32, device=gradient.device)
-    k = min(n_basis, s.numel())
-    if k and s[0] > 0:
-        keep = s[:k] > rel_tol * s[0]
-        basis[:, :k] = u[:, :k] * keep
-    return basis
-
-
-def routing_energies(features: Tensor, bases: Tensor) -> Tensor:
-    """Per-sample routing energies ``Σ_t ‖x_t U_i‖²`` → ``(B, K)``.
-
-    ``features``: ``(B, d)`` or ``(B, T, d)``; ``bases``: ``(K, d, n)`` (zero columns add nothing).
-    """
-    num_experts, dim, n = bases.shape
-    return _energies(features, bases.to(torch.float32).permute(1, 0, 2).reshape(dim, num_experts * n), n)
-
-
-def _energies(features: Tensor, side_by_side: Tensor, n_basis: int) -> Tensor:
-    """``Σ_t ‖x_t U_i‖²`` → ``(B, K)`` from the bases side by side, ``(d, K·n)``: one matmul for every expert.
-    ``features``: ``(B, d)`` (one token) or ``(B, T, d)``."""
-    batch = features.shape[0]
-    projections = features.reshape(batch, -1, side_by_side.shape[0]).to(torch.float32) @ side_by_side
-    return projections.view(batch, projections.shape[1], -1, n_basis).square().sum(dim=(1, 3))
-
-
-def route(features: Tensor, bases: Tensor) -> Tensor:
-    """``k* = argmax_i Σ_t ‖x_t U_i‖²`` per sample → ``(B,)`` long."""
-    return routing_energies(features, bases).argmax(dim=-1)
-
-
 @dataclass
 class RoutingDecision:
     """The router's choice for one decoder call: expert index per sample and the energies behind it.
 
-    A decision made once per chunk (``feature_source="external"``) serves every decoder call of the chunk, so what
+    A decision made once per chunk (``routing_features="probe"``) serves every decoder call of the chunk, so what
     serving it needs of the host is resolved once, on first use, and kept here: whether one expert serves the whole
     batch (:meth:`single_expert`, one host sync per decision instead of one per call)."""
 
@@ -165,8 +130,8 @@ class FeatureAwareMoEDecoder(nn.Module):
     Modes, in priority order: an oracle skill id set with :meth:`oracle` (ablations), the
     ``active_expert`` (the skill being trained: its expert is used for every sample), else the router
     over experts that have a routing basis. Experts without a basis are reachable only by the first two.
-    ``rule`` picks the router's rule (:data:`.routing.RULES`); ``affine`` also needs each bound expert's
-    feature statistics (:meth:`set_routing_stats`).
+    ``rule`` picks the router's rule (:class:`~lerobot_orthoskill.options.RoutingRule`; ``oracle`` needs
+    :meth:`oracle`'s ids); ``affine`` also needs each bound expert's feature statistics (:meth:`set_routing_stats`).
     """
 
     def __init__(
@@ -175,12 +140,12 @@ class FeatureAwareMoEDecoder(nn.Module):
         n_basis: int | None = None,
         in_features: int | None = None,
         out_features: int | None = None,
-        rule: str = "paper",
-        affine_rank: int | None = None,
-        feature_source: str = "decoder",
+        rule: str = RoutingRule.AFFINE,
+        routing_rank: int | None = None,
+        routing_features: str = RoutingFeatures.DECODER,
         routing_dim: int | None = None,
     ) -> None:
-        """``feature_source`` and ``routing_dim`` (the width of the external features; default ``in_features``)
+        """``routing_features`` and ``routing_dim`` (the width of the probe's features; default ``in_features``)
         choose what the affine rule reads (module docstring); the paper rule always reads the decoder's input."""
         super().__init__()
         if in_features is None or out_features is None:
@@ -200,12 +165,12 @@ class FeatureAwareMoEDecoder(nn.Module):
                 f"got {self.n_basis}"
             )
         # plain strings inside the module: torch.compile traces comparisons with them
-        self.feature_source = str(choice(FeatureSource, feature_source, "feature_source"))
+        self.routing_features = str(choice(RoutingFeatures, routing_features, "routing_features"))
         self.routing_dim = in_features if routing_dim is None else int(routing_dim)
-        if feature_source == "decoder" and self.routing_dim != in_features:
+        if self.routing_features == "decoder" and self.routing_dim != in_features:
             raise ValueError(
                 f"routing_dim {self.routing_dim} differs from the decoder's input width {in_features}: "
-                "features of another width need feature_source='external'"
+                "features of another width need routing_features='probe'"
             )
         self.experts = nn.ParameterList()
         self.register_buffer("routing_bases", torch.zeros(0, in_features, self.n_basis), persistent=True)
@@ -214,11 +179,11 @@ class FeatureAwareMoEDecoder(nn.Module):
         self.register_buffer("routing_means", torch.zeros(0, self.routing_dim), persistent=True)
         # principal directions kept per skill by the affine rule (its own size: it describes the features, not the
         # expert's d_action-bounded gradient); default n_basis, at most d
-        self.affine_rank = min(self.routing_dim, self.n_basis if affine_rank is None else int(affine_rank))
-        if self.affine_rank <= 0:
-            raise ValueError(f"affine_rank must be positive, got {affine_rank}")
+        self.routing_rank = min(self.routing_dim, self.n_basis if routing_rank is None else int(routing_rank))
+        if self.routing_rank <= 0:
+            raise ValueError(f"routing_rank must be positive, got {routing_rank}")
         self.register_buffer(
-            "routing_affine_bases", torch.zeros(0, self.routing_dim, self.affine_rank), persistent=True
+            "routing_affine_bases", torch.zeros(0, self.routing_dim, self.routing_rank), persistent=True
         )
         self.register_buffer("has_routing_stats", torch.zeros(0, dtype=torch.bool), persistent=True)
         self.rule = rule
@@ -228,12 +193,12 @@ class FeatureAwareMoEDecoder(nn.Module):
         self.routing_log: list[RoutingDecision] | None = None
         self._routing_cache: tuple | None = None
         self._base_only = False
-        self._context: Tensor | None = None  # external routing features (feature_source="external")
+        self._context: Tensor | None = None  # the probe's routing features (routing_features="probe")
         self._context_version: int | None = None
         self._context_decision: RoutingDecision | None = None
 
     def set_routing_context(self, features: Tensor | None) -> None:
-        """The features the affine rule reads for the next decoder calls (``feature_source="external"``):
+        """The features the affine rule reads for the next decoder calls (``routing_features="probe"``):
         ``(B, d_r)`` or ``(B, T, d_r)``; the choice is made at the first call and kept until the next context."""
         if features is not None and features.shape[-1] != self.routing_dim:
             raise ValueError(
@@ -320,7 +285,7 @@ class FeatureAwareMoEDecoder(nn.Module):
 
     def set_routing_stats(self, index: int, mean: Tensor, basis: Tensor) -> None:
         """The affine rule's statistics of expert ``index``: its features' mean ``(d,)`` and principal
-        directions ``(d, affine_rank)`` (see :class:`.routing.FeatureMoments`)."""
+        directions ``(d, routing_rank)`` (see :class:`.routing.FeatureMoments`)."""
         if tuple(mean.shape) != (self.routing_dim,) or tuple(basis.shape) != tuple(self.routing_affine_bases.shape[1:]):
             raise ValueError(
                 f"routing statistics must be a ({self.routing_dim},) mean and a "
@@ -387,6 +352,11 @@ class FeatureAwareMoEDecoder(nn.Module):
                 True,
                 single=self.active_expert,
             )
+        if self.rule == "oracle":
+            raise RuntimeError(
+                "the routing rule is 'oracle', which serves each sample's own skill: run the decoder inside "
+                "decoder.oracle(skill_ids), or set another rule"
+            )
         if torch.compiler.is_compiling():
             return self._select_traceable(features)
         decided = self._context_decision
@@ -399,14 +369,14 @@ class FeatureAwareMoEDecoder(nn.Module):
                 "(bind_routing_basis) before routing"
             )
         if self.rule == "affine":
-            routed = self._routing_features(features)
+            routed = self._features_to_route(features)
             scores = affine_scores_from_terms(routed, self._affine_cache(bound))
             winners = scores.argmax(dim=-1)
             decision = RoutingDecision(winners if every_expert_bound else bound[winners], scores, forced=False)
-            if self.feature_source == "external":
+            if self.routing_features == "probe":
                 self._context_decision = decision
             return decision
-        energies = _energies(features, flat, self.n_basis)  # against the bound bases only
+        energies = routing_energies_side_by_side(features, flat, self.n_basis)  # against the bound bases only
         winners = energies.argmax(dim=-1)
         # with every expert bound (the usual case) the argmax already is the expert index: skip the gather
         return RoutingDecision(winners if every_expert_bound else bound[winners], energies, forced=False)
@@ -417,24 +387,26 @@ class FeatureAwareMoEDecoder(nn.Module):
         num_experts = self.num_experts
         if self.rule == "affine":
             terms = affine_terms(self.routing_means, self.routing_affine_bases)
-            scores = affine_scores_from_terms(self._routing_features(features), terms)
+            scores = affine_scores_from_terms(self._features_to_route(features), terms)
             scores = scores.masked_fill(~(self.has_routing_basis & self.has_routing_stats), float("-inf"))
             return RoutingDecision(scores.argmax(dim=-1), scores, forced=False)
         flat = (
             self.routing_bases.to(torch.float32).permute(1, 0, 2).reshape(self.in_features, num_experts * self.n_basis)
         )
-        energies = _energies(features, flat, self.n_basis).masked_fill(~self.has_routing_basis, float("-inf"))
+        energies = routing_energies_side_by_side(features, flat, self.n_basis).masked_fill(
+            ~self.has_routing_basis, float("-inf")
+        )
         return RoutingDecision(energies.argmax(dim=-1), energies, forced=False)
 
-    def _routing_features(self, features: Tensor) -> Tensor:
-        """``(B, T, d_r)``: what the affine rule scores, the decoder's input or the external context."""
+    def _features_to_route(self, features: Tensor) -> Tensor:
+        """``(B, T, d_r)``: what the affine rule scores, the decoder's input or the probe's context."""
         batch = features.shape[0]
-        if self.feature_source == "decoder":
+        if self.routing_features == "decoder":
             return features.reshape(batch, -1, self.in_features)
         if self._context is None:
             raise RuntimeError(
-                "the router reads external features (feature_source='external') but none were set before this decoder "
-                "call: the routing probe layer did not run first (check OrthoSkillAdapter's routing_probe)"
+                "the router reads the probe's features (routing_features='probe') but none were set before this "
+                "decoder call: the routing probe layer did not run first (check OrthoSkillAdapter's routing_probe)"
             )
         if self._context.shape[0] != batch:
             raise RuntimeError(
@@ -458,8 +430,8 @@ class FeatureAwareMoEDecoder(nn.Module):
             if missing.numel():
                 raise RuntimeError(
                     f"experts {missing.tolist()} have no feature statistics for the affine routing rule (they were "
-                    "bound by an older version, or by bind_routing_basis alone): set decoder.rule = 'paper' "
-                    "(--policy.routing=paper), or give them statistics with set_routing_stats"
+                    "bound by an older version, or by bind_routing_basis alone): route them by the paper's rule "
+                    "(decoder.rule = 'paper'), or give them statistics with set_routing_stats"
                 )
             cached = (key, bound, affine_terms(self.routing_means[bound], self.routing_affine_bases[bound]))
             self._affine_terms = cached
@@ -547,7 +519,7 @@ class FeatureAwareMoEDecoder(nn.Module):
 
 class _ServingPlan:
     """How the decoder serves the rest of a chunk once its routing decision is made (once per chunk with
-    ``feature_source="external"``): the expert folded into the base, or the mixed batch's gathered weights, bound
+    ``routing_features="probe"``): the expert folded into the base, or the mixed batch's gathered weights, bound
     into one call. Valid while the decision is the decoder's current one (a new context, routing state or rule drops
     it), nothing forces another expert, no routing log records calls, autograd is off, and no weight it read has
     changed (their versions). Each later decoder call of the chunk then costs what the base decoder costs."""

@@ -1,30 +1,42 @@
 """The string options of the core API, as enums (``StrEnum``: each member is its own string value, so plain strings
-keep working, configs serialize as the value, and draccus decodes them from the command line)."""
+keep working, configs serialize as the value, and draccus decodes them from the command line). Dependency-free:
+the envs and the benchmark share :func:`choice` without importing torch or peft."""
 
 from __future__ import annotations
 
 from enum import StrEnum
 
+from .compat import legacy_value
 
-class RoutingRule(StrEnum):
-    """The router's rule at inference (:mod:`lerobot_orthoskill.routing`)."""
+
+class _Option(StrEnum):
+    """An option whose old spellings (:data:`.compat.LEGACY_VALUES`) still decode."""
+
+    @classmethod
+    def _missing_(cls, value: object):
+        current = legacy_value(cls.__name__, value)
+        return None if current is None else cls(current)
+
+
+class RoutingRule(_Option):
+    """Which expert serves a sample at inference (:mod:`lerobot_orthoskill.routing`), with no skill id."""
 
     AFFINE = "affine"  # nearest affine subspace: each skill's feature mean and principal directions
     PAPER = "paper"  # the paper's argmax_i ‖x U_i‖² over the experts' gradient bases
+    ORACLE = "oracle"  # ablation: each sample's own skill id (FeatureAwareMoEDecoder.oracle), no router
 
 
-class RoutingFeatures(StrEnum):
+#: The rules the router computes from features (``ORACLE`` takes skill ids instead).
+ROUTER_RULES = (RoutingRule.AFFINE, RoutingRule.PAPER)
+
+
+class RoutingFeatures(_Option):
     """What the affine rule reads."""
 
-    FROZEN = "frozen"  # the input of the first adapted layer: computed by frozen modules only
-    DECODER = "decoder"  # the decoder's input, at every denoising step
-
-
-class FeatureSource(StrEnum):
-    """Where the decoder takes its routing features from."""
-
-    DECODER = "decoder"  # its own input
-    EXTERNAL = "external"  # features handed over with ``set_routing_context``
+    # the input of a probe layer early in the network (default: the first adapted layer), computed by frozen modules
+    # only, so no later skill moves it; handed to the decoder with ``set_routing_context``
+    PROBE = "probe"
+    DECODER = "decoder"  # the decoder's own input, at every denoising step
 
 
 class BasisSource(StrEnum):
@@ -42,11 +54,16 @@ class LoraInitSvd(StrEnum):
     RANDOMIZED = "randomized"
 
 
-def choice[E: StrEnum](enum: type[E], value: str, what: str) -> E:
-    """``value`` as a member of ``enum``, or a ValueError that names ``what`` and the allowed values."""
+def choice[E: StrEnum](enum: type[E], value: str, what: str, allowed: tuple[E, ...] | None = None) -> E:
+    """``value`` as a member of ``enum`` (of ``allowed``, if given), or a ValueError that names ``what`` and the
+    allowed values."""
+    members = tuple(enum) if allowed is None else allowed
     try:
-        return enum(value)
+        member = enum(value)
     except ValueError:
-        names = [f"'{member.value}'" for member in enum]
+        member = None
+    if member not in members:
+        names = [f"'{m.value}'" for m in members]
         listing = f"{', '.join(names[:-1])} or {names[-1]}" if len(names) > 1 else names[0]
         raise ValueError(f"{what} must be one of {listing}, got {value!r}") from None
+    return member

@@ -1,6 +1,7 @@
 """Training-free routing rules for the decoder-expert bank: which skill's expert serves a sample.
 
-Two rules, both built from one skill's own data only (nothing replayed), both O(d · n) per skill:
+The router's two rules (the functions that score features, and the statistics behind them), both built from one
+skill's own data only (nothing replayed), both O(d · n) per skill:
 
 * ``paper`` (the paper's, Sec. 4.3): ``k* = argmax_i Σ_t ‖x_t U_i‖²`` with ``U_i`` the top left singular vectors of
   the expert's accumulated gradient. Raw energies: a feature direction every skill shares (a bias, a large common
@@ -10,8 +11,9 @@ Two rules, both built from one skill's own data only (nothing replayed), both O(
   subspace is nearest, ``k* = argmin_i Σ_t ‖(x_t − μ_i) − V_i V_iᵀ (x_t − μ_i)‖²``. Centring removes what all skills
   share; the residual (not the energy) compares skills of different spread fairly.
 
-The ``affine`` statistics come from the same post-skill pass that computes ``G_k`` (a forward hook on the decoder
-collects :class:`FeatureMoments`), so they cost no extra pass over the data. Everything here is pure torch.
+The ``affine`` statistics come from the same post-skill pass that computes ``G_k`` (a forward hook collects
+:class:`FeatureMoments`), so they cost no extra pass over the data. The decoder that serves the chosen expert is
+:class:`~lerobot_orthoskill.decoder.FeatureAwareMoEDecoder`. Everything here is pure torch.
 """
 
 from __future__ import annotations
@@ -19,11 +21,51 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .options import RoutingRule
 
-RULES = tuple(RoutingRule)
+# ---------------------------------------------------------------- the paper's rule
+def routing_basis_from_gradient(gradient: Tensor, n_basis: int, rel_tol: float = 1e-6) -> Tensor:
+    """Top-``n_basis`` left singular vectors of the expert gradient (paper layout ``d_in × d_out``).
+
+    Directions whose singular value is below ``rel_tol·σ_max`` carry no skill signal; they are zeroed
+    rather than kept as arbitrary unit vectors that would add spurious routing energy.
+    """
+    gradient = gradient.to(torch.float32)
+    if not torch.isfinite(gradient).all():
+        raise ValueError("decoder expert gradient has non-finite entries; check the loss and the data")
+    u, s, _ = torch.linalg.svd(gradient, full_matrices=False)
+    basis = torch.zeros(gradient.shape[0], n_basis, dtype=torch.float32, device=gradient.device)
+    k = min(n_basis, s.numel())
+    if k and s[0] > 0:
+        keep = s[:k] > rel_tol * s[0]
+        basis[:, :k] = u[:, :k] * keep
+    return basis
 
 
+def routing_energies(features: Tensor, bases: Tensor) -> Tensor:
+    """Per-sample routing energies ``Σ_t ‖x_t U_i‖²`` → ``(B, K)``.
+
+    ``features``: ``(B, d)`` or ``(B, T, d)``; ``bases``: ``(K, d, n)`` (zero columns add nothing).
+    """
+    num_experts, dim, n = bases.shape
+    return routing_energies_side_by_side(
+        features, bases.to(torch.float32).permute(1, 0, 2).reshape(dim, num_experts * n), n
+    )
+
+
+def routing_energies_side_by_side(features: Tensor, side_by_side: Tensor, n_basis: int) -> Tensor:
+    """``Σ_t ‖x_t U_i‖²`` → ``(B, K)`` from the bases side by side, ``(d, K·n)``: one matmul for every expert.
+    ``features``: ``(B, d)`` (one token) or ``(B, T, d)``."""
+    batch = features.shape[0]
+    projections = features.reshape(batch, -1, side_by_side.shape[0]).to(torch.float32) @ side_by_side
+    return projections.view(batch, projections.shape[1], -1, n_basis).square().sum(dim=(1, 3))
+
+
+def route(features: Tensor, bases: Tensor) -> Tensor:
+    """``k* = argmax_i Σ_t ‖x_t U_i‖²`` per sample → ``(B,)`` long."""
+    return routing_energies(features, bases).argmax(dim=-1)
+
+
+# ---------------------------------------------------------------- the affine rule
 class FeatureMoments:
     """Running first and second moments of feature vectors (float64), over every token of every sample seen."""
 

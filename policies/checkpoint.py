@@ -9,7 +9,7 @@ Loading is one pass down and back: :func:`locate` the files (removing what a kil
 :func:`read` the state (format, save ids, digests of both tensor files, orthonormal bases), let the policy build its
 model, decode the state against that model (every tensor checked), :func:`load_weights`, then hand the adapter the
 complete snapshot (``OrthoSkillAdapter.restore``). Saving writes every file in full under temporary names, then
-renames them into place together (:class:`~lerobot_orthoskill.state.AtomicFileGroup`), the JSON last: it records
+renames them into place together (:class:`~lerobot_orthoskill.files.AtomicFileGroup`), the JSON last: it records
 the digests, so a folder whose JSON is in place holds one complete save. ``config.json`` is LeRobot's editable
 config: it is checked by meaning (the state's fingerprint of the model it builds), not by bytes.
 Tied tensors are handled by safetensors' ``save_model`` / ``load_model`` and huggingface_hub's
@@ -34,23 +34,13 @@ from huggingface_hub import save_torch_state_dict
 from huggingface_hub.constants import CONFIG_NAME, SAFETENSORS_SINGLE_FILE
 from torch import Tensor, nn
 
-from lerobot_orthoskill.state import (
-    STATE_JSON,
-    STATE_TENSORS,
-    AdapterState,
-    AtomicFileGroup,
-    OrthoSkillStateError,
-    check_save_id,
-    file_digest,
-    remove_stale_temporaries,
-    safetensors_metadata,
-)
+from lerobot_orthoskill import compat
+from lerobot_orthoskill.files import AtomicFileGroup, file_digest, remove_stale_temporaries, safetensors_metadata
+from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, OrthoSkillStateError, check_save_id
 
 MODEL_FILE = SAFETENSORS_SINGLE_FILE
 #: The key of the save id in ``model.safetensors``' metadata (the state files carry it too).
 SAVE_ID_KEY = "orthoskill_save_id"
-#: The decoder's buffers of the affine router's statistics (absent from checkpoints written before it).
-ROUTING_STATS_BUFFERS = (".routing_means", ".routing_affine_bases", ".has_routing_stats")
 #: Prefix of the staging folder a save writes LeRobot's config into before it is renamed into place.
 STAGING_PREFIX = ".orthoskill-save-"
 #: The files a save writes (their temporaries are what a killed save leaves, with the staging folder).
@@ -61,18 +51,19 @@ COMMIT_SHA = re.compile(r"[0-9a-f]{40}")
 
 @dataclass
 class CheckpointFiles:
-    """The three files of a checkpoint that this plugin reads, as local paths."""
+    """The files of a checkpoint that this plugin reads, as local paths."""
 
     model: str
     state_json: str
     state_tensors: str
+    config: str
 
 
 def locate(name_or_path: str | Path, *, remove_leftovers: bool = True, **hub: Any) -> CheckpointFiles:
     """The checkpoint's files: a local folder's (first removing what a killed save left there, unless not
     ``remove_leftovers``), or downloaded from a hub repo (``hub``: hf_hub_download options; a ``revision`` from
     :func:`resolve_commit`, so that every file comes from one commit)."""
-    names = (MODEL_FILE, STATE_JSON, STATE_TENSORS)
+    names = (MODEL_FILE, STATE_JSON, STATE_TENSORS, CONFIG_NAME)
     if os.path.isdir(name_or_path):
         if remove_leftovers:
             remove_stale_temporaries(name_or_path, SAVED_FILES, STAGING_PREFIX)
@@ -127,37 +118,30 @@ def read(files: CheckpointFiles) -> AdapterState:
     # the header's save id without parsing the whole header: a truncated file is reported by its size below
     weights_save_id = safetensors_metadata(files.model).get(SAVE_ID_KEY)
     verified = state.verify_file(MODEL_FILE, files.model, weights_save_id)
-    if not verified and state.meta.get("save_id") is not None:  # format 1: save ids only, and no digest to fall on
+    if not verified and state.meta.get("save_id") is not None:  # (compat: format 1 has save ids and no digests)
         check_save_id(files.model, _model_metadata(files.model).get(SAVE_ID_KEY, "none"), state.meta["save_id"])
     return state
 
 
 def load_weights(model: nn.Module, model_file: str) -> None:
-    """Load ``model.safetensors`` into ``model`` after checking that its keys and shapes are the model's."""
+    """Load ``model.safetensors`` into ``model``, refused when its keys or shapes are not the model's (safetensors'
+    ``load_model`` reports missing and unexpected keys, tied aliases resolved; torch refuses a wrong shape)."""
     try:
-        with safetensors.safe_open(model_file, framework="pt") as handle:
-            shapes = {key: tuple(handle.get_slice(key).get_shape()) for key in handle.keys()}  # noqa: SIM118 (not a dict)
+        missing, unexpected = safetensors.torch.load_model(model, model_file, strict=False)
     except (safetensors.SafetensorError, OSError) as err:
         raise OrthoSkillStateError(f"{model_file} is corrupted ({err}); re-download or re-save the checkpoint") from err
-    own = model.state_dict(keep_vars=True)
-    # safetensors stores tied tensors once (X-VLA ties its token embeddings): a missing alias is fine when the
-    # tensor it shares storage with is in the file
-    stored = {own[key].data_ptr() for key in shapes if key in own}
-    missing = {key for key in set(own) - set(shapes) if own[key].data_ptr() not in stored}
-    # checkpoints written before the affine router lack its statistics (zero, unset: the policy falls back)
-    missing = {key for key in missing if not key.endswith(ROUTING_STATS_BUFFERS)}
-    unexpected = set(shapes) - set(own)
-    wrong_shape = [key for key in set(own) & set(shapes) if tuple(own[key].shape) != shapes[key]]
-    if missing or unexpected or wrong_shape:
-        raise OrthoSkillStateError(
-            f"{model_file} does not match the model built from config.json (missing {sorted(missing)[:3]}, "
-            f"unexpected {sorted(unexpected)[:3]}, wrong shape {sorted(wrong_shape)[:3]}): the weights come from "
-            "another base or the config was overridden; load the checkpoint with its own config.json"
-        )
-    try:
-        safetensors.torch.load_model(model, model_file, strict=False)
-    except (safetensors.SafetensorError, OSError) as err:
-        raise OrthoSkillStateError(f"{model_file} is corrupted ({err}); re-download or re-save the checkpoint") from err
+    except RuntimeError as err:  # load_state_dict's size mismatches
+        raise _mismatch(model_file, f"wrong shape: {str(err).splitlines()[-1].strip()}") from err
+    missing = compat.required_weights(set(missing))
+    if missing or unexpected:
+        raise _mismatch(model_file, f"missing {sorted(missing)[:3]}, unexpected {sorted(unexpected)[:3]}")
+
+
+def _mismatch(model_file: str, details: str) -> OrthoSkillStateError:
+    return OrthoSkillStateError(
+        f"{model_file} does not match the model built from config.json ({details}): the weights come from another "
+        "base or the config was overridden; load the checkpoint with its own config.json"
+    )
 
 
 def write(
@@ -171,7 +155,7 @@ def write(
     the model's own) and the OrthoSkill state, all under ``state``'s save id, every file replaced atomically.
 
     A save that cannot finish (no space left, the file-size limit, any OS error while writing, the config into the
-    staging folder included) raises :class:`~lerobot_orthoskill.state.CheckpointSaveError` (an ``OSError``) naming
+    staging folder included) raises :class:`~lerobot_orthoskill.files.CheckpointSaveError` (an ``OSError``) naming
     ``directory``: the group's temporaries and the staging folder are removed, its lock released, and the folder's
     previous checkpoint is left as it was."""
     save_id = state.meta["save_id"]

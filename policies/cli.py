@@ -24,12 +24,12 @@ from pathlib import Path
 from safetensors import safe_open
 from safetensors.numpy import load_file
 
+from lerobot_orthoskill.files import temporary_name_pattern
 from lerobot_orthoskill.state import (
     STATE_JSON,
     STATE_TENSORS,
     AdapterState,
     OrthoSkillStateError,
-    temporary_name_pattern,
 )
 
 from . import checkpoint as checkpoint_format

@@ -12,23 +12,10 @@ import draccus
 from lerobot.configs import PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
-from lerobot_orthoskill.options import BasisSource, LoraInitSvd, RoutingFeatures, choice
+from lerobot_orthoskill.options import BasisSource, LoraInitSvd, RoutingFeatures, RoutingRule, choice
 from lerobot_orthoskill.roles import DEFAULT_THRESHOLDS, BudgetConfig, Role
 
 logger = logging.getLogger(__name__)
-
-
-class Routing(StrEnum):
-    """``--policy.routing``: the two training-free rules (:mod:`lerobot_orthoskill.routing`) and the oracle."""
-
-    AFFINE = "affine"
-    PAPER = "paper"
-    ORACLE = "oracle"  # ablation: the expert of the skill id in the batch
-
-    @classmethod
-    def _missing_(cls, value: object) -> Routing | None:
-        # "router" is what checkpoints written before the affine rule carry: it was the paper's rule
-        return cls.PAPER if value == "router" else None
 
 
 class NormalizationStats(StrEnum):
@@ -102,8 +89,8 @@ class OrthoSkillConfig(PreTrainedConfig):
     lora_alpha: float | None = None  # None: alpha = rank (scaling 1)
 
     # ---- module-aware budgets (Eq. 2 thresholds)
-    # None: the paper's 0.99 / 0.9999 for gradient bases; 0.99 / 0.99 for activation bases, whose inputs' energy
-    # 0.9999 would take nearly the whole input space in one skill (base_protection.json: ActionHead SOR 0.91 vs 0.60)
+    # None: the paper's 0.99 / 0.9999 for gradient bases; 0.99 / 0.99 for activation bases, whose input energy at
+    # 0.9999 fills nearly the whole input space in one skill (docs/usage.md, "Bases")
     eps_vlm: float | None = None
     eps_head: float | None = None
     # glob on the full layer name -> threshold; first match wins (e.g. {"model.transformer.blocks.0.*": 0.999})
@@ -118,21 +105,16 @@ class OrthoSkillConfig(PreTrainedConfig):
     # experts (the paper's Frozen-decoder ablation cells, e.g. KeepLoRA = eps_vlm = eps_head = 0.999 + frozen)
     decoder: DecoderMode = DecoderMode.MOE
     n_basis: int | None = None  # routing basis size per skill; None: the decoder's output dim
-    # Which expert serves a sample at inference, with no skill id: "affine" (default: the skill whose affine
-    # subspace of decoder features, mean + principal directions of its own data, is nearest), "paper" (the paper's
-    # argmax_i ‖x U_i‖² over the experts' gradient bases, exactly), or "oracle" (ablation; needs skill ids).
-    # "router" is the name checkpoints written before the affine rule carry: it means "paper".
-    routing: Routing = Routing.AFFINE
-    # Principal directions per skill of the affine rule (capped at the routing features' width): 16 routed held-out
-    # frames of six skills 100 % right on the tiny bench base where 3 got 95 % (benchmarks/results/routing.json).
+    # Which expert serves a sample at inference, with no skill id: "affine" (the skill whose affine subspace of
+    # routing features, mean + principal directions of its own data, is nearest), "paper" (argmax_i ‖x U_i‖² over
+    # the experts' gradient bases), or "oracle" (ablation: needs skill ids in the batch)
+    routing: RoutingRule = RoutingRule.AFFINE
+    # Principal directions per skill of the affine rule, capped at the features' width (benchmarks/results/routing.json)
     routing_rank: int = 16
-    # What the affine rule reads. "frozen" (default): the input of the first adapted layer (or of routing_probe),
-    # computed by frozen modules only, so no later skill can move an old skill's routing features; read at every
-    # pass of that layer (once per chunk when it is in the VLM). On the bench's default run the decoder's input of
-    # old skills' frames moved by up to 2x its spread when a later skill trained, and the router followed it
-    # (benchmarks/results/routing_drift.json). "decoder": the decoder's input at every denoising step (the only
-    # source before this option; the paper rule always reads it).
-    routing_features: RoutingFeatures = RoutingFeatures.FROZEN
+    # What the affine rule reads: "probe", the input of the first adapted layer (or of routing_probe), which frozen
+    # modules compute, so no later skill moves an old skill's routing features (benchmarks/results/routing_drift.json);
+    # "decoder", the decoder's input at every denoising step (what the paper rule always reads)
+    routing_features: RoutingFeatures = RoutingFeatures.PROBE
     routing_probe: str | None = None  # a module name (policy.base.named_modules()); None: the first adapted layer
 
     # ---- gradient passes (pre-skill G′, post-skill G_k)
@@ -168,7 +150,7 @@ class OrthoSkillConfig(PreTrainedConfig):
     # Before a stage trains, its dataset's statistics are compared with the ones it normalizes with (kept from the
     # checkpoint, or planned), per dimension: a dimension the kept statistics hold still (std ~0) that varies here,
     # or values more than stats_refuse_std kept stds outside the kept range, are refused; more than stats_warn_std
-    # warns. "warn" trains anyway, "skip" skips the check (README: "Normalization across skills").
+    # warns. "warn" trains anyway, "skip" skips the check (docs/usage.md, "Normalization across skills").
     stats_check: StatsCheck = StatsCheck.REFUSE
     stats_refuse_std: float = 10.0
     stats_warn_std: float = 2.0
@@ -226,12 +208,12 @@ class OrthoSkillConfig(PreTrainedConfig):
         self.lora_init_svd = choice(LoraInitSvd, self.lora_init_svd, "--policy.lora_init_svd")
         if self.basis_source is not None:
             self.basis_source = choice(BasisSource, self.basis_source, "--policy.basis_source")
-        self.routing = choice(Routing, self.routing, "--policy.routing")
+        self.routing = choice(RoutingRule, self.routing, "--policy.routing")
         self.routing_features = choice(RoutingFeatures, self.routing_features, "--policy.routing_features")
         if self.routing_rank <= 0:
             raise ValueError(f"--policy.routing_rank must be positive, got {self.routing_rank}")
-        if self.routing_probe is not None and self.routing_features is not RoutingFeatures.FROZEN:
-            raise ValueError("--policy.routing_probe is read with --policy.routing_features=frozen only")
+        if self.routing_probe is not None and self.routing_features is not RoutingFeatures.PROBE:
+            raise ValueError("--policy.routing_probe is read with --policy.routing_features=probe only")
         self._base: PreTrainedConfig | None = None
         if self.base_config is not None:
             if "type" not in self.base_config:

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import builtins
 import contextlib
+import json
 import logging
 import time
 import warnings
@@ -42,13 +43,13 @@ from lerobot.policies.factory import get_policy_class
 from lerobot.policies.pretrained import PreTrainedPolicy, T
 from torch import Tensor
 
-from lerobot_orthoskill import OrthoSkillAdapter, SubspaceCapacityWarning, distributed
+from lerobot_orthoskill import OrthoSkillAdapter, SubspaceCapacityWarning, compat, distributed
+from lerobot_orthoskill.adapter import AdapterSnapshot, Consolidation
 from lerobot_orthoskill.options import RoutingFeatures, RoutingRule
-from lerobot_orthoskill.orthoskill import AdapterSnapshot, Consolidation
 from lerobot_orthoskill.state import AdapterState
 
 from . import checkpoint
-from .configuration_orthoskill import DecoderMode, OrthoSkillConfig, Routing
+from .configuration_orthoskill import DecoderMode, OrthoSkillConfig
 from .role_maps import default_basis_source, resolve_roles
 from .stage import (
     DivergenceGuard,
@@ -130,7 +131,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             n_basis=config.n_basis,
             decoder_experts=config.decoder is DecoderMode.MOE,
             lora_init_svd=config.lora_init_svd,
-            routing_rule=RoutingRule.PAPER if config.routing is Routing.PAPER else RoutingRule.AFFINE,
+            routing_rule=config.routing,
             routing_rank=config.routing_rank,
             routing_features=config.routing_features,
             routing_probe=config.routing_probe,
@@ -191,7 +192,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             config.pretrained_revision = hub["revision"]
         files = checkpoint.locate(pretrained_name_or_path, **hub)
         saved = checkpoint.read(files)
-        _match_routing_features(config, saved, pretrained_name_or_path)
+        _read_settings_missing_from_config(config, files.config, saved, pretrained_name_or_path)
+        _check_routing_settings(config, saved, pretrained_name_or_path)
         policy = cls(config, _from_checkpoint=True)
         snapshot = saved.decode(policy.adapter)
         policy.adapter.prepare_for(snapshot)
@@ -208,20 +210,17 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         return policy
 
     def _check_routing_statistics(self, source: str | Path) -> None:
-        """Experts bound before the affine rule existed have no feature statistics: route them by the paper's
-        rule (what they were routed by when they were written) rather than fail at the first action."""
+        """Experts bound before the affine rule existed have no feature statistics: refused at load, not at the first
+        action, when the config asks for that rule (their checkpoint's own config says "router", the paper's)."""
         decoder = self.adapter.decoder
         lacking = (decoder.has_routing_basis & ~decoder.has_routing_stats).nonzero().flatten().tolist()
-        if decoder.rule == RoutingRule.AFFINE and lacking:
+        if self.config.routing is RoutingRule.AFFINE and lacking:
             names = [r.name for r in self.adapter.skills if r.index in lacking]
-            warnings.warn(
-                f"{source}: the experts of skills {names} were saved without the affine router's feature statistics "
-                "(a checkpoint written before that rule): routing by the paper's rule instead. Train a new stage with "
-                "this version to give new skills statistics; old ones keep the paper rule",
-                stacklevel=3,
+            raise ValueError(
+                f"{source}: the experts of skills {names} were saved without the affine rule's feature statistics "
+                "(by a version before that rule), so --policy.routing=affine cannot route them: load it with "
+                "--policy.routing=paper (the rule they were trained with)"
             )
-            decoder.rule = RoutingRule.PAPER
-            self.config.routing = Routing.PAPER
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
         """config.json, model.safetensors and the OrthoSkill state (:func:`checkpoint.write`: atomically)."""
@@ -483,7 +482,7 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         return self.adapter.decoder.record_routing()
 
     def _routed(self, batch: dict[str, Tensor]):
-        if self.config.routing is Routing.ORACLE:
+        if self.config.routing is RoutingRule.ORACLE:
             if SKILL_INDEX_KEY not in batch:
                 raise KeyError(f"routing='oracle' needs per-sample skill indices in batch[{SKILL_INDEX_KEY!r}]")
             return self.adapter.decoder.oracle(torch.as_tensor(batch[SKILL_INDEX_KEY]).flatten().long())
@@ -510,24 +509,40 @@ class OrthoSkillPolicy(PreTrainedPolicy):
 
 
 # ---------------------------------------------------------------------- helpers
-def _match_routing_features(config: OrthoSkillConfig, saved: AdapterState, source: str | Path) -> None:
-    """A checkpoint's routing statistics were measured on the features its fingerprint names; every expert of one
-    bank shares them, so the checkpoint decides (an older checkpoint, without the entry, routed on the decoder's
-    input; its config.json reads as the new default)."""
+def _read_settings_missing_from_config(
+    config: OrthoSkillConfig, config_file: str, saved: AdapterState, source: str | Path
+) -> None:
+    """A config.json written before some settings existed does not carry them; the state says what they were
+    (:func:`lerobot_orthoskill.compat.settings_missing_from_config`)."""
+    try:
+        written = json.loads(Path(config_file).read_text())
+    except (OSError, ValueError):
+        return  # the config was read from this very file already: nothing older to fill in
+    missing = compat.settings_missing_from_config(written, saved.meta["fingerprint"])
+    for name, value in missing.items():
+        setattr(config, name, RoutingFeatures(value) if name == "routing_features" else value)
+    if missing:
+        logger.info("%s: written before %s existed; its state gives %s", source, sorted(missing), missing)
+
+
+def _check_routing_settings(config: OrthoSkillConfig, saved: AdapterState, source: str | Path) -> None:
+    """A bank's routing statistics were measured on the features its state's fingerprint names, so those are the
+    checkpoint's, not a choice at load: a config that asks for others is refused, naming both."""
     probe = saved.meta["fingerprint"].get("routing_probe")
-    features, name = (RoutingFeatures.DECODER, None) if probe is None else (RoutingFeatures.FROZEN, probe[0])
-    if (config.routing_features, config.routing_probe if probe is None else config.routing_probe or name) != (
-        features,
-        name,
-    ):
-        logger.info(
-            "%s: its routing statistics are of %s: routing_features=%s, routing_probe=%s",
-            source,
-            "the decoder's input" if probe is None else f"the input of {name}",
-            features,
-            name,
+    features = RoutingFeatures.DECODER if probe is None else RoutingFeatures.PROBE
+    if config.routing_features is not features:
+        raise ValueError(
+            f"{source} routes on {'the decoder input' if probe is None else f'the input of {probe[0]}'}: its experts' "
+            f"routing statistics were measured there, so --policy.routing_features={config.routing_features} cannot "
+            f"apply to it; drop the flag (or pass --policy.routing_features={features}), or start a new bank from the "
+            "base with it"
         )
-    config.routing_features, config.routing_probe = features, name
+    if probe is not None and config.routing_probe is not None and config.routing_probe != probe[0]:
+        raise ValueError(
+            f"{source} routes on the input of {probe[0]}, where its experts' routing statistics were measured: "
+            f"--policy.routing_probe={config.routing_probe} cannot apply to it; drop the flag, or start a new bank "
+            "from the base with it"
+        )
 
 
 def _cli_arg(name: str) -> str | None:

@@ -86,7 +86,7 @@ def state_check_seconds(state_file: Path, repeats: int) -> dict[str, float]:
     from safetensors.torch import load as load_safetensors
     from safetensors.torch import save as save_safetensors
 
-    from lerobot_orthoskill.state import bytes_digest
+    from lerobot_orthoskill.files import bytes_digest
     from lerobot_orthoskill.subspace import orthonormality_defect, orthonormality_error
     from orthoskill_bench.perf.svd import adapted_layer_shapes
 
@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> None:
 
     import safetensors.torch
 
-    from lerobot_orthoskill.state import file_digest
+    from lerobot_orthoskill.files import file_digest
     from lerobot_policy_orthoskill import checkpoint
 
     print("building the 0.9 B X-VLA ...", flush=True)

@@ -53,7 +53,7 @@ def measure(size: str, workdir: Path, n_basis: int) -> dict:
             skill, meta, base, previous, lora_rank=4, n_basis=n_basis, grad_max_batches=2, device="cpu"
         )
         decoder = policy.adapter.decoder
-        d_h, d_a, rank, d_r = decoder.in_features, decoder.out_features, decoder.affine_rank, decoder.routing_dim
+        d_h, d_a, rank, d_r = decoder.in_features, decoder.out_features, decoder.routing_rank, decoder.routing_dim
         trained = workdir / f"stage{k}"
         policy.save_pretrained(trained)
         for file in base.iterdir():

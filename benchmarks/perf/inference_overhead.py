@@ -44,7 +44,7 @@ def build(size: str, workdir: Path, dtype: str = "float32"):
 
 
 def wrap(base, skills: int, n_basis: int = 3, rule: str = "affine", routing_rank: int = ROUTING_RANK):
-    """A copy of ``base`` with the plugin's default decoder (``--policy.routing=affine``, ``routing_features=frozen``)
+    """A copy of ``base`` with the plugin's default decoder (``--policy.routing=affine``, ``routing_features=probe``)
     holding ``skills`` experts with routing bases and statistics, as after that many skills → ``(model, adapter)``."""
     from lerobot_orthoskill import OrthoSkillAdapter
     from lerobot_policy_orthoskill.role_maps import resolve_roles
@@ -59,7 +59,7 @@ def wrap(base, skills: int, n_basis: int = 3, rule: str = "affine", routing_rank
         n_basis=n_basis,
         routing_rule=rule,
         routing_rank=routing_rank,
-        routing_features="frozen",
+        routing_features="probe",
     )
     decoder = adapter.decoder
     generator = torch.Generator().manual_seed(skills)
@@ -69,7 +69,7 @@ def wrap(base, skills: int, n_basis: int = 3, rule: str = "affine", routing_rank
             decoder.experts[index].normal_(0, 1e-3, generator=generator)
         basis, _ = torch.linalg.qr(torch.randn(decoder.in_features, n_basis, generator=generator))
         decoder.set_routing_basis(index, basis)
-        directions, _ = torch.linalg.qr(torch.randn(decoder.routing_dim, decoder.affine_rank, generator=generator))
+        directions, _ = torch.linalg.qr(torch.randn(decoder.routing_dim, decoder.routing_rank, generator=generator))
         decoder.set_routing_stats(index, torch.randn(decoder.routing_dim, generator=generator), directions)
     return wrapped.eval(), adapter
 

@@ -87,8 +87,7 @@ def fit_rules(train: dict[str, torch.Tensor], gradient_bases: torch.Tensor, n_ba
 
 def scores(rule: str, x: torch.Tensor, stats: dict[str, Any], experts: int) -> torch.Tensor:
     """``(B, experts)`` scores of one decoder call's features ``x (B, T, d)`` under ``rule`` (higher wins)."""
-    from lerobot_orthoskill.decoder import routing_energies
-    from lerobot_orthoskill.routing import affine_scores
+    from lerobot_orthoskill.routing import affine_scores, routing_energies
 
     x = x.float()
     if rule == "paper":
@@ -146,7 +145,7 @@ def accuracy_table(
 def synthetic(dim: int = 64, skills: int = 6, n_basis: int = 3, seed: int = 0) -> dict[str, Any]:
     """Every skill's features: one shared direction 10× stronger than the skill's own (a small offset and a unit
     variation along its own direction); the paper's bases from a gradient of random errors on those features."""
-    from lerobot_orthoskill.decoder import routing_basis_from_gradient
+    from lerobot_orthoskill.routing import routing_basis_from_gradient
 
     g = torch.Generator().manual_seed(seed)
 
@@ -300,7 +299,7 @@ def real(
         per_skill = {}
         for index, skill in enumerate(list(datasets)[:experts]):
             hits = []
-            for x in test_frozen[skill] if decoder.feature_source == "external" else test[skill]:
+            for x in test_frozen[skill] if decoder.routing_features == "probe" else test[skill]:
                 s = affine_scores(x, decoder.routing_means[:experts], decoder.routing_affine_bases[:experts])
                 hits.append((s.argmax(-1) == index).float().mean().item())
             per_skill[skill] = float(np.mean(hits))

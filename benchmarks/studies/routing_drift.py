@@ -8,7 +8,7 @@ them under ``outputs/orthoskill-bench/runs/<key>/orthoskill/order0``) and measur
 * **drift**: each skill's training frames (all of them evenly spaced, and the episodes' first frames) through its
   own stage's checkpoint and through every later one; the mean change of the features over their mean spread
   around their own mean, for the decoder's input (what the paper's router and ``routing_features=decoder`` read)
-  and for the routing probe's input (``routing_features=frozen``, the default);
+  and for the routing probe's input (``routing_features=probe``, the default);
 * **closed-loop routing**: episodes of every skill rolled out through the final checkpoint with the oracle expert
   (the trajectories a perfect router would see), the features recorded at every call, and the affine rule's
   accuracy on them with each skill's statistics taken from its *own* stage checkpoint on its own demos (what a

@@ -108,7 +108,7 @@ def test_config_presets_and_errors():
     assert full.skills == list(PAPER_SKILLS) and full.warmup_tasks == list(PAPER_WARMUP_TASKS)
     assert full.stage_steps == 3000 and all(set(o) == set(PAPER_SKILLS) for o in full.orderings)
     assert set(BenchConfig(preset="smoke").skills) <= set(CPU_SKILLS)
-    assert BenchConfig(stage_steps=7).stage_steps == 7 and BenchConfig().stage_steps == PRESETS["quick"]["stage_steps"]
+    assert BenchConfig(stage_steps=7).stage_steps == 7 and BenchConfig().stage_steps == PRESETS["quick"]().stage_steps
     with pytest.raises(ValueError, match="--preset"):
         BenchConfig(preset="huge")
     with pytest.raises(ValueError, match="unknown methods"):
@@ -334,7 +334,7 @@ def test_obs_type_is_an_enum_checked_once_and_keys_the_caches_as_a_string_did():
 
 
 def test_atomic_writes_leave_the_previous_file_and_no_temporaries_on_error(tmp_path, monkeypatch):
-    from lerobot_orthoskill.state import AtomicFileGroup
+    from lerobot_orthoskill.files import AtomicFileGroup
     from orthoskill_bench.common import atomic_write_text, dump_json
 
     target = tmp_path / "sub" / "result.json"

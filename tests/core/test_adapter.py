@@ -227,7 +227,7 @@ def test_activation_basis_covers_every_input_direction_of_the_skill():
 @pytest.mark.filterwarnings("ignore::lerobot_orthoskill.subspace.SubspaceCapacityWarning")
 def test_activation_bases_keep_gradient_bases_on_layers_too_wide_for_a_gram(monkeypatch):
     """A layer wider than ACTIVATION_MAX_INPUT_DIM grows from G_k, exactly as with basis_source="gradient"."""
-    import lerobot_orthoskill.orthoskill as core
+    import lerobot_orthoskill.adapter as core
 
     data, _ = low_rank_skill_data(1)
     bases = {}

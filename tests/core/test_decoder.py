@@ -4,12 +4,8 @@ import pytest
 import torch
 from torch import nn
 
-from lerobot_orthoskill.decoder import (
-    FeatureAwareMoEDecoder,
-    route,
-    routing_basis_from_gradient,
-    routing_energies,
-)
+from lerobot_orthoskill.decoder import FeatureAwareMoEDecoder
+from lerobot_orthoskill.routing import route, routing_basis_from_gradient, routing_energies
 
 
 class DomainLinear(nn.Module):
@@ -55,7 +51,7 @@ def test_zero_expert_is_exactly_the_base_and_only_the_expert_trains():
 def test_router_picks_the_expert_whose_subspace_generated_x():
     dim, skills = 32, 3
     subspaces = skill_subspaces(dim, 3, skills)
-    decoder = FeatureAwareMoEDecoder(nn.Linear(dim, 4), n_basis=3)
+    decoder = FeatureAwareMoEDecoder(nn.Linear(dim, 4), n_basis=3, rule="paper")
     for k in range(skills):
         decoder.add_expert()
         # The expert gradient of skill k is x_kᵀ δ with x_k in its subspace: (d_out, d_in) torch layout.
@@ -79,7 +75,7 @@ def test_routing_is_per_sample_and_pools_energy_over_tokens():
 
 def test_mixed_batch_applies_each_samples_expert():
     dim = 8
-    decoder = FeatureAwareMoEDecoder(nn.Linear(dim, 3), n_basis=2)
+    decoder = FeatureAwareMoEDecoder(nn.Linear(dim, 3), n_basis=2, rule="paper")
     subspaces = skill_subspaces(dim, 2, 2)
     for k in range(2):
         decoder.add_expert()
@@ -94,7 +90,7 @@ def test_mixed_batch_applies_each_samples_expert():
 
 
 def test_oracle_overrides_router_and_checks_range():
-    decoder = FeatureAwareMoEDecoder(nn.Linear(8, 3), n_basis=1)
+    decoder = FeatureAwareMoEDecoder(nn.Linear(8, 3), n_basis=1, rule="paper")
     for k in range(2):
         decoder.add_expert()
         decoder.bind_routing_basis(k, torch.randn(3, 8))
@@ -109,7 +105,7 @@ def test_oracle_overrides_router_and_checks_range():
 
 
 def test_record_routing_logs_every_call():
-    decoder = FeatureAwareMoEDecoder(nn.Linear(8, 3), n_basis=1)
+    decoder = FeatureAwareMoEDecoder(nn.Linear(8, 3), n_basis=1, rule="paper")
     decoder.add_expert()
     decoder.bind_routing_basis(0, torch.randn(3, 8))
     with decoder.record_routing() as log:
@@ -148,7 +144,7 @@ def _reference(decoder, features):
 def trained_bank(experts: int, retired: int, seed: int) -> FeatureAwareMoEDecoder:
     """A 16 → 4 decoder with random experts and routing bases, one of them retired (out of routing)."""
     torch.manual_seed(seed)
-    decoder = FeatureAwareMoEDecoder(nn.Linear(16, 4), n_basis=2)
+    decoder = FeatureAwareMoEDecoder(nn.Linear(16, 4), n_basis=2, rule="paper")
     for k in range(experts):
         decoder.add_expert()
         with torch.no_grad():
@@ -183,7 +179,7 @@ def test_fast_routing_and_expert_paths_match_the_straightforward_ones(shape):
 
 def test_routing_cache_follows_load_state_dict_and_dtype_moves():
     torch.manual_seed(1)
-    make = lambda: FeatureAwareMoEDecoder(nn.Linear(16, 4), n_basis=2)  # noqa: E731
+    make = lambda: FeatureAwareMoEDecoder(nn.Linear(16, 4), n_basis=2, rule="paper")  # noqa: E731
     source, target = make(), make()
     for decoder in (source, target):
         for k in range(3):

@@ -15,7 +15,8 @@ import textwrap
 import pytest
 from xvla_helpers import save_mid_skill
 
-from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, OrthoSkillStateError, file_digest
+from lerobot_orthoskill.files import file_digest
+from lerobot_orthoskill.state import STATE_JSON, STATE_TENSORS, AdapterState, OrthoSkillStateError
 from lerobot_policy_orthoskill.checkpoint import MODEL_FILE, STAGING_PREFIX
 from lerobot_policy_orthoskill.cli import main as orthoskill_main
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy

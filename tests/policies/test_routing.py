@@ -11,7 +11,7 @@ from torch import nn
 from xvla_helpers import xvla_batch
 
 from lerobot_orthoskill import FeatureAwareMoEDecoder, OrthoSkillAdapter
-from lerobot_orthoskill.orthoskill import ROUTING_AFFINE_BASIS_KEY, ROUTING_MEAN_KEY
+from lerobot_orthoskill.adapter import ROUTING_AFFINE_BASIS_KEY, ROUTING_MEAN_KEY
 from lerobot_orthoskill.routing import FeatureMoments, affine_scores
 from lerobot_orthoskill.state import AdapterState
 
@@ -129,7 +129,7 @@ def test_the_affine_rule_without_statistics_names_the_fix():
     decoder = FeatureAwareMoEDecoder(nn.Linear(DIM, ACTION), n_basis=2, rule="affine")
     decoder.add_expert()
     decoder.bind_routing_basis(0, torch.randn(ACTION, DIM))
-    with pytest.raises(RuntimeError, match="routing=paper"):
+    with pytest.raises(RuntimeError, match="the paper's rule"):
         decoder.select_experts(torch.randn(2, DIM))
     decoder.rule = "paper"
     assert decoder.select_experts(torch.randn(2, DIM)).experts.tolist() == [0, 0]
@@ -163,7 +163,9 @@ def test_the_post_skill_pass_measures_the_statistics_and_the_state_keeps_them():
 
     torch.manual_seed(0)
     model = TwoLayer()
-    adapter = OrthoSkillAdapter(model, [LayerSpec("body", Role.VLM, DIM, DIM, 0.99)], "head", rank=2, n_basis=2)
+    adapter = OrthoSkillAdapter(
+        model, [LayerSpec("body", Role.VLM, DIM, DIM, 0.99)], "head", rank=2, n_basis=2, routing_features="decoder"
+    )
     assert adapter.decoder.rule == "affine"
     batches = [torch.randn(8, DIM) for _ in range(3)]
     loss = lambda x: model(x).square().mean()  # noqa: E731
@@ -245,16 +247,15 @@ def test_a_checkpoint_from_before_the_affine_rule_loads_and_keeps_the_paper_rule
     assert policy.config.routing == "paper" and policy.adapter.decoder.rule == "paper"
     fresh = OrthoSkillPolicy.from_pretrained(skill_checkpoint)
     torch.testing.assert_close(policy.adapter.decoder.routing_bases, fresh.adapter.decoder.routing_bases)
-    # routed by the paper rule, with a warning, when the config asks for the affine rule
+    # asking for the affine rule, which these experts have no statistics for, is refused at load, naming the fix
     config["routing"] = "affine"
     (old / "config.json").write_text(json.dumps(config))
-    with pytest.warns(UserWarning, match="paper's rule instead"):
-        policy = OrthoSkillPolicy.from_pretrained(old)
-    assert policy.adapter.decoder.rule == "paper"
+    with pytest.raises(ValueError, match=r"without the affine rule's feature statistics.*--policy.routing=paper"):
+        OrthoSkillPolicy.from_pretrained(old)
 
 
 def test_the_paper_rule_is_the_energy_rule_bit_for_bit():
-    from lerobot_orthoskill.decoder import routing_energies
+    from lerobot_orthoskill.routing import routing_energies
 
     decoder = bound_decoder(3, torch.Generator().manual_seed(7), "paper", n_basis=2)
     x = torch.cat([skill_features(s, 4, torch.Generator().manual_seed(8)) for s in range(3)])
@@ -326,8 +327,8 @@ def test_frozen_routing_features_stay_put_when_a_later_skill_moves_the_decoders_
     torch.manual_seed(0)
     model = StemModel()
     layers = [LayerSpec("body", Role.VLM, DIM, DIM, 0.5), LayerSpec("neck", Role.ACTION_HEAD, DIM, DIM, 0.5)]
-    adapter = OrthoSkillAdapter(model, layers, "head", rank=4, n_basis=2, routing_features="frozen")
-    assert adapter.routing_probe == "body" and adapter.decoder.feature_source == "external"
+    adapter = OrthoSkillAdapter(model, layers, "head", rank=4, n_basis=2, routing_features="probe")
+    assert adapter.routing_probe == "body" and adapter.decoder.routing_features == "probe"
     g = torch.Generator().manual_seed(1)
     a_in, b_in = 0.1 * torch.randn(2, 64, DIM, generator=g)  # each skill varies along its own two directions
     a_in[:, :2] += 2.0 + 0.5 * torch.randn(64, 2, generator=g)
@@ -367,7 +368,7 @@ def get_probe(adapter):
 def external_decoder(skills: int, generator: torch.Generator) -> FeatureAwareMoEDecoder:
     """Affine statistics on external features of width DIM + 3, the decoder itself DIM wide."""
     decoder = FeatureAwareMoEDecoder(
-        nn.Linear(DIM, ACTION), n_basis=1, rule="affine", feature_source="external", routing_dim=DIM + 3, affine_rank=2
+        nn.Linear(DIM, ACTION), n_basis=1, rule="affine", routing_features="probe", routing_dim=DIM + 3, routing_rank=2
     )
     for skill in range(skills):
         index = decoder.add_expert()
@@ -412,7 +413,7 @@ def test_a_policy_routes_on_its_first_adapted_layer_once_per_chunk(skill_checkpo
 
     policy = OrthoSkillPolicy.from_pretrained(skill_checkpoint)
     adapter = policy.adapter
-    assert adapter.routing_probe == adapter.layers[0].name and policy.config.routing_features == "frozen"
+    assert adapter.routing_probe == adapter.layers[0].name and policy.config.routing_features == "probe"
     assert adapter.decoder.routing_dim == adapter.layers[0].in_features
     state = json.loads((skill_checkpoint / "orthoskill_state.json").read_text())
     assert state["fingerprint"]["routing_probe"] == [adapter.routing_probe, adapter.decoder.routing_dim]
@@ -451,11 +452,52 @@ def test_a_checkpoint_routed_on_decoder_features_keeps_them(skill_checkpoint, tm
     (old / STATE_JSON).write_text(json.dumps(state))
     policy = OrthoSkillPolicy.from_pretrained(old)
     assert policy.config.routing_features == "decoder" and policy.adapter.routing_probe is None
-    assert policy.adapter.decoder.feature_source == "decoder" and policy.adapter.decoder.rule == "affine"
+    assert policy.adapter.decoder.routing_features == "decoder" and policy.adapter.decoder.rule == "affine"
     batch = {k: v for k, v in xvla_batch(policy.base, batch_size=2).items() if k != "action"}
     with torch.no_grad(), policy.record_routing() as log:
         policy.predict_action_chunk(batch)
     assert len(log) == policy.base.config.num_denoising_steps and all(d.experts.tolist() == [0, 0] for d in log)
+
+
+def test_a_load_that_asks_for_other_routing_features_is_refused_naming_both(skill_checkpoint):
+    """The checkpoint's routing features are the checkpoint's: a flag that asks for others is an error, and the
+    config is never rewritten behind the user's back."""
+    from lerobot.configs import PreTrainedConfig
+
+    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
+
+    config = PreTrainedConfig.from_pretrained(skill_checkpoint, cli_overrides=["--routing_features=decoder"])
+    assert config.routing_features == "decoder"
+    with pytest.raises(ValueError, match=r"routes on the input of .*--policy.routing_features=decoder cannot apply"):
+        OrthoSkillPolicy.from_pretrained(skill_checkpoint, config=config)
+    config = PreTrainedConfig.from_pretrained(skill_checkpoint, cli_overrides=["--routing_probe=model.nowhere"])
+    with pytest.raises(ValueError, match=r"--policy.routing_probe=model.nowhere cannot apply"):
+        OrthoSkillPolicy.from_pretrained(skill_checkpoint, config=config)
+    # the rule is a choice at load: the paper's rule and the oracle load the same bank
+    for rule in ("paper", "oracle"):
+        config = PreTrainedConfig.from_pretrained(skill_checkpoint, cli_overrides=[f"--routing={rule}"])
+        policy = OrthoSkillPolicy.from_pretrained(skill_checkpoint, config=config)
+        assert policy.config.routing == rule and policy.adapter.decoder.rule == rule
+
+
+def test_old_option_spellings_still_decode():
+    from lerobot_orthoskill.options import RoutingFeatures, RoutingRule, choice
+    from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
+
+    assert RoutingRule("router") is RoutingRule.PAPER and RoutingFeatures("frozen") is RoutingFeatures.PROBE
+    assert OrthoSkillConfig(routing_features="frozen", routing="router").routing_features is RoutingFeatures.PROBE
+    with pytest.raises(ValueError, match="routing_features must be one of 'probe' or 'decoder', got 'nope'"):
+        choice(RoutingFeatures, "nope", "routing_features")
+
+
+def test_the_oracle_rule_serves_only_with_skill_ids():
+    decoder = bound_decoder(2, torch.Generator().manual_seed(3), "oracle", n_basis=2)
+    x = torch.randn(2, 4, decoder.in_features)
+    with pytest.raises(RuntimeError, match=r"'oracle'.*decoder\.oracle"):
+        decoder(x)
+    with decoder.oracle(torch.tensor([1, 0])):
+        decoder(x)
+    assert decoder.last_decision.experts.tolist() == [1, 0] and decoder.last_decision.forced
 
 
 def chunk_context(generator: torch.Generator) -> torch.Tensor:

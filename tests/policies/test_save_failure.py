@@ -1,5 +1,5 @@
 """A save that cannot finish (no space left, the file-size limit) on real files: it raises a
-:class:`~lerobot_orthoskill.state.CheckpointSaveError` that names the folder and says the previous checkpoint is
+:class:`~lerobot_orthoskill.files.CheckpointSaveError` that names the folder and says the previous checkpoint is
 intact, leaves no temporaries, and the previous checkpoint still loads. The file-size limit is a real one
 (``RLIMIT_FSIZE`` in a subprocess, SIGXFSZ ignored so the write fails with EFBIG); no space left is a write raising
 ENOSPC. And the folder is fsynced after the renames, so they survive a power loss."""
@@ -21,13 +21,8 @@ import pytest
 from safetensors import SafetensorError
 from xvla_helpers import save_mid_skill
 
-from lerobot_orthoskill.state import (
-    STATE_JSON,
-    AtomicFileGroup,
-    CheckpointSaveError,
-    as_os_error,
-    folder_lock,
-)
+from lerobot_orthoskill.files import AtomicFileGroup, CheckpointSaveError, as_os_error, folder_lock
+from lerobot_orthoskill.state import STATE_JSON
 from lerobot_policy_orthoskill.checkpoint import MODEL_FILE
 from lerobot_policy_orthoskill.cli import main as orthoskill_main
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
@@ -78,7 +73,7 @@ LIMITED_SAVES = textwrap.dedent(
     """
     import json, resource, signal, sys
     from pathlib import Path
-    from lerobot_orthoskill.state import CheckpointSaveError
+    from lerobot_orthoskill.files import CheckpointSaveError
     from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
 
     source, limit, targets = sys.argv[1], int(sys.argv[2]), sys.argv[3:]

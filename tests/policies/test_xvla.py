@@ -125,7 +125,7 @@ def test_a_vlm_too_narrow_to_adapt_routes_on_its_output_once_per_chunk(tmp_path)
     policy = build_tiny_xvla(tmp_path, hidden_size=128).eval()  # the head is wider than Florence's 64
     role_map, min_dims = resolve_roles("xvla", policy)
     adapter = OrthoSkillAdapter.from_role_map(
-        policy, role_map, min_dims, rank=4, n_basis=2, routing_features="frozen", routing_rank=2
+        policy, role_map, min_dims, rank=4, n_basis=2, routing_features="probe", routing_rank=2
     )
     assert adapter.layers[0].role is Role.ACTION_HEAD and adapter.routing_probe == "model.transformer.vlm_proj"
     decoder = adapter.decoder

@@ -31,7 +31,7 @@ from torch.profiler import record_function
 from .decoder import FeatureAwareMoEDecoder, linear_dims
 from .gradients import accumulate_gradients
 from .lora import OrthogonalLoraLinear, orthogonal_lora_init
-from .options import BasisSource, LoraInitSvd, RoutingFeatures, choice
+from .options import BasisSource, LoraInitSvd, RoutingFeatures, RoutingRule, choice
 from .roles import BudgetConfig, LayerSpec, Role, RoleMap, discover_layers, layers_by_role
 from .routing import FeatureMoments
 from .subspace import SkillSubspace, energy_share, input_space_gradient, subspace_occupancy_ratio
@@ -45,8 +45,6 @@ DECODER_EXPERT_KEY = "__decoder_expert__"
 #: the post-skill pass measures alongside the gradients and returns in the same dict.
 ROUTING_MEAN_KEY = "__routing_mean__"
 ROUTING_AFFINE_BASIS_KEY = "__routing_affine_basis__"
-#: What the affine routing rule reads (see :class:`OrthoSkillAdapter`).
-ROUTING_FEATURES = tuple(RoutingFeatures)
 #: Activation bases sum a ``d_in × d_in`` Gram matrix per layer in the post-skill pass; wider layers keep the gradient
 #: basis (pi0.5's 16,384-wide VLM down-projections would take 1 GiB each in float32, 18 GiB together).
 ACTIVATION_MAX_INPUT_DIM = 8192
@@ -139,27 +137,19 @@ class OrthoSkillAdapter:
         lora_alpha: float | None = None,
         n_basis: int | None = None,
         decoder_experts: bool = True,
-        lora_init_svd: str = "auto",
-        routing_rule: str = "affine",
+        lora_init_svd: str = LoraInitSvd.AUTO,
+        routing_rule: str = RoutingRule.AFFINE,
         routing_rank: int | None = None,
-        routing_features: str = "decoder",
+        routing_features: str = RoutingFeatures.PROBE,
         routing_probe: str | None = None,
-        basis_source: str = "gradient",
+        basis_source: str = BasisSource.GRADIENT,
     ) -> None:
-        """``decoder_experts=False`` keeps the velocity decoder frozen and adds no expert per skill (the
-        paper's "Frozen" decoder ablation, e.g. KeepLoRA); the decoder is still wrapped, with an empty bank,
-        so its output is exactly the base decoder's. ``routing_rule`` is the router's rule at inference
-        (:data:`.routing.RULES`); the post-skill pass measures what both rules need, the affine rule's
-        ``routing_rank`` principal directions per skill (default ``n_basis``).
-
-        ``routing_features`` is what the affine rule reads (:data:`ROUTING_FEATURES`): ``"decoder"``, the
-        decoder's input at every call; or ``"frozen"``, the input of the ``routing_probe`` layer (default: the
-        first adapted layer, in module order), read once per forward pass. Everything before the first adapted
-        layer is frozen, so a skill's routing features are the same after any later skill as when its
-        statistics were taken: later skills' updates, which reach the decoder's input for old skills' frames
-        too (imperfect protection, states the demos never covered), cannot move them. A probe further in (a role
-        map's ``routing_probe``, e.g. SmolVLA's first text layer, after its adapted vision connector) sees the
-        earlier adapters' updates, which the subspace projection keeps off old skills' features (x·ΔW ≈ 0)."""
+        """``decoder_experts=False``: the paper's Frozen-decoder ablation (e.g. KeepLoRA), the decoder wrapped with an
+        empty bank so its output is exactly the base's. ``routing_rule``: the router's rule at inference (the
+        post-skill pass measures what every rule needs, ``routing_rank`` principal directions per skill for the
+        affine one). ``routing_features``: what the affine rule reads, the decoder's input or the input of the
+        ``routing_probe`` layer (default: the first adapted layer), which frozen modules compute, so no later skill
+        moves an old skill's routing features (README, "Routing")."""
         if rank <= 0:
             raise ValueError(f"LoRA rank must be positive, got {rank}")
         too_small = [layer.name for layer in layers if layer.in_features < rank]
@@ -177,19 +167,19 @@ class OrthoSkillAdapter:
         self.routing_features = choice(RoutingFeatures, routing_features, "routing_features")
         self.routing_probe: str | None = None
         routing_dim = None
-        if routing_features == "frozen":
+        if self.routing_features is RoutingFeatures.PROBE:
             self.routing_probe = routing_probe or self.layers[0].name
             routing_dim = _input_width(model, self.routing_probe, self.layers)
         elif routing_probe is not None:
-            raise ValueError("routing_probe is read with routing_features='frozen' only")
+            raise ValueError("routing_probe is read with routing_features='probe' only")
         decoder = get_submodule(model, decoder_name)
         if not isinstance(decoder, FeatureAwareMoEDecoder):
             decoder = FeatureAwareMoEDecoder(
                 decoder,
                 n_basis=n_basis,
                 rule=routing_rule,
-                affine_rank=routing_rank,
-                feature_source="external" if routing_features == "frozen" else "decoder",
+                routing_rank=routing_rank,
+                routing_features=self.routing_features,
                 routing_dim=routing_dim,
             )
             replace_submodule(model, decoder_name, decoder)
@@ -216,8 +206,8 @@ class OrthoSkillAdapter:
                 f"role map {role_map.name!r} selects no linear layer with in/out ≥ {min_dim}: lower the hidden-size "
                 "threshold (min_dim) or fix the role patterns"
             )
-        frozen = kwargs.get("routing_features", RoutingFeatures.DECODER) == RoutingFeatures.FROZEN
-        if frozen and kwargs.get("routing_probe") is None:
+        probe = RoutingFeatures(kwargs.get("routing_features", RoutingFeatures.PROBE)) is RoutingFeatures.PROBE
+        if probe and kwargs.get("routing_probe") is None:
             if role_map.head_routing_probe is not None and layers[0].role is Role.ACTION_HEAD:
                 kwargs["routing_probe"] = role_map.head_routing_probe
             elif role_map.routing_probe is not None:
@@ -523,7 +513,7 @@ class OrthoSkillAdapter:
         finally:
             release()
         gradients.update(energies)
-        mean, basis = moments.affine_subspace(self.decoder.affine_rank)
+        mean, basis = moments.affine_subspace(self.decoder.routing_rank)
         return {**gradients, ROUTING_MEAN_KEY: mean, ROUTING_AFFINE_BASIS_KEY: basis}
 
     @contextlib.contextmanager
