@@ -4,7 +4,7 @@
 under each folder instead, so a new subpackage ships in the wheel without a list to update. Everything else is in
 ``pyproject.toml``."""
 
-from setuptools import find_packages, setup
+from setuptools import find_namespace_packages, find_packages, setup
 
 #: importable name → folder
 ROOTS = {
@@ -14,11 +14,19 @@ ROOTS = {
     "orthoskill_bench": "benchmarks",
 }
 
+#: folders that hold data only (MJCF, statistics, the committed warm bases): namespace packages, so that setuptools
+#: ships them as packages of their own instead of warning that they look importable but are not listed
+DATA_FOLDERS = ["assets", "assets.*", "warm_bases"]
+
 setup(
     package_dir=ROOTS,
     packages=[
         package
         for name, folder in ROOTS.items()
-        for package in (name, *(f"{name}.{sub}" for sub in find_packages(folder)))
+        for package in (
+            name,
+            *(f"{name}.{sub}" for sub in find_packages(folder)),
+            *(f"{name}.{sub}" for sub in find_namespace_packages(folder, include=DATA_FOLDERS)),
+        )
     ],
 )

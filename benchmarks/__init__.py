@@ -8,7 +8,7 @@ performance scripts, kept out of the policy plugin.
 - :mod:`.fixtures`: the tiny offline bases and synthetic datasets that the tests, the demo and the benchmark build;
 - :mod:`.demo` (``orthoskill-demo``): the method on two synthetic skills in a minute;
 - :mod:`.perf`: speed and memory (``python -m orthoskill_bench.perf.<name>``, JSON under ``benchmarks/results``);
-- :mod:`.studies`: the experiments behind the README's findings (routing, learnability, BC ceiling).
+- :mod:`.studies`: the experiments behind the findings in docs/ (routing, learnability, BC ceiling).
 
 Needs the ``[bench]`` extra (MuJoCo, rerun, matplotlib) except :mod:`.fixtures`, which the policy alone can use.
 """

@@ -45,10 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     result = Pipeline(cfg).run()
     summary = summarize(result)
     extras: dict = {"cpu_count": os.cpu_count(), "train_minutes": summary_train_minutes(result)}
-    from lerobot_policy_orthoskill.cli import _shapes
+    from lerobot_policy_orthoskill.checkpoint import MODEL_FILE, weight_shapes
 
     base = Path(result["base_checkpoint"])
-    extras["base_parameters"] = sum(math.prod(s) for s in _shapes(base / "model.safetensors").values())
+    extras["base_parameters"] = sum(math.prod(s) for s in weight_shapes(base / MODEL_FILE).values())
     chains = result["continual"].get("orthoskill")
     cfg.report_dir.mkdir(parents=True, exist_ok=True)
     if chains:

@@ -32,6 +32,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import StrEnum
 
+from lerobot_orthoskill.options import choice
+
 
 class Regularizer(StrEnum):
     """The penalty a regularized baseline adds to the training loss (see :mod:`.regularizers`)."""
@@ -42,10 +44,7 @@ class Regularizer(StrEnum):
 
 def parse_regularizer(kind: str) -> Regularizer:
     """``kind`` as a :class:`Regularizer`, else a ValueError that lists them."""
-    try:
-        return Regularizer(kind)
-    except ValueError:
-        raise ValueError(f"unknown regularizer {kind!r} ({' or '.join(Regularizer)})") from None
+    return choice(Regularizer, kind, "the regularizer")
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from .config import BenchConfig, base_key, config_hash
+from .config import BenchConfig, base_key, config_hash, preset_class
 from .data import BenchData, bench_data
 from .train import last_checkpoint
 
@@ -443,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
         with draccus.config_type("yaml"):
-            cfg = draccus.parse(BenchConfig, args=argv)
+            cfg = draccus.parse(preset_class(argv), args=argv)
     except (ValueError, draccus.utils.ParsingError, draccus.utils.DecodingError) as err:
         cause = f" ({err.__cause__})" if err.__cause__ is not None else ""
         print(f"orthoskill_bench.warm_base: error: {err}{cause}", file=sys.stderr)

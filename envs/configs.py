@@ -15,6 +15,8 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
+from lerobot_orthoskill.options import choice
+
 from .spec import (
     CAMERAS,
     ENV_STATE_DIM,
@@ -23,7 +25,6 @@ from .spec import (
     action_dim,
     check_spread,
     check_task,
-    choice,
     state_dim,
 )
 

@@ -28,8 +28,10 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
+from lerobot_orthoskill.options import choice
+
 from .robot import ACTION_HIGH, ACTION_LOW, ArmHand, rotation_from_6d
-from .spec import CAMERAS, ENV_STATE_DIM, ControlMode, ObsType, choice, state_dim
+from .spec import CAMERAS, ENV_STATE_DIM, ControlMode, ObsType, state_dim
 from .tasks import make_task
 
 

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .robot import DOWN, quat_to_matrix
+from .robot import DOWN
 
 
 def _rx(a: float) -> np.ndarray:
@@ -314,7 +314,7 @@ class FlipExpert(PickExpert):
 
     def plan(self):
         data = self.env.data
-        axis = quat_to_matrix(data.body("cup").xquat)[:, 2].copy()
+        axis = data.body("cup").xmat.reshape(3, 3)[:, 2].copy()
         axis[2] = 0.0
         row = self.rotation[:, 0].copy()
         row[2] = 0.0
@@ -326,7 +326,7 @@ class FlipExpert(PickExpert):
     def feedback(self, step):
         if self._carry is None:
             data, shut = self.env.data, self.closed
-            bottom = -quat_to_matrix(data.body("cup").xquat)[:, 2]
+            bottom = -data.body("cup").xmat.reshape(3, 3)[:, 2]
             down = np.array([0.0, 0.0, -1.0])
             turn_axis = np.cross(bottom, down)
             if np.linalg.norm(turn_axis) < 1e-6:

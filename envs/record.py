@@ -29,11 +29,12 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import lerobot_orthoskill_envs
+from lerobot_orthoskill.options import choice
 
 from .env import CAMERAS, state_dim
 from .experts import EXPERTS, expert_rollout
 from .robot import ACTION_DIM
-from .spec import RECORD_OBS_TYPES, ObsType, choice
+from .spec import RECORD_OBS_TYPES, ObsType
 from .tasks import ENV_STATE_DIM, SKILLS, TASKS, WARMUP_TASKS
 
 

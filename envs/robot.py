@@ -162,11 +162,3 @@ class ArmHand:
         """The action that asks for ``position``/``rotation`` and hand ``closure`` (scalar: all six)."""
         closure = np.broadcast_to(np.asarray(closure, dtype=np.float32), (6,))
         return np.concatenate([np.asarray(position, np.float32), rotation_to_6d(rotation), closure]).astype(np.float32)
-
-
-# gymnasium-robotics' rotation utilities, imported on first use: importing gymnasium_robotics registers its
-# own envs and prints a notice, which every LeRobot command would show if the plugin imported it eagerly.
-def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
-    from gymnasium_robotics.utils import rotations
-
-    return rotations.quat2mat(np.asarray(quat, dtype=float))

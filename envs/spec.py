@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from enum import StrEnum
 
+from lerobot_orthoskill.options import choice
+
 #: ``observation.state`` of the robot alone: 7 arm joints, 6 hand closures, tcp position (3) and rotation (6D).
 STATE_DIM = 7 + 6 + 3 + 6
 #: ``observation.environment_state``: two object poses (position 3 + quaternion 4 each) and 2 task-specific values.
@@ -38,21 +40,6 @@ class ControlMode(StrEnum):
 
 #: The observation types ``orthoskill-record`` writes: every dataset carries ``observation.environment_state``.
 RECORD_OBS_TYPES = (ObsType.PIXELS_AGENT_POS_ENV_STATE, ObsType.PIXELS_AGENT_POS_OBJECTS)
-
-
-def choice[E: StrEnum](enum: type[E], value: str, what: str, allowed: tuple[E, ...] | None = None) -> E:
-    """``value`` as a member of ``enum`` (of ``allowed``, if given), or a ValueError that names ``what`` and the
-    allowed values (as :func:`lerobot_orthoskill.options.choice`, which the envs do not import)."""
-    members = tuple(enum) if allowed is None else allowed
-    try:
-        member = enum(value)
-    except ValueError:
-        member = None
-    if member not in members:
-        names = [f"'{m.value}'" for m in members]
-        listing = f"{', '.join(names[:-1])} or {names[-1]}" if len(names) > 1 else names[0]
-        raise ValueError(f"{what} must be one of {listing}, got {value!r}") from None
-    return member
 
 
 #: Episode limit (env steps at 10 Hz) of every bundled task: the paper's four skills, the CPU suite, the warm-ups.

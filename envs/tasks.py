@@ -17,7 +17,6 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from .robot import quat_to_matrix
 from .spec import (  # noqa: F401 (re-exported)
     CPU_SKILLS,
     CPU_WARMUP_TASKS,
@@ -83,9 +82,12 @@ class Task:
 
 
 def _place_free(model, data, joint: str, xy: np.ndarray, z: float, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
-    adr = model.joint(joint).qposadr[0]
-    data.qpos[adr : adr + 3] = [xy[0], xy[1], z]
-    data.qpos[adr + 3 : adr + 7] = quat
+    """Put a free joint's body at ``(x, y, z)`` with orientation ``quat`` (gymnasium-robotics' joint setter checks the
+    joint's name and the value's size against its type). Imported on first use: importing gymnasium_robotics
+    registers its own envs and prints a notice, which every LeRobot command would show if the plugin imported it."""
+    from gymnasium_robotics.utils import mujoco_utils
+
+    mujoco_utils.set_joint_qpos(model, data, joint, [xy[0], xy[1], z, *quat])
 
 
 def _at_rest(data, joint_dof: int, limit: float = 0.05) -> bool:
@@ -251,7 +253,7 @@ class Flip(Task):
         _place_free(model, data, "cup", xy, 0.036, quat)
 
     def upright(self, data) -> float:
-        return float(quat_to_matrix(data.body("cup").xquat)[2, 2])
+        return float(data.body("cup").xmat[8])
 
     def success(self, model, data):
         dof = model.joint("cup").dofadr[0]
@@ -341,7 +343,7 @@ class Slide(Task):
 
     def success(self, model, data):
         moved = self.moved(data)
-        upright = quat_to_matrix(data.body("block").xquat)[2, 2] > 0.95
+        upright = data.body("block").xmat[8] > 0.95
         on_table = data.body("block").xpos[2] < 0.04
         return bool(
             self.direction * moved[1] >= self.distance and abs(moved[0]) <= self.max_drift and upright and on_table

@@ -149,7 +149,7 @@ class OrthoSkillAdapter:
         post-skill pass measures what every rule needs, ``routing_rank`` principal directions per skill for the
         affine one). ``routing_features``: what the affine rule reads, the decoder's input or the input of the
         ``routing_probe`` layer (default: the first adapted layer), which frozen modules compute, so no later skill
-        moves an old skill's routing features (README, "Routing")."""
+        moves an old skill's routing features (docs/design.md, "What the router reads")."""
         if rank <= 0:
             raise ValueError(f"LoRA rank must be positive, got {rank}")
         too_small = [layer.name for layer in layers if layer.in_features < rank]

@@ -94,10 +94,9 @@ def orthonormality_defect(basis: Tensor, probes: int = 8, seed: int = 0) -> floa
     """How far ``basis`` is from orthonormal columns, in O(d·r·probes) instead of the O(d·r²) of forming MᵀM.
 
     The larger of the columns' ``max |‖m_j‖² − 1|`` and ``max ‖(MᵀM − I) v‖ / ‖v‖`` over ``probes`` fixed random
-    vectors ``v``: about 1e-6 for a float32 basis grown here, 1 or more for a damaged one (a flipped byte puts
-    an entry at 1e5). One pass over ``basis``, in row blocks of ~1 MB that serve both products and the norms while
-    they are in cache (3.6x faster than three whole-matrix passes on a 0.9 B model's bases), so it is cheap
-    enough for every load of a billion-parameter checkpoint.
+    vectors ``v``: about 1e-6 for a float32 basis grown here, 1 or more for a damaged one. One pass over ``basis``
+    in cache-sized row blocks, so every load of a billion-parameter checkpoint can afford it
+    (``python -m orthoskill_bench.perf.checkpoint_integrity``).
     """
     if basis.shape[1] == 0:
         return 0.0

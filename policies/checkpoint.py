@@ -123,6 +123,16 @@ def read(files: CheckpointFiles) -> AdapterState:
     return state
 
 
+def weight_shapes(model_file: str | Path) -> dict[str, tuple[int, ...]]:
+    """Every tensor's shape in a safetensors weight file, read from its header (no tensor is loaded): a checkpoint's
+    or a base's ``model.safetensors``."""
+    try:
+        with safetensors.safe_open(str(model_file), framework="pt") as handle:
+            return {key: tuple(handle.get_slice(key).get_shape()) for key in handle.keys()}  # noqa: SIM118 (not a dict)
+    except (safetensors.SafetensorError, OSError) as err:
+        raise OrthoSkillStateError(f"{model_file} is corrupted ({err}); re-download or re-save the checkpoint") from err
+
+
 def load_weights(model: nn.Module, model_file: str) -> None:
     """Load ``model.safetensors`` into ``model``, refused when its keys or shapes are not the model's (safetensors'
     ``load_model`` reports missing and unexpected keys, tied aliases resolved; torch refuses a wrong shape)."""

@@ -21,7 +21,6 @@ import shutil
 import sys
 from pathlib import Path
 
-from safetensors import safe_open
 from safetensors.numpy import load_file
 
 from lerobot_orthoskill.files import temporary_name_pattern
@@ -35,12 +34,6 @@ from lerobot_orthoskill.state import (
 from . import checkpoint as checkpoint_format
 from . import dataset_stats
 from .checkpoint import MODEL_FILE, STAGING_PREFIX
-
-
-def _shapes(path: Path) -> dict[str, tuple[int, ...]]:
-    with safe_open(str(path), framework="pt") as handle:
-        return {key: tuple(handle.get_slice(key).get_shape()) for key in handle.keys()}  # noqa: SIM118
-
 
 #: LeRobot's processor pipelines a deployable checkpoint carries (``make_pre_post_processors`` loads them by name).
 PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
@@ -96,7 +89,7 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     saved = AdapterState.read(checkpoint / STATE_JSON, checkpoint / STATE_TENSORS)
     meta = saved.meta
     decoder_name, d_in, d_out, n_basis = meta["fingerprint"]["decoder"]
-    shapes = _shapes(checkpoint / MODEL_FILE)
+    shapes = checkpoint_format.weight_shapes(checkpoint / MODEL_FILE)
     counts = {"base": 0, "experts": 0, "routing": 0, "lora": 0}
     for key, shape in shapes.items():
         if ".experts." in key:

@@ -8,7 +8,7 @@ std ~0) is then normalized by ~1e-8: its values become ~1e8 and training runs at
 :func:`compare` finds such dimensions before anything trains; :func:`load_stats_file` and :func:`stats_of_datasets`
 let the first stage take statistics that cover every planned skill instead.
 
-The measure (documented in the README, "Normalization across skills"): per dimension, how far the new dataset's
+The measure (documented in docs/usage.md, "Normalization across skills"): per dimension, how far the new dataset's
 values lie outside the kept range, in kept standard deviations. The kept range is the kept ``[min, max]``, or
 ``mean ± 3·std`` for statistics that carry no min/max (a stats file of means and stds only). A dimension whose kept
 std is ~0 (:data:`HELD_STILL`, relative to its magnitude) but whose values vary here, or which lies more than

@@ -171,9 +171,8 @@ BUILTIN_ROLES: dict[str, BaseRoles] = {
             name="pi05",
         ),
         _pi_hidden,
-        # pi0.5's expert reads noisy actions and the flow time only, so its layers' inputs look alike for every
-        # skill; bases from G_k left old skills' features moving 0.34x as far as sequential LoRA's, bases from the
-        # inputs 0.09x at the same ActionHead occupancy (base_protection.json).
+        # pi0.5's expert reads noisy actions and the flow time only, so every skill's inputs look alike there and
+        # bases from the inputs protect old skills better than bases from G_k (benchmarks/results/base_protection.json)
         basis_source=BasisSource.ACTIVATION,
     ),
 }

@@ -1,7 +1,7 @@
 """``lerobot-train`` with LeRobot 0.6.1's two resume gaps closed, to show what is left of the plugin's own: nothing.
 
 A plain ``lerobot-train --resume=true`` of any policy (orthoskill or not) ends with other weights than the
-uninterrupted run, for two reasons in LeRobot / accelerate, not in the plugin (README, "Resume exactness"):
+uninterrupted run, for two reasons in LeRobot / accelerate, not in the plugin (docs/design.md, "Resume exactness"):
 
 1. the RNG is one draw ahead: ``lerobot_train.py`` restores the checkpoint's RNG (``load_training_state``) before
    the DataLoader iterator exists; building it (``torch/utils/data/dataloader.py``, ``_BaseDataLoaderIter.__init__``)

@@ -20,20 +20,15 @@ import platform
 import tempfile
 from pathlib import Path
 
-from safetensors import safe_open
-
 from orthoskill_bench.common import SIZES, build_xvla, start_stage, write_json
 
 SKILLS = ("flip", "pick", "push")
 
 
 def tensor_floats(path: Path, prefix: str = "") -> int:
-    with safe_open(str(path), framework="pt") as handle:
-        total = 0
-        for key in handle.keys():  # noqa: SIM118
-            if key.startswith(prefix):
-                total += math.prod(handle.get_slice(key).get_shape())
-        return total
+    from lerobot_policy_orthoskill.checkpoint import weight_shapes
+
+    return sum(math.prod(shape) for key, shape in weight_shapes(path).items() if key.startswith(prefix))
 
 
 def measure(size: str, workdir: Path, n_basis: int) -> dict:

@@ -1,4 +1,4 @@
-"""Experiments behind the README's findings: ``python -m orthoskill_bench.studies.<script>``."""
+"""Experiments behind the findings in docs/: ``python -m orthoskill_bench.studies.<script>``."""
 
 from __future__ import annotations
 

@@ -221,7 +221,7 @@ def test_penalties_vanish_at_the_anchor_and_grow_away_from_it():
     orthogonal = {"l.lora_A.weight": torch.eye(4)[2:]}
     assert float(reg.penalty("olora", orthogonal, past, 100.0)) == 0.0
     assert float(reg.penalty("olora", {"l.lora_A.weight": torch.eye(4)[:2]}, past, 100.0)) == pytest.approx(200.0)
-    with pytest.raises(ValueError, match="unknown regularizer"):
+    with pytest.raises(ValueError, match="the regularizer must be one of 'ewc' or 'olora', got 'l2'"):
         reg.penalty("l2", theta, state, 1.0)
 
 

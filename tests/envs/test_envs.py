@@ -28,7 +28,7 @@ from lerobot_orthoskill_envs.robot import (
 from lerobot_orthoskill_envs.tasks import TASKS
 
 ALL_TASKS = sorted(TASKS)
-#: Tasks whose scripted expert meets the ≥ 90 % bar (README table); the others are still being tuned.
+#: Tasks whose scripted expert meets the ≥ 90 % bar (docs/envs.md, the task table); the others are still being tuned.
 EXPERT_TASKS = (
     *("flip", "pick", "press", "push", "reach", "touch", "lift", "tap"),
     *("press_red_first", "press_blue_first", "slide_left", "slide_right", "tap_red"),

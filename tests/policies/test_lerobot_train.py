@@ -49,7 +49,7 @@ STAGE_STEPS = 40
 IMAGE_SIZE = 32
 #: How far below sequential LoRA's old-skill drift orthoskill's must stay, on every base. pi0.5 meets it with its
 #: default bases grown from the layers' inputs (role_maps: with the paper's gradient bases it measured 0.34x, see
-#: `python -m orthoskill_bench.studies.base_protection --ablations` and the README's "Bases").
+#: `python -m orthoskill_bench.studies.base_protection --ablations` and docs/usage.md, "Bases").
 DRIFT_RATIO = 0.25
 
 
@@ -283,7 +283,7 @@ def test_resume_continues_the_stage_as_exactly_as_lerobot_resumes_its_own_polici
     moved = gap(straight, mid)
     ours = gap(resumed, straight)
     # LeRobot 0.6.1's resume is not exact for any policy (its RNG ends one draw ahead and accelerate restarts the
-    # data order at epoch 0: README, "Resume exactness"); ours must be no worse than its plain resume ...
+    # data order at epoch 0: docs/design.md, "Resume exactness"); ours must be no worse than its plain resume ...
     lerobot = gap(weights(last_checkpoint(out / "plain_resumed")), weights(last_checkpoint(out / "plain")))
     assert moved > 0
     assert ours <= max(2 * lerobot, 1e-6), (
