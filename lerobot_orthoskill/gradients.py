@@ -157,4 +157,6 @@ def accumulate_gradients(
         torch.distributed.all_reduce(counter)
     if counter.item() == 0:
         raise ValueError("the gradient pass saw no batch: the dataloader is empty")
-    return {name: value / counter.item() for name, value in sums.items()}
+    for value in sums.values():  # in place: a second copy of every target's gradient would double the pass's peak
+        value.div_(counter.item())
+    return sums

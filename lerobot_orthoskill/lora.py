@@ -22,35 +22,30 @@ from peft.tuners.lora import Linear as PeftLoraLinear  # noqa: E402
 from torch import Tensor, nn  # noqa: E402
 
 from .options import LoraInitSvd, choice  # noqa: E402 (as above: after the filter)
-from .subspace import orthonormalize_against, project_off  # noqa: E402 (as above: after the filter)
+from .subspace import (  # noqa: E402 (as above: after the filter)
+    RANDOMIZED_MIN_SIDE,
+    exact_svd,
+    orthonormalize_against,
+    project_off,
+    randomized_applies,
+    randomized_svd,
+)
 
 ADAPTER_NAME = "orthoskill"
-
-
-#: Randomized SVD for ``A`` only where it pays: its sketch (q = 2·rank + 8 columns) is at most this share of the
-#: matrix's smaller side. Smaller layers take the exact SVD (as fast there, and exact).
-RANDOMIZED_MAX_SKETCH_SHARE = 1 / 8
-#: Power iterations of the randomized SVD: enough for accumulated gradients, whose spectra decay fast.
-RANDOMIZED_POWER_ITERATIONS = 4
 
 
 def top_left_singular_vectors(matrix: Tensor, k: int, method: str = "auto", seed: int = 0) -> Tensor:
     """The top-``k`` left singular vectors of ``matrix`` (float32), by exact or randomized SVD.
 
-    ``"auto"`` takes :func:`torch.svd_lowrank` (Halko et al.: a random sketch of ``2k + 8`` columns and
-    power iterations) when the sketch is small against the matrix, else the exact SVD. Only ``A`` uses this:
-    it needs the top directions, not the spectrum, and the sketch is seeded so every run gets the same ``A``.
+    ``"auto"`` takes :func:`~lerobot_orthoskill.subspace.randomized_svd` (a seeded sketch of ``2k + 8`` columns, so
+    every run gets the same ``A``) where it pays (:func:`~lerobot_orthoskill.subspace.randomized_applies`), else the
+    exact SVD. Only ``A`` uses this: it needs the top directions, not the spectrum.
     """
     method = choice(LoraInitSvd, method, "SVD method")
-    sketch = 2 * k + 8
-    smaller = min(matrix.shape)
-    if method == "randomized" or (method == "auto" and sketch <= RANDOMIZED_MAX_SKETCH_SHARE * smaller):
-        devices = [matrix.device] if matrix.device.type == "cuda" else []
-        with torch.random.fork_rng(devices=devices):
-            torch.manual_seed(seed)
-            u, _, _ = torch.svd_lowrank(matrix, q=min(sketch, smaller), niter=RANDOMIZED_POWER_ITERATIONS)
-        return u[:, :k]
-    return torch.linalg.svd(matrix, full_matrices=False)[0][:, :k]
+    sketch = min(2 * k + 8, *matrix.shape)
+    if method == "randomized" or (method == "auto" and randomized_applies(tuple(matrix.shape), sketch)):
+        return randomized_svd(matrix, sketch, seed=seed)[0][:, :k]
+    return exact_svd(matrix, columns=k)[0]
 
 
 def orthogonal_lora_init(gradient: Tensor, basis: Tensor, rank: int, svd: str = "auto") -> Tensor:
@@ -73,9 +68,14 @@ def orthogonal_lora_init(gradient: Tensor, basis: Tensor, rank: int, svd: str = 
         # The gradient spans fewer than `rank` new directions (d_out < rank, or too little data):
         # complete A with other directions of the free complement so B keeps its full rank.
         taken = torch.cat([basis.to(columns), columns], dim=1)
-        free = project_off(torch.eye(d_in, dtype=columns.dtype, device=columns.device), taken)
-        free_u, free_s, _ = torch.linalg.svd(free, full_matrices=False)
-        columns = torch.cat([columns, free_u[:, :missing][:, free_s[:missing] > 0.5]], dim=1)
+        if d_in < RANDOMIZED_MIN_SIDE:
+            free = project_off(torch.eye(d_in, dtype=columns.dtype, device=columns.device), taken)
+            free_u, free_s = exact_svd(free, columns=missing)
+            columns = torch.cat([columns, free_u[:, :missing][:, free_s[:missing] > 0.5]], dim=1)
+        else:  # any directions of the free complement serve: seeded random ones, not a d_in × d_in SVD
+            generator = torch.Generator(device=columns.device).manual_seed(0)
+            draws = torch.randn(d_in, missing, generator=generator, device=columns.device, dtype=columns.dtype)
+            columns = torch.cat([columns, orthonormalize_against(draws, taken)], dim=1)
     if columns.shape[1] < rank:
         pad = torch.zeros(d_in, rank - columns.shape[1], dtype=columns.dtype, device=columns.device)
         columns = torch.cat([columns, pad], dim=1)

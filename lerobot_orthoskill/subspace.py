@@ -28,6 +28,69 @@ _NEW_DIRECTION_MIN_NORM = 0.5
 _ORTHONORMAL_TOL = 1e-5
 
 
+#: The randomized SVD serves matrices whose smaller side is at least this (below it the exact SVD is as fast, and the
+#: small bases of the tests and the CPU benchmark keep it) and whose sketch is at most this share of that side.
+RANDOMIZED_MIN_SIDE = 512
+RANDOMIZED_MAX_SKETCH_SHARE = 1 / 4
+#: Power iterations of the randomized range finder (accumulated gradients' spectra decay fast: perf/real_size.json).
+RANDOMIZED_POWER_ITERATIONS = 2
+
+
+def randomized_applies(shape: tuple[int, ...], sketch: int) -> bool:
+    """Whether a ``sketch``-column randomized SVD pays on a matrix of ``shape`` (see :data:`RANDOMIZED_MIN_SIDE`)."""
+    smaller = min(shape)
+    return smaller >= RANDOMIZED_MIN_SIDE and sketch <= RANDOMIZED_MAX_SKETCH_SHARE * smaller
+
+
+def randomized_svd(
+    matrix: Tensor, sketch: int, power_iterations: int = RANDOMIZED_POWER_ITERATIONS, seed: int = 0
+) -> tuple[Tensor, Tensor, float]:
+    """``(U (d × sketch), σ (sketch,), outside)``: the top left singular vectors and values of ``matrix`` (d × n,
+    float32) from a seeded Gaussian sketch (Halko et al.'s range finder with power iterations, then Rayleigh-Ritz),
+    and ``outside``, the energy ``‖matrix‖²_F`` the sketch's span misses (0 when it holds the whole range).
+
+    Subspace iteration on ``M Mᵀ``: only the ``d``-side sketch is orthonormalized (one QR per pass, where
+    ``torch.svd_lowrank`` takes one on each side), and the small ``sketch × sketch`` eigenproblem runs in float64, so
+    its smallest values keep their precision. Matrix products do the work: the flop count is
+    ``2·(2·power_iterations + 2)·d·n·sketch``."""
+    generator = torch.Generator(device=matrix.device).manual_seed(seed)
+    matrix = matrix.to(torch.float32)
+    omega = torch.randn(matrix.shape[1], sketch, generator=generator, device=matrix.device, dtype=torch.float32)
+    q = torch.linalg.qr(matrix @ omega).Q
+    for _ in range(power_iterations):
+        q = torch.linalg.qr(matrix @ (matrix.T @ q)).Q
+    projected = (q.T @ matrix).to(torch.float64)  # sketch × n
+    eigenvalues, eigenvectors = torch.linalg.eigh(projected @ projected.T)  # ascending
+    eigenvalues, eigenvectors = eigenvalues.flip(0).clamp_min(0.0), eigenvectors.flip(1)
+    u = q @ eigenvectors.to(torch.float32)
+    total = matrix.to(torch.float64).square().sum()
+    outside = float((total - projected.square().sum()).clamp_min(0.0))
+    return u, eigenvalues.sqrt().to(torch.float32), outside
+
+
+def exact_svd(matrix: Tensor, columns: int | None = None) -> tuple[Tensor, Tensor]:
+    """``(U, σ)`` of ``matrix`` (float32), every singular value and the first ``columns`` left vectors (default:
+    all). At or above :data:`RANDOMIZED_MIN_SIDE` from the float64 Gram matrix of the smaller side and its symmetric
+    eigendecomposition (several times faster than LAPACK's SVD there, and σ keeps float64 precision); below it,
+    ``torch.linalg.svd``."""
+    if min(matrix.shape) < RANDOMIZED_MIN_SIDE:
+        u, s, _ = torch.linalg.svd(matrix.to(torch.float32), full_matrices=False)
+        return (u if columns is None else u[:, :columns]), s
+    wide = matrix.to(torch.float64)
+    if wide.shape[0] <= wide.shape[1]:
+        eigenvalues, eigenvectors = torch.linalg.eigh(wide @ wide.T)
+        s = eigenvalues.flip(0).clamp_min(0.0).sqrt()
+        u = eigenvectors.flip(1)[:, : columns or None]
+    else:  # tall: the right vectors from the small Gram, then U = M V / σ for the columns asked for
+        eigenvalues, eigenvectors = torch.linalg.eigh(wide.T @ wide)
+        s = eigenvalues.flip(0).clamp_min(0.0).sqrt()
+        k = s.numel() if columns is None else min(columns, s.numel())
+        live = s[:k] > s[0] * 1e-12 if s.numel() else s[:k] > 0
+        u = torch.zeros(wide.shape[0], k, dtype=torch.float64, device=wide.device)
+        u[:, live] = (wide @ eigenvectors.flip(1)[:, :k][:, live]) / s[:k][live]
+    return u.to(torch.float32), s.to(torch.float32)
+
+
 class SubspaceCapacityWarning(UserWarning):
     """A layer's input space is full: later skills have no direction left to adapt it."""
 
@@ -120,17 +183,24 @@ def energy_rank(gradient: Tensor, basis: Tensor, threshold: float) -> tuple[int,
 
     ``(‖Proj_{U_{1:m}}(Ĝ)‖² + ‖Proj_M(G)‖²) / ‖G‖² ≥ threshold``, with ``Ĝ = (I − MMᵀ) G``.
 
-    Returns ``(m, U, captured_energy, energy_already_in_basis)`` where ``U`` holds the left singular
-    vectors of Ĝ (descending σ) and ``captured_energy[j]`` is the left-hand side with ``m = j``
+    Returns ``(m, U, captured_energy, energy_already_in_basis)`` where ``U`` holds the top left singular vectors of
+    Ĝ (descending σ; at least ``m`` of them) and ``captured_energy[j]`` is the left-hand side with ``m = j``
     (``captured_energy[0]`` is the energy M already holds).
+
+    Large layers (:func:`randomized_applies`) first try a randomized SVD: its Ritz values bound the exact captured
+    energy from below, and with the energy the sketch misses from above (Ky Fan), so when that bracket leaves one
+    ``m``, it is the exact one. Otherwise, and on small layers, the whole spectrum (:func:`exact_svd`).
     """
     if not 0.0 < threshold <= 1.0:
         raise ValueError(f"energy threshold must be in (0, 1], got {threshold}")
     gradient = gradient.to(torch.float32)
     if not torch.isfinite(gradient).all():
         raise ValueError("accumulated gradient has non-finite entries; check the loss and the data (NaN/inf)")
-    total = gradient.square().sum()
     residual = project_off(gradient, basis)
+    if min(residual.shape) >= RANDOMIZED_MIN_SIDE:
+        return _energy_rank_large(gradient, residual, threshold)
+    # small layers: float32 throughout, as every basis of the tests and the CPU benchmark was grown
+    total = gradient.square().sum()
     u, s, _ = torch.linalg.svd(residual, full_matrices=False)
     if total <= 0:
         zero = torch.zeros(1, dtype=torch.float32, device=gradient.device)
@@ -141,6 +211,33 @@ def energy_rank(gradient: Tensor, basis: Tensor, threshold: float) -> tuple[int,
     # float32 round-off can leave the full spectrum a hair under a threshold near 1: take it all.
     m = int(reached[0, 0]) if reached.numel() else s.numel()
     return m, u, captured, float(captured[0])
+
+
+def _energy_rank_large(gradient: Tensor, residual: Tensor, threshold: float) -> tuple[int, Tensor, Tensor, float]:
+    """:func:`energy_rank` at or above :data:`RANDOMIZED_MIN_SIDE`: energies summed in float64, the randomized
+    bracket first, the float64 Gram spectrum when the bracket does not settle ``m``."""
+    total = gradient.to(torch.float64).square().sum()
+    if total <= 0:
+        return 0, exact_svd(residual)[0], torch.zeros(1, dtype=torch.float32, device=gradient.device), 1.0
+    in_basis = (total - residual.to(torch.float64).square().sum()).clamp_min(0.0)
+
+    def cumulative(s: Tensor) -> Tensor:
+        return torch.cat([in_basis.reshape(1), in_basis + torch.cumsum(s.to(torch.float64).square(), 0)]) / total
+
+    sketch = int(RANDOMIZED_MAX_SKETCH_SHARE * min(residual.shape))
+    u, s, outside = randomized_svd(residual, sketch)
+    captured = cumulative(s)
+    reached = torch.nonzero(captured >= threshold)
+    if reached.numel():
+        m = int(reached[0, 0])
+        # exact captured[j] lies in [captured[j], captured[j] + outside / total]: one m fits both ends
+        if m == 0 or float(captured[m - 1]) + outside / float(total) < threshold:
+            return m, u, captured.to(torch.float32), float(captured[0])
+    u, s = exact_svd(residual)
+    captured = cumulative(s)
+    reached = torch.nonzero(captured >= threshold)
+    m = int(reached[0, 0]) if reached.numel() else s.numel()
+    return m, u, captured.to(torch.float32), float(captured[0])
 
 
 @dataclass

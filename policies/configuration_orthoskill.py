@@ -128,9 +128,9 @@ class OrthoSkillConfig(PreTrainedConfig):
     # Dataloader workers that read the passes' frames (0: in-process). Reading can dominate the passes on small
     # models; workers pay off with many cores and many batches (on 2 cores their start-up cost more than they saved).
     grad_num_workers: int = 0
-    # SVD for LoRA A (top-r of the projected G′): "auto" = randomized (torch.svd_lowrank, seeded) on layers where its
-    # sketch is ≤ 1/8 of the smaller side, exact elsewhere; "exact" everywhere; "randomized" everywhere. The subspace
-    # growth after a skill always takes the exact SVD: the energy criterion needs the whole spectrum.
+    # SVD for LoRA A (top-r of the projected G′): "auto" = seeded randomized SVD where it pays
+    # (lerobot_orthoskill.subspace.randomized_applies), exact elsewhere; "exact" everywhere; "randomized" everywhere.
+    # The subspace growth keeps a randomized m only when it is proven exact (subspace.energy_rank).
     lora_init_svd: LoraInitSvd = LoraInitSvd.AUTO
     # The post-skill pass reads the same frames as the pre-skill one: keep up to this many MB of them (as read,
     # before the preprocessor) for it, and for every later save. 0 reads them again each time.

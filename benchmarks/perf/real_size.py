@@ -133,6 +133,14 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
     for _, role, *_ in layers:
         by_role[role] = by_role.get(role, 0) + 1
     base_bytes = (base / "model.safetensors").stat().st_size
+    stage1_timing = state2["skills"][0]["metadata"]["timing_s"]
+    stage2_timing = {k: v for k, v in state2["stage"]["record"]["metadata"]["timing_s"].items() if k.startswith("pre_")}
+    limits = svd_flop_limits(layers, rank, gemm_gflops())
+    limits["measured_over_limit"] = {
+        "stage1_pre_svd": round(stage1_timing["pre_svd"] / limits["a_limit_s"], 2),
+        "stage1_post_svd": round(stage1_timing["post_svd"] / limits["growth_limit_s"], 2),
+        "stage2_pre_svd": round(stage2_timing["pre_svd"] / limits["a_limit_s"], 2),
+    }
     return {
         "base": "SmolVLA at lerobot/smolvla_base's shapes (SmolVLM2-500M config, 16 VLM layers), random init",
         "parameters": parameters,
@@ -149,10 +157,9 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
         "peak_rss_ratio_stage1_vs_peft_lora": round(
             runs["orthoskill_stage1"]["peak_rss_gib"] / runs["peft_lora"]["peak_rss_gib"], 3
         ),
-        "stage1_timing_s": state2["skills"][0]["metadata"]["timing_s"],
-        "stage2_start_timing_s": {
-            k: v for k, v in state2["stage"]["record"]["metadata"]["timing_s"].items() if k.startswith("pre_")
-        },
+        "stage1_timing_s": stage1_timing,
+        "stage2_start_timing_s": stage2_timing,
+        "svd_flop_limit": limits,
         "added_dims_by_role": state2["skills"][0]["added_dims_by_role"],
         "checkpoint_bytes": {
             "base_model_safetensors": base_bytes,
@@ -161,6 +168,43 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
             "peft_lora": _bytes(peft_ckpt),
             "orthoskill_stage2_vs_base": round(_bytes(stage2) / base_bytes, 4),
         },
+    }
+
+
+def gemm_gflops(size: int = 2048, repeats: int = 5) -> float:
+    """What this machine's float32 GEMM sustains (GFLOP/s, torch's threads): the rate the SVDs' flop limit uses."""
+    import torch
+
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    torch.mm(a, b)
+    started = time.perf_counter()
+    for _ in range(repeats):
+        torch.mm(a, b)
+    return 2 * size**3 * repeats / (time.perf_counter() - started) / 1e9
+
+
+def svd_flop_limits(layers: list, rank: int, gflops: float) -> dict:
+    """The SVDs' flop limit: the matrix products of the randomized SVD (lerobot_orthoskill.subspace.randomized_svd,
+    ``2·(2p + 2)·d_in·d_out·q`` flops a layer: the sketch, p power iterations of two products, the projection) at the
+    measured GEMM rate; for A the sketch is ``q = 2·rank + 8``, for the growth a quarter of the layer's smaller side.
+    Their QRs and the small eigenproblems are left out, so the limit is a floor."""
+    from lerobot_orthoskill.subspace import RANDOMIZED_MAX_SKETCH_SHARE, RANDOMIZED_POWER_ITERATIONS
+
+    passes = 2 * RANDOMIZED_POWER_ITERATIONS + 2
+    a_flops = sum(2 * passes * d_in * d_out * min(2 * rank + 8, d_in, d_out) for _, _, d_in, d_out in layers)
+    growth_flops = sum(
+        2 * passes * d_in * d_out * int(RANDOMIZED_MAX_SKETCH_SHARE * min(d_in, d_out)) for _, _, d_in, d_out in layers
+    )
+    return {
+        "gemm_gflops": round(gflops, 1),
+        "formula": "2·(2p+2)·d_in·d_out·q flops per layer at the measured float32 GEMM rate",
+        "power_iterations": RANDOMIZED_POWER_ITERATIONS,
+        "a_sketch": 2 * rank + 8,
+        "growth_sketch": f"{RANDOMIZED_MAX_SKETCH_SHARE:g} of the smaller side",
+        "a_gflop": round(a_flops / 1e9, 1),
+        "growth_gflop": round(growth_flops / 1e9, 1),
+        "a_limit_s": round(a_flops / 1e9 / gflops, 2),
+        "growth_limit_s": round(growth_flops / 1e9 / gflops, 2),
     }
 
 

@@ -1,6 +1,7 @@
 """SVD cost of the between-skill bookkeeping on a 0.9 B-parameter X-VLA's adapted layers: LoRA A's top-r (exact vs
-the randomized ``torch.svd_lowrank`` path that ``lora_init_svd="auto"`` takes on big layers) and the exact SVD of the
-subspace growth (Eq. 2), per layer shape, totalled over the layers a real base of that size adapts.
+the randomized SVD, ``lerobot_orthoskill.subspace.randomized_svd``, that ``lora_init_svd="auto"`` takes on big
+layers) and the subspace growth (Eq. 2: the randomized bracket, else the float64 Gram spectrum) against LAPACK's full
+SVD, per layer shape, totalled over the layers a real base of that size adapts.
 
     python -m orthoskill_bench.perf.svd --out benchmarks/results/svd.json
 
@@ -135,22 +136,29 @@ def main(argv: list[str] | None = None) -> None:
             "a_auto_s": best_of(
                 functools.partial(orthogonal_lora_init, grad, basis, args.rank, svd="auto"), args.repeats, args.device
             ),
-            "growth_exact_s": best_of(
+            "growth_s": best_of(
                 lambda subspace=subspace, grad=grad: subspace.copy().grow(grad, 0.99), args.repeats, args.device
+            ),
+            # what the growth took before: LAPACK's full SVD of the projected gradient
+            "growth_lapack_s": best_of(
+                lambda grad=grad, basis=basis: torch.linalg.svd(grad - basis @ (basis.T @ grad), full_matrices=False),
+                args.repeats,
+                args.device,
             ),
             "a_subspace_agreement": agreement,
         }
         rows.append(row)
-        for key in ("a_exact_s", "a_auto_s", "growth_exact_s"):
+        for key in ("a_exact_s", "a_auto_s", "growth_s", "growth_lapack_s"):
             totals[key] += count * row[key]
         print(
             f"{d_in:>5} × {d_out:<5} ×{count:>3} layers: A exact {row['a_exact_s'] * 1e3:7.1f} ms, auto "
             f"{row['a_auto_s'] * 1e3:7.1f} ms (subspace agreement {agreement:.4f}); "
-            f"growth {row['growth_exact_s'] * 1e3:7.1f} ms"
+            f"growth {row['growth_s'] * 1e3:7.1f} ms (LAPACK {row['growth_lapack_s'] * 1e3:7.1f} ms)"
         )
     print(
         f"total over the adapted layers: A exact {totals['a_exact_s']:.1f} s, auto {totals['a_auto_s']:.1f} s "
-        f"({totals['a_exact_s'] / totals['a_auto_s']:.1f}× faster); subspace growth {totals['growth_exact_s']:.1f} s "
+        f"({totals['a_exact_s'] / totals['a_auto_s']:.1f}× faster); subspace growth {totals['growth_s']:.1f} s "
+        f"(LAPACK {totals['growth_lapack_s']:.1f} s) "
         f"({args.device}, {torch.get_num_threads()} CPU threads)"
     )
     payload = {

@@ -125,3 +125,19 @@ def test_merge_equals_unmerged_forward():
     merged = layer.merge_into_base()
     assert type(merged) is nn.Linear
     torch.testing.assert_close(merged(x), unmerged, atol=1e-5, rtol=1e-5)
+
+
+def test_a_large_layer_whose_gradient_spans_few_directions_is_completed_off_the_basis():
+    """Above RANDOMIZED_MIN_SIDE a low-rank gradient's A is completed with seeded random directions of the free
+    complement (no d_in × d_in SVD): still rank columns, orthonormal, off the basis, the gradient's span first."""
+    from lerobot_orthoskill.subspace import RANDOMIZED_MIN_SIDE, orthonormality_error
+
+    g = torch.Generator().manual_seed(5)
+    d_in, d_out, rank, live = RANDOMIZED_MIN_SIDE + 64, RANDOMIZED_MIN_SIDE * 2, 32, 5
+    basis = torch.linalg.qr(torch.randn(d_in, 40, generator=g)).Q
+    grad = torch.randn(d_in, live, generator=g) @ torch.randn(live, d_out, generator=g)
+    a = orthogonal_lora_init(grad, basis, rank, svd="auto")
+    assert a.shape == (d_in, rank) and orthonormality_error(a) < 1e-4 and (basis.T @ a).abs().max() < 1e-4
+    span = torch.linalg.svd(grad - basis @ (basis.T @ grad), full_matrices=False)[0][:, :live]
+    assert torch.linalg.svdvals(span.T @ a).min() > 0.9999  # the gradient's directions are all in A
+    assert torch.equal(a, orthogonal_lora_init(grad, basis, rank, svd="auto"))  # seeded: the same A every run

@@ -145,3 +145,62 @@ def test_the_probe_orthonormality_check_passes_bases_and_catches_damage(dim, m):
     nan[0, 0] = float("nan")
     assert orthonormality_defect(nan) == float("inf")
     assert orthonormality_defect(torch.zeros(dim, 0)) == 0.0
+
+
+def _float64_reference(gradient, basis, threshold):
+    """Eq. 2 in float64 with LAPACK's SVD: the reference the large-layer path must agree with."""
+    g = gradient.double()
+    residual = g - basis.double() @ (basis.double().T @ g)
+    u, s, _ = torch.linalg.svd(residual, full_matrices=False)
+    total = g.square().sum()
+    captured = torch.cat(
+        [(total - residual.square().sum()).reshape(1), total - residual.square().sum() + s.square().cumsum(0)]
+    )
+    return int(torch.nonzero(captured / total >= threshold)[0, 0]), u
+
+
+@pytest.mark.parametrize("kind", ["low_rank", "flat"])
+def test_large_layers_grow_by_the_exact_rule(kind, monkeypatch):
+    """At or above RANDOMIZED_MIN_SIDE the growth takes a randomized SVD and keeps its m only when the Ky Fan bracket
+    proves it exact; a flat spectrum leaves the bracket open and falls back to the float64 Gram spectrum. Either way
+    m and the directions are the float64 reference's."""
+    from lerobot_orthoskill.subspace import RANDOMIZED_MIN_SIDE, randomized_svd
+
+    g = torch.Generator().manual_seed(3)
+    d_in, d_out = RANDOMIZED_MIN_SIDE + 88, 2 * RANDOMIZED_MIN_SIDE
+    if kind == "low_rank":  # an accumulated gradient: a fast-decaying spectrum over a few dozen directions
+        gradient = (
+            torch.randn(d_in, 40, generator=g)
+            @ torch.diag(torch.logspace(1, -2, 40))
+            @ torch.randn(40, d_out, generator=g)
+        )
+    else:  # every direction alike: no sketch of a quarter of the side can hold 99 % of it
+        gradient = torch.randn(d_in, d_out, generator=g)
+    basis = torch.linalg.qr(torch.randn(d_in, 32, generator=g)).Q
+    if kind == "low_rank":  # the bracket settles m: the full spectrum is never taken
+        import lerobot_orthoskill.subspace as subspace
+
+        monkeypatch.setattr(subspace, "exact_svd", lambda *a, **k: pytest.fail("fell back to the full spectrum"))
+    for threshold in (0.99, 0.9999):
+        m, u, captured, _ = energy_rank(gradient, basis, threshold)
+        expected, reference = _float64_reference(gradient, basis, threshold)
+        assert m == expected and captured[m] >= threshold - 1e-6 and (m == 0 or captured[m - 1] < threshold)
+        assert torch.linalg.svdvals(reference[:, :m].float().T @ u[:, :m]).min() > 0.9999
+    _, _, outside = randomized_svd(gradient, 64)
+    if kind == "low_rank":
+        assert outside < 1e-6 * float(gradient.double().square().sum())  # the sketch holds the whole range
+    else:
+        assert outside > 0.5 * float(gradient.double().square().sum())
+
+
+def test_exact_svd_of_large_matrices_matches_lapack():
+    from lerobot_orthoskill.subspace import RANDOMIZED_MIN_SIDE, exact_svd
+
+    g = torch.Generator().manual_seed(4)
+    for shape in ((RANDOMIZED_MIN_SIDE, RANDOMIZED_MIN_SIDE + 100), (RANDOMIZED_MIN_SIDE + 300, RANDOMIZED_MIN_SIDE)):
+        matrix = torch.randn(*shape, generator=g) @ torch.diag(torch.logspace(0, -3, shape[1]))
+        u, s = exact_svd(matrix, columns=10)
+        u_ref, s_ref, _ = torch.linalg.svd(matrix.double(), full_matrices=False)
+        torch.testing.assert_close(s.double(), s_ref, rtol=1e-5, atol=1e-6 * float(s_ref[0]))
+        assert u.shape == (shape[0], 10)
+        assert torch.linalg.svdvals(u_ref[:, :10].float().T @ u).min() > 0.9999
