@@ -115,7 +115,7 @@ def read(files: CheckpointFiles) -> AdapterState:
     state = AdapterState.read(files.state_json, files.state_tensors)
     if not os.path.isfile(files.model):
         raise OrthoSkillStateError(f"{files.model} is missing: copy or download the whole checkpoint folder")
-    # the header's save id without parsing the whole header: a truncated file is reported by its size below
+    # the header's save id ({} when unreadable: a truncated file is then reported by its size, below)
     weights_save_id = safetensors_metadata(files.model).get(SAVE_ID_KEY)
     verified = state.verify_file(MODEL_FILE, files.model, weights_save_id)
     if not verified and state.meta.get("save_id") is not None:  # (compat: format 1 has save ids and no digests)
