@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
 # The performance benchmarks a GPU changes, on CUDA, each writing benchmarks/results/<name>_cuda.json:
 #   inference_overhead  wrapped vs bare predict_action_chunk, tiny and mid X-VLA, K = 0-16, batch 1 and 8, float32
-#                       and bfloat16 (X-VLA's dtype option; its LeRobot default is float32)
+#                       and bfloat16 (X-VLA's dtype option; its LeRobot default is float32); and at real size
+#                       (SmolVLA at smolvla_base's shapes, X-VLA at 0.9 B's, random init), K = 0, 4, 16, batch 1
 #   svd                 LoRA A's SVDs and the subspace growth on a 0.9 B X-VLA's adapted layer shapes
 #   training_step       lerobot-train --policy.type=orthoskill vs --peft.method_type=LORA per step, tiny and mid
 #   bookkeeping         the between-skill passes and SVDs as a share of the stage's training loop
 # training_step and bookkeeping time stages on orthoskill-bench's smoke data (a few demos per skill, recorded in
-# seconds) so that the whole script fits 8 minutes on one H100 from a bare machine; the timed stages are 150 and
-# 400 steps long. Not here: envs (MuJoCo runs on the CPU), footprint (bytes, the same on any device), scaling
-# (several ranks), real_size (a 450 M SmolVLA per run: minutes of setup alone).
+# seconds) so that the whole script fits 8 minutes on one H100 from a bare machine (an estimate: no GPU has been
+# lent so far; the real-size inference run adds about a minute of building its two random-init bases). The timed
+# stages are 150 and 400 steps long. Not here: envs (MuJoCo runs on the CPU), footprint (bytes, the same on any
+# device), scaling (several ranks), real_size (a 450 M SmolVLA per run: minutes of setup alone).
 #
 #   bash benchmarks/gpu.sh                          # on the GPU machine
 #   bash benchmarks/gpu.sh --device=cpu --quick     # every script's smoke run on CPU (what the tests run)
@@ -68,6 +70,8 @@ run() {  # name, then the module's arguments; prints how long each benchmark too
 
 run inference_overhead --out="$OUT_DIR/inference_overhead_${SUFFIX}.json"
 run inference_overhead --dtype=bfloat16 --sizes mid --skills 0 16 --out="$OUT_DIR/inference_overhead_bf16_${SUFFIX}.json"
+run inference_overhead --sizes smolvla_real xvla_0.9b --batch-sizes 1 --skills 0 4 16 --reps 30 --warmup 2 \
+  --out="$OUT_DIR/inference_overhead_real_size_${SUFFIX}.json"
 run svd --out="$OUT_DIR/svd_${SUFFIX}.json"
 run training_step --preset=smoke --steps=150 --repeats=2 --workdir="$WORKDIR" --out="$OUT_DIR/training_step_${SUFFIX}.json"
 run bookkeeping --preset=smoke --stage-steps 150 400 --repeats=1 --workdir="$WORKDIR" \

@@ -411,7 +411,8 @@ class FeatureAwareMoEDecoder(nn.Module):
         if self._context.shape[0] != batch:
             raise RuntimeError(
                 f"the routing features are for a batch of {self._context.shape[0]}, the decoder got {batch}: "
-                "the probe layer must run in the same forward pass as the decoder"
+                "the probe layer must run in the same forward pass as the decoder and read one sequence per sample "
+                "(a layer that sees one row per image window or per view cannot route; pick another routing_probe)"
             )
         return self._context.reshape(batch, -1, self.routing_dim)
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import errno
 import logging
-import mmap
 import os
 import re
 import shutil
@@ -182,19 +181,31 @@ def remove_stale_temporaries(
     return removed
 
 
-def bytes_digest(data: bytes | bytearray | memoryview | mmap.mmap) -> dict[str, Any]:
+def bytes_digest(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     """The size and :data:`DIGEST_ALGORITHM` digest of ``data`` (any buffer: no copy is made)."""
     return {"bytes": len(data), DIGEST_ALGORITHM: xxhash.xxh3_128_hexdigest(data)}
 
 
+#: What :func:`file_digest` reads at a time: large enough for memory speed, small next to any model.
+DIGEST_CHUNK_BYTES = 16 * 2**20
+
+
 def file_digest(path: str | Path) -> dict[str, Any]:
-    """:func:`bytes_digest` of a file, read through a memory map: one pass at memory speed, and the pages it
-    faults in are the ones a following ``safetensors`` load reads, so verifying adds no second disk read."""
-    with open(path, "rb") as handle:
-        if os.fstat(handle.fileno()).st_size == 0:
-            return bytes_digest(b"")
-        with mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ) as view:
-            return bytes_digest(view)
+    """:func:`bytes_digest` of a file, read in :data:`DIGEST_CHUNK_BYTES` chunks into one reused buffer.
+
+    Not a memory map: the pages a map faults in count toward the process's resident set, so digesting a
+    just-written 2 GB model that way raised a real-size stage's peak RSS by the model's size
+    (benchmarks/results/real_size.json). Read this way, the file costs one chunk of memory, at the page cache's
+    speed."""
+    state = xxhash.xxh3_128()
+    buffer = bytearray(DIGEST_CHUNK_BYTES)
+    view = memoryview(buffer)
+    size = 0
+    with open(path, "rb", buffering=0) as handle:
+        while read := handle.readinto(buffer):
+            state.update(view[:read])
+            size += read
+    return {"bytes": size, DIGEST_ALGORITHM: state.hexdigest()}
 
 
 def safetensors_metadata(path: str | Path) -> dict[str, str]:

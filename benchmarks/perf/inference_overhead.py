@@ -1,7 +1,11 @@
 """Inference overhead of the orthoskill wrapper: ``predict_action_chunk`` of the wrapped policy vs the bare base,
-same weights and inputs, at K = 0, 1, 4, 16 skills, on a tiny and a mid-size LeRobot X-VLA, at batch 1 and 8.
+same weights and inputs, at K = 0, 1, 4, 16 skills, on a tiny and a mid-size LeRobot X-VLA, at batch 1 and 8; and
+at real size (``--sizes smolvla_real xvla_0.9b``: SmolVLA at ``lerobot/smolvla_base``'s shapes, 450 M, and X-VLA at
+X-VLA-0.9B's, random init, built offline).
 
     python -m orthoskill_bench.perf.inference_overhead --out benchmarks/results/inference_overhead.json
+    python -m orthoskill_bench.perf.inference_overhead --sizes smolvla_real xvla_0.9b --batch-sizes 1 \
+        --skills 0 4 16 --reps 30 --warmup 1 --out benchmarks/results/inference_overhead_real_size.json
 
 The wrapped model is the base with the plugin's default decoder (``--policy.routing=affine`` on frozen features,
 ``routing_rank=16``) holding K experts, K routing bases and K feature statistics (random, as after K skills). Merged
@@ -15,11 +19,18 @@ instead was measured to differ by up to 1.5 % with nothing different but where t
 block's ratio is kept too, as a measure of the machine's drift). The decoder alone is also timed per call
 (later calls of a chunk, served by the chunk's plan) and the router's decisions per chunk are counted. Memory: the
 parameter + buffer bytes in each state, and, on CUDA, the peak allocated during a call.
+
+``in_chunk_ratio``: the two places where the states compute differently (the module at the decoder's name, the
+routing probe's pre-hooks) are timed inside real chunks by hooks of their own, and their extra milliseconds are put
+over the base's chunk. At real size a chunk takes seconds and two chunks of the same state differ by several per
+cent on this machine, far more than the wrapper's cost, so the end-to-end ratio cannot resolve 1 %; this one can.
+On CUDA the hooks time the launches, not the kernels: there the end-to-end ratio is the measure.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import platform
 import statistics
@@ -38,8 +49,31 @@ ROUTING_RANK = 16
 BLOCKS = 3
 
 
+#: Real-size bases, random init, built offline: name → what builds them.
+REAL_SIZES = ("smolvla_real", "xvla_0.9b")
+
+
 def build(size: str, workdir: Path, dtype: str = "float32"):
-    """The X-VLA of ``size`` in LeRobot's ``dtype`` (its config's option: ``float32`` or ``bfloat16``)."""
+    """The base of ``size`` (an X-VLA of :data:`SIZES`, or one of :data:`REAL_SIZES`) in eval mode; X-VLA in
+    LeRobot's ``dtype`` (its config's option: ``float32`` or ``bfloat16``)."""
+    if size == "smolvla_real":
+        from orthoskill_bench.fixtures.other_bases import build_real_size_smolvla
+
+        if dtype != "float32":
+            raise ValueError(f"--dtype={dtype}: SmolVLA has no dtype option; measure it with --dtype=float32")
+        torch.manual_seed(0)
+        return build_real_size_smolvla(workdir).eval()
+    if size == "xvla_0.9b":
+        from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+        from orthoskill_bench.fixtures.tiny_bases import write_word_tokenizer
+        from orthoskill_bench.perf.svd import xvla_09b_config
+
+        config = xvla_09b_config()
+        config.tokenizer_name = str(write_word_tokenizer(Path(workdir) / "tokenizer"))
+        config.dtype = dtype
+        torch.manual_seed(0)
+        return XVLAPolicy(config).eval()
     return build_xvla(size, workdir, dtype=dtype)
 
 
@@ -50,7 +84,7 @@ def wrap(base, skills: int, n_basis: int = 3, rule: str = "affine", routing_rank
     from lerobot_policy_orthoskill.role_maps import resolve_roles
 
     wrapped = copy.deepcopy(base)
-    role_map, min_dims = resolve_roles("xvla", wrapped)
+    role_map, min_dims = resolve_roles(base.config.type, wrapped)
     adapter = OrthoSkillAdapter.from_role_map(
         wrapped,
         role_map,
@@ -92,10 +126,11 @@ def bare(model, adapter):
 
 
 def inputs(policy, batch_size: int):
-    from lerobot.policies.xvla.processor_xvla import make_xvla_pre_post_processors
+    """A preprocessed batch of random images and state, through the base's own LeRobot processors."""
+    from lerobot.policies.factory import make_pre_post_processors
 
     cfg = policy.config
-    pre, _ = make_xvla_pre_post_processors(cfg)
+    pre, _ = make_pre_post_processors(cfg)
     generator = torch.Generator().manual_seed(0)
     raw = {
         key: torch.rand(batch_size, *feature.shape, generator=generator) for key, feature in cfg.image_features.items()
@@ -140,6 +175,51 @@ def decoder_calls(model, adapter, batch) -> tuple[list[tuple], int]:
     return seen, len({id(d) for d in decisions if d is not None})
 
 
+@contextmanager
+def spans_of(module, around_pre_hooks: bool = False):
+    """Seconds of each forward call of ``module`` (``around_pre_hooks``: of its forward pre-hooks alone), by a
+    first and a last hook of its own; yields the list they fill."""
+    spans: list[float] = []
+    starts: list[float] = []
+    first = module.register_forward_pre_hook(lambda m, a: starts.append(time.perf_counter()), prepend=True)
+    if around_pre_hooks:
+        last = module.register_forward_pre_hook(lambda m, a: spans.append(time.perf_counter() - starts.pop()))
+    else:
+        last = module.register_forward_hook(lambda m, a, o: spans.append(time.perf_counter() - starts.pop()))
+    try:
+        yield spans
+    finally:
+        first.remove()
+        last.remove()
+
+
+def chunk_differences_ms(model, adapter, batch, chunks: int) -> dict[str, dict[str, float]]:
+    """Milliseconds per chunk, timed inside real chunks, of the two places where the wrapped model's computation
+    differs from the base's: the module at the decoder's name (the routed decoder vs the base decoder) and the
+    routing probe's pre-hooks (the router's hook vs none). Every other op is the base's own on the same tensors.
+    Medians over ``chunks`` chunks per state, the states alternating."""
+    samples: dict[str, dict[str, list[float]]] = {
+        state: {"decoder": [], "probe_hook": []} for state in ("base", "wrapped")
+    }
+
+    def one_chunk(state: str) -> None:
+        decoder = model.get_submodule(adapter.decoder_name)
+        probe = model.get_submodule(adapter.routing_probe) if adapter.routing_probe else None
+        with spans_of(decoder) as decoder_spans, contextlib.ExitStack() as stack:
+            probe_spans = stack.enter_context(spans_of(probe, around_pre_hooks=True)) if probe is not None else []
+            timed_call(model, batch)
+        samples[state]["decoder"].append(1e3 * sum(decoder_spans))
+        samples[state]["probe_hook"].append(1e3 * sum(probe_spans))
+
+    for _ in range(chunks):
+        with bare(model, adapter):
+            one_chunk("base")
+        one_chunk("wrapped")
+    return {
+        state: {part: statistics.median(values) for part, values in parts.items()} for state, parts in samples.items()
+    }
+
+
 def decoder_call_overhead_us(decoder, args, reps: int = 2000) -> dict[str, float]:
     """Median µs per call of the base decoder and of the wrapped one on the same arguments, after the chunk's
     first call (the router's decision made, the chunk's plan serving)."""
@@ -157,7 +237,7 @@ def decoder_call_overhead_us(decoder, args, reps: int = 2000) -> dict[str, float
     return result
 
 
-def measure_skills(base, k: int, batch: dict, reps: int, device: str, label: str) -> dict:
+def measure_skills(base, k: int, batch: dict, reps: int, device: str, label: str, warmup: int = 3) -> dict:
     """One row: the base with ``k`` skills' decoder bank, bare vs wrapped, on ``batch``."""
     model, adapter = wrap(base, k)
     model.to(device)
@@ -175,55 +255,75 @@ def measure_skills(base, k: int, batch: dict, reps: int, device: str, label: str
     calls = {"base": bare_call, "wrapped": lambda: record("wrapped", timed_call(model, batch))}
     # in blocks: the spread of the blocks' ratios shows how much this machine drifted during the row
     blocks = [
-        interleaved_timings(calls, reps=max(1, reps // BLOCKS), warmup=3, progress=f"{label} ({i + 1}/{BLOCKS})")
+        interleaved_timings(calls, reps=max(1, reps // BLOCKS), warmup=warmup, progress=f"{label} ({i + 1}/{BLOCKS})")
         for i in range(BLOCKS)
     ]
     times = {name: [t for block in blocks for t in block[name]] for name in calls}
     seen, decisions = decoder_calls(model, adapter, batch)
     decoder_us = decoder_call_overhead_us(adapter.decoder, seen[0])
+    inside = chunk_differences_ms(model, adapter, batch, chunks=max(3, reps // BLOCKS))
+    base_ms = 1e3 * statistics.median(times["base"])
+    extra_ms = sum(inside["wrapped"].values()) - sum(inside["base"].values())
     with bare(model, adapter):
         base_bytes = held_bytes(model)
         base_parameters = sum(p.numel() for p in model.parameters())
+    wrapped_bytes = held_bytes(model)
+    routing_probe = adapter.routing_probe
+    model = adapter = None  # a real-size copy is gigabytes (the timing closures hold these names): free it now
     return {
         "skills": k,
         "reps": reps,
         "device": device,
-        "routing_probe": adapter.routing_probe,
-        "base_ms": 1e3 * statistics.median(times["base"]),
+        "routing_probe": routing_probe,
+        "base_ms": base_ms,
         "wrapped_ms": 1e3 * statistics.median(times["wrapped"]),
         "latency_ratio": paired_ratio(times["wrapped"], times["base"]),
         "block_ratios": [paired_ratio(block["wrapped"], block["base"]) for block in blocks],
         "latency_ratio_of_minimums": min(times["wrapped"]) / min(times["base"]),
+        # the wrapper's own cost inside the chunk over the base's chunk: free of the chunk-to-chunk noise
+        "in_chunk_ms": inside,
+        "in_chunk_extra_ms": extra_ms,
+        "in_chunk_ratio": 1 + extra_ms / base_ms,
         "decoder_calls_per_chunk": len(seen),
         "routing_decisions_per_chunk": decisions,
         "decoder_base_us": decoder_us["base"],
         "decoder_wrapped_us": decoder_us["wrapped"],
         "base_bytes": base_bytes,
-        "wrapped_bytes": held_bytes(model),
-        "bytes_ratio": held_bytes(model) / base_bytes,
+        "wrapped_bytes": wrapped_bytes,
+        "bytes_ratio": wrapped_bytes / base_bytes,
         "base_parameters": base_parameters,
         "cuda_peak_ratio": peaks["wrapped"] / peaks["base"] if peaks["base"] else None,
     }
 
 
 def measure(
-    size: str, skills: list[int], reps: int, batch_size: int, workdir: Path, device: str, dtype: str = "float32"
+    size: str,
+    skills: list[int],
+    reps: int,
+    batch_size: int,
+    workdir: Path,
+    device: str,
+    dtype: str = "float32",
+    warmup: int = 3,
 ) -> list[dict]:
     base = build(size, workdir, dtype)
     batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in inputs(base, batch_size).items()}
     return [
-        {"size": size, "batch_size": batch_size, "dtype": dtype}
-        | measure_skills(base, k, batch, reps, device, f"{size} K={k} batch {batch_size}")
+        {"size": size, "base": base.config.type, "batch_size": batch_size, "dtype": dtype}
+        | measure_skills(base, k, batch, reps, device, f"{size} K={k} batch {batch_size}", warmup)
         for k in skills
     ]
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sizes", nargs="*", default=list(SIZES), choices=list(SIZES))
+    parser.add_argument(
+        "--sizes", nargs="*", default=list(SIZES), choices=[*SIZES, *REAL_SIZES], help="X-VLA sizes or real-size bases"
+    )
     parser.add_argument("--skills", nargs="*", type=int, default=[0, 1, 4, 16])
     parser.add_argument("--batch-sizes", nargs="*", type=int, default=[1, 8])
     parser.add_argument("--reps", type=int, default=200)
+    parser.add_argument("--warmup", type=int, default=3, help="untimed rounds before each block")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="X-VLA's dtype option")
     parser.add_argument("--quick", action="store_true", help="tiny base, K = 0 and 16, batch 1, 5 reps (a smoke run)")
@@ -235,11 +335,14 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as workdir:
         for size in args.sizes:
             for batch_size in args.batch_sizes:
-                rows += measure(size, args.skills, args.reps, batch_size, Path(workdir) / size, args.device, args.dtype)
+                rows += measure(
+                    size, args.skills, args.reps, batch_size, Path(workdir) / size, args.device, args.dtype, args.warmup
+                )
     for row in rows:
         print(
             f"{row['size']:>5} batch {row['batch_size']} K={row['skills']:>2}: base {row['base_ms']:7.2f} ms,"
-            f" wrapped {row['wrapped_ms']:7.2f} ms, ratio {row['latency_ratio']:.3f};"
+            f" wrapped {row['wrapped_ms']:7.2f} ms, ratio {row['latency_ratio']:.3f}"
+            f" (in-chunk {row['in_chunk_ratio']:.4f}: {row['in_chunk_extra_ms']:+.3f} ms);"
             f" decoder {row['decoder_base_us']:.0f} → {row['decoder_wrapped_us']:.0f} µs"
             f" × {row['decoder_calls_per_chunk']}, {row['routing_decisions_per_chunk']} routing decision(s) per chunk;"
             f" bytes ratio {row['bytes_ratio']:.4f}"

@@ -40,10 +40,17 @@ def test_every_benchmark_runs_on_cpu_quick_and_writes_its_json(tmp_path):
     out = tmp_path / "results"
     done = gpu_sh("--device=cpu", "--quick", f"--out-dir={out}", f"--workdir={tmp_path / 'bench'}", timeout=1500)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    names = ["inference_overhead", "inference_overhead_bf16", "svd", "training_step", "bookkeeping"]
+    names = [
+        "inference_overhead",
+        "inference_overhead_bf16",
+        "inference_overhead_real_size",
+        "svd",
+        "training_step",
+        "bookkeeping",
+    ]
     assert sorted(p.name for p in out.glob("*.json")) == sorted(f"{n}_cpu_quick.json" for n in names)
     results = {name: json.loads((out / f"{name}_cpu_quick.json").read_text()) for name in names}
-    for name in ("inference_overhead", "inference_overhead_bf16"):
+    for name in ("inference_overhead", "inference_overhead_bf16", "inference_overhead_real_size"):
         rows = results[name]["rows"]
         assert {row["skills"] for row in rows} == {0, 16} and all(row["device"] == "cpu" for row in rows)
         assert all(row["routing_decisions_per_chunk"] == (1 if row["skills"] else 0) for row in rows)

@@ -276,3 +276,17 @@ def test_every_file_of_a_save_carries_its_save_id(saves):
     with safe_open(str(saves["a"] / STATE_TENSORS), framework="pt") as handle:
         assert handle.metadata()["save_id"] == save_id
     assert set(json.loads((saves["a"] / STATE_JSON).read_text())["integrity"]["files"]) == set(TENSOR_FILES)
+
+
+@pytest.mark.parametrize("extra", [0, 1, 4097])
+def test_file_digest_reads_in_chunks_to_the_digest_of_the_whole(tmp_path, extra, monkeypatch):
+    """The digest read chunk by chunk (so a model's pages are not all resident at once) is the one-shot digest of
+    the bytes, across chunk boundaries and for an empty file."""
+    import lerobot_orthoskill.files as files
+
+    monkeypatch.setattr(files, "DIGEST_CHUNK_BYTES", 4096)
+    for size in (0, 3 * 4096 + extra):
+        data = os.urandom(size)
+        path = tmp_path / f"{size}.bin"
+        path.write_bytes(data)
+        assert files.file_digest(path) == files.bytes_digest(data)

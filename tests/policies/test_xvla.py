@@ -143,3 +143,28 @@ def test_a_vlm_too_narrow_to_adapt_routes_on_its_output_once_per_chunk(tmp_path)
     handle.remove()
     # vlm_proj runs at every denoising step on the same VLM output: one decision serves the chunk
     assert len(decisions) == policy.config.num_denoising_steps > 1 and len(set(decisions)) == 1
+
+
+def test_a_vision_tower_wide_enough_to_adapt_leaves_the_router_on_the_text_encoder(tmp_path):
+    """At X-VLA-0.9B's sizes Florence's vision tower is as wide as the head, so its window attention is the first
+    adapted layer. That layer sees a row per image window, not per sample: the default probe must be the text
+    encoder's first layer, and a chunk must route on it (a window-attention probe failed the first chunk)."""
+    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, tiny_florence_config
+
+    policy = build_tiny_xvla(tmp_path, florence_config=tiny_florence_config(vision_dim=64)).eval()
+    role_map, min_dims = resolve_roles("xvla", policy)
+    adapter = OrthoSkillAdapter.from_role_map(policy, role_map, min_dims, rank=4, n_basis=2, routing_rank=2)
+    assert adapter.layers[0].name.startswith("model.vlm.vision_tower.")
+    assert adapter.routing_probe == "model.vlm.language_model.encoder.layers.0.self_attn.k_proj"
+    decoder = adapter.decoder
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(2):
+        index = decoder.add_expert()
+        decoder.set_routing_basis(index, torch.linalg.qr(torch.randn(decoder.in_features, 2, generator=generator))[0])
+        directions = torch.linalg.qr(torch.randn(decoder.routing_dim, 2, generator=generator))[0]
+        decoder.set_routing_stats(index, torch.randn(decoder.routing_dim, generator=generator), directions)
+    batch = {k: v for k, v in xvla_batch(policy, batch_size=3).items() if k != "action"}
+    with torch.no_grad(), decoder.record_routing() as log:
+        actions = policy.predict_action_chunk(batch)
+    assert actions.shape[0] == 3 and torch.isfinite(actions).all()
+    assert log and all(decision.experts.shape == (3,) for decision in log)
