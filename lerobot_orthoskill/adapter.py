@@ -34,7 +34,13 @@ from .lora import OrthogonalLoraLinear, orthogonal_lora_init
 from .options import BasisSource, LoraInitSvd, RoutingFeatures, RoutingRule, choice
 from .roles import BudgetConfig, LayerSpec, Role, RoleMap, discover_layers, layers_by_role
 from .routing import FeatureMoments
-from .subspace import SkillSubspace, energy_share, input_space_gradient, subspace_occupancy_ratio
+from .subspace import (
+    SkillSubspace,
+    all_finite,
+    energy_share,
+    input_space_gradient,
+    subspace_occupancy_ratio,
+)
 from .surgery import get_submodule, replace_submodule
 
 logger = logging.getLogger(__name__)
@@ -237,7 +243,7 @@ class OrthoSkillAdapter:
         inits = {}
         for layer in self.layers:
             gradient = gradients[layer.name]
-            if not torch.isfinite(gradient).all():
+            if not all_finite(gradient):
                 raise ValueError(
                     f"pre-skill gradient of {layer.name} has NaN/inf entries: the loss diverged on this skill's "
                     "data; check the dataset (non-finite actions/states) and the base's normalization stats"

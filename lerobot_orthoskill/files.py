@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import logging
+import mmap
 import os
 import re
 import shutil
@@ -181,30 +182,29 @@ def remove_stale_temporaries(
     return removed
 
 
-def bytes_digest(data: bytes | bytearray | memoryview) -> dict[str, Any]:
+def bytes_digest(data: bytes | bytearray | memoryview | mmap.mmap) -> dict[str, Any]:
     """The size and :data:`DIGEST_ALGORITHM` digest of ``data`` (any buffer: no copy is made)."""
     return {"bytes": len(data), DIGEST_ALGORITHM: xxhash.xxh3_128_hexdigest(data)}
 
 
-#: What :func:`file_digest` reads at a time: large enough for memory speed, small next to any model.
-DIGEST_CHUNK_BYTES = 16 * 2**20
+#: What :func:`file_digest` maps at a time: a multiple of every platform's mmap granularity, small next to a model.
+DIGEST_WINDOW_BYTES = 64 * 2**20
 
 
 def file_digest(path: str | Path) -> dict[str, Any]:
-    """:func:`bytes_digest` of a file, read in :data:`DIGEST_CHUNK_BYTES` chunks into one reused buffer.
+    """:func:`bytes_digest` of a file, read through memory maps of :data:`DIGEST_WINDOW_BYTES` one after another.
 
-    Not a memory map: the pages a map faults in count toward the process's resident set, so digesting a
-    just-written 2 GB model that way raised a real-size stage's peak RSS by the model's size
-    (benchmarks/results/real_size.json). Read this way, the file costs one chunk of memory, at the page cache's
-    speed."""
+    A map reads at memory speed, and its pages are the ones a following ``safetensors`` load reads. One map of the
+    whole file would count all of them toward the process's resident set: digesting a just-written 2 GB model that
+    way raised a real-size stage's peak RSS by the model's size (benchmarks/results/real_size.json). Windows bound
+    that to one window, at the same speed (a 16 MB ``readinto`` loop took 1.6× longer)."""
     state = xxhash.xxh3_128()
-    buffer = bytearray(DIGEST_CHUNK_BYTES)
-    view = memoryview(buffer)
-    size = 0
-    with open(path, "rb", buffering=0) as handle:
-        while read := handle.readinto(buffer):
-            state.update(view[:read])
-            size += read
+    with open(path, "rb") as handle:
+        size = os.fstat(handle.fileno()).st_size
+        for offset in range(0, size, DIGEST_WINDOW_BYTES):
+            length = min(DIGEST_WINDOW_BYTES, size - offset)
+            with mmap.mmap(handle.fileno(), length, offset=offset, access=mmap.ACCESS_READ) as window:
+                state.update(window)
     return {"bytes": size, DIGEST_ALGORITHM: state.hexdigest()}
 
 

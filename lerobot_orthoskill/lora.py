@@ -23,8 +23,10 @@ from torch import Tensor, nn  # noqa: E402
 
 from .options import LoraInitSvd, choice  # noqa: E402 (as above: after the filter)
 from .subspace import (  # noqa: E402 (as above: after the filter)
+    ORTHONORMAL_TOL,
     RANDOMIZED_MIN_SIDE,
     exact_svd,
+    orthonormality_error,
     orthonormalize_against,
     project_off,
     randomized_applies,
@@ -34,18 +36,22 @@ from .subspace import (  # noqa: E402 (as above: after the filter)
 ADAPTER_NAME = "orthoskill"
 
 
-def top_left_singular_vectors(matrix: Tensor, k: int, method: str = "auto", seed: int = 0) -> Tensor:
-    """The top-``k`` left singular vectors of ``matrix`` (float32), by exact or randomized SVD.
+def top_left_singular_vectors(
+    matrix: Tensor, k: int, method: str = "auto", seed: int = 0, basis: Tensor | None = None
+) -> Tensor:
+    """The top-``k`` left singular vectors of ``matrix`` (float32), or of ``(I − basis basisᵀ) matrix`` with a
+    ``basis``, by exact or randomized SVD.
 
     ``"auto"`` takes :func:`~lerobot_orthoskill.subspace.randomized_svd` (a seeded sketch of ``2k + 8`` columns, so
-    every run gets the same ``A``) where it pays (:func:`~lerobot_orthoskill.subspace.randomized_applies`), else the
-    exact SVD. Only ``A`` uses this: it needs the top directions, not the spectrum.
+    every run gets the same ``A``; the projection applied to its thin sketches) where it pays
+    (:func:`~lerobot_orthoskill.subspace.randomized_applies`), else the exact SVD of the projected matrix. Only
+    ``A`` uses this: it needs the top directions, not the spectrum.
     """
     method = choice(LoraInitSvd, method, "SVD method")
     sketch = min(2 * k + 8, *matrix.shape)
     if method == "randomized" or (method == "auto" and randomized_applies(tuple(matrix.shape), sketch)):
-        return randomized_svd(matrix, sketch, seed=seed)[0][:, :k]
-    return exact_svd(matrix, columns=k)[0]
+        return randomized_svd(matrix, sketch, seed=seed, basis=basis)[0][:, :k]
+    return exact_svd(matrix if basis is None else project_off(matrix, basis), columns=k)[0]
 
 
 def orthogonal_lora_init(gradient: Tensor, basis: Tensor, rank: int, svd: str = "auto") -> Tensor:
@@ -60,9 +66,11 @@ def orthogonal_lora_init(gradient: Tensor, basis: Tensor, rank: int, svd: str = 
     if rank <= 0:
         raise ValueError(f"LoRA rank must be positive, got {rank}")
     d_in = gradient.shape[0]
-    projected = project_off(gradient, basis)
-    u = top_left_singular_vectors(projected, min(rank, *projected.shape), svd)
-    columns = orthonormalize_against(u[:, : min(rank, u.shape[1])], basis)
+    u = top_left_singular_vectors(gradient, min(rank, *gradient.shape), svd, basis=basis)[:, :rank]
+    if d_in >= RANDOMIZED_MIN_SIDE and basis.shape[1] == 0 and orthonormality_error(u) < ORTHONORMAL_TOL:
+        columns = u  # a first skill's SVD gave orthonormal columns already: no QR to redo them
+    else:
+        columns = orthonormalize_against(u, basis)
     missing = min(rank, d_in - basis.shape[1]) - columns.shape[1]
     if missing > 0:
         # The gradient spans fewer than `rank` new directions (d_out < rank, or too little data):

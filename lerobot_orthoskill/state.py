@@ -49,7 +49,7 @@ from .files import (
     file_digest,
     safetensors_metadata,
 )
-from .subspace import SkillSubspace, orthonormality_defect
+from .subspace import SkillSubspace, all_finite, orthonormality_defect
 
 logger = logging.getLogger(__name__)
 
@@ -59,7 +59,7 @@ STATE_TENSORS = "orthoskill_state.safetensors"
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 #: The largest orthonormality defect a loaded basis may have. Bases grown here are re-orthonormalized above 1e-5
-#: per entry of MᵀM − I (``subspace._ORTHONORMAL_TOL``) and measure ~1e-6; a damaged tensor measures 1 or more.
+#: per entry of MᵀM − I (``subspace.ORTHONORMAL_TOL``) and measure ~1e-6; a damaged tensor measures 1 or more.
 ORTHONORMALITY_TOLERANCE = 1e-2
 
 
@@ -388,6 +388,6 @@ class AdapterState:
             raise OrthoSkillStateError(
                 f"{STATE_TENSORS} is corrupted: {key!r} has shape {tuple(tensor.shape)}, expected {shape}"
             )
-        if not torch.isfinite(tensor).all():
+        if not all_finite(tensor):
             raise OrthoSkillStateError(f"{STATE_TENSORS} is corrupted: {key!r} has non-finite entries")
         return tensor

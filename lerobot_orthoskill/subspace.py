@@ -24,14 +24,18 @@ logger = logging.getLogger(__name__)
 # A column that keeps less than this fraction of its norm after projection off M is mostly inside
 # M already: it is not a new direction and is dropped rather than re-normalized into noise.
 _NEW_DIRECTION_MIN_NORM = 0.5
-# Orthonormality drift above this (max-abs of MᵀM − I) triggers a full re-orthonormalization.
-_ORTHONORMAL_TOL = 1e-5
+#: Orthonormality drift above this (max-abs of MᵀM − I) triggers a full re-orthonormalization.
+ORTHONORMAL_TOL = 1e-5
 
 
 #: The randomized SVD serves matrices whose smaller side is at least this (below it the exact SVD is as fast, and the
 #: small bases of the tests and the CPU benchmark keep it) and whose sketch is at most this share of that side.
 RANDOMIZED_MIN_SIDE = 512
 RANDOMIZED_MAX_SKETCH_SHARE = 1 / 4
+#: The growth's first sketch: Eq. 2's ``m`` is a handful of directions per layer and skill (7 median, 16 at most on
+#: the real-size SmolVLA's gradients, perf/real_size.json), which this settles in 158 of 163 layers there; a larger
+#: ``m`` takes a sketch of :data:`RANDOMIZED_MAX_SKETCH_SHARE` of the smaller side, then the full spectrum.
+GROWTH_FIRST_SKETCH = 64
 #: Power iterations of the randomized range finder (accumulated gradients' spectra decay fast: perf/real_size.json).
 RANDOMIZED_POWER_ITERATIONS = 2
 
@@ -42,30 +46,76 @@ def randomized_applies(shape: tuple[int, ...], sketch: int) -> bool:
     return smaller >= RANDOMIZED_MIN_SIDE and sketch <= RANDOMIZED_MAX_SKETCH_SHARE * smaller
 
 
+def all_finite(tensor: Tensor) -> bool:
+    """Whether every entry of ``tensor`` is finite. A NaN or inf entry makes the sum non-finite, and one sum runs
+    at memory speed where ``isfinite().all()`` writes a mask first (20× slower on a 960 × 2560 gradient); only a
+    non-finite sum, which finite entries can also give by overflowing, is checked entry by entry."""
+    return bool(torch.isfinite(tensor.sum())) or bool(torch.isfinite(tensor).all())
+
+
+def squared_norm(matrix: Tensor) -> Tensor:
+    """``‖matrix‖²_F`` as a float64 scalar tensor, without a float64 copy of the matrix."""
+    matrix = matrix.to(torch.float32)
+    # float32 sums along one side (torch's cascade summation: ~1e-9 relative here), then float64: 3× faster than
+    # summing a float64 copy
+    return (matrix * matrix).sum(dim=0).to(torch.float64).sum()
+
+
 def randomized_svd(
-    matrix: Tensor, sketch: int, power_iterations: int = RANDOMIZED_POWER_ITERATIONS, seed: int = 0
-) -> tuple[Tensor, Tensor, float]:
+    matrix: Tensor,
+    sketch: int,
+    power_iterations: int = RANDOMIZED_POWER_ITERATIONS,
+    seed: int = 0,
+    energy: Tensor | float | None = None,
+    basis: Tensor | None = None,
+) -> tuple[Tensor, Tensor, float | None]:
     """``(U (d × sketch), σ (sketch,), outside)``: the top left singular vectors and values of ``matrix`` (d × n,
     float32) from a seeded Gaussian sketch (Halko et al.'s range finder with power iterations, then Rayleigh-Ritz),
-    and ``outside``, the energy ``‖matrix‖²_F`` the sketch's span misses (0 when it holds the whole range).
+    and ``outside``, the energy the sketch's span misses (0 when it holds the whole range), computed from ``energy``
+    (the matrix's ``‖·‖²_F``, which the caller has summed); ``None`` when no ``energy`` is given.
 
-    Subspace iteration on ``M Mᵀ``: only the ``d``-side sketch is orthonormalized (one QR per pass, where
-    ``torch.svd_lowrank`` takes one on each side), and the small ``sketch × sketch`` eigenproblem runs in float64, so
-    its smallest values keep their precision. Matrix products do the work: the flop count is
-    ``2·(2·power_iterations + 2)·d·n·sketch``."""
+    Subspace iteration on the Gram matrix of the smaller side (``M Mᵀ`` for a wide matrix, ``Mᵀ M`` for a tall
+    one): only that side's sketch is orthonormalized, one QR per pass (``torch.svd_lowrank`` takes one on each
+    side), and a tall matrix's ``U`` takes one QR of ``M V`` at the end. The small ``sketch × sketch``
+    decomposition runs in float64, so its smallest values keep their precision. Matrix products do the work: the
+    flop count is ``2·(2·power_iterations + 2)·d·n·sketch``.
+
+    ``basis`` (d × m, orthonormal): decompose ``(I − basis basisᵀ) matrix`` without forming it, the projection
+    applied to the thin sketches instead (``4·m·d·sketch`` flops a pass, against ``4·m·d·n`` once for the projected
+    matrix); ``energy`` is then the projected matrix's."""
     generator = torch.Generator(device=matrix.device).manual_seed(seed)
     matrix = matrix.to(torch.float32)
-    omega = torch.randn(matrix.shape[1], sketch, generator=generator, device=matrix.device, dtype=torch.float32)
-    q = torch.linalg.qr(matrix @ omega).Q
-    for _ in range(power_iterations):
-        q = torch.linalg.qr(matrix @ (matrix.T @ q)).Q
-    projected = (q.T @ matrix).to(torch.float64)  # sketch × n
-    eigenvalues, eigenvectors = torch.linalg.eigh(projected @ projected.T)  # ascending
-    eigenvalues, eigenvectors = eigenvalues.flip(0).clamp_min(0.0), eigenvectors.flip(1)
-    u = q @ eigenvectors.to(torch.float32)
-    total = matrix.to(torch.float64).square().sum()
-    outside = float((total - projected.square().sum()).clamp_min(0.0))
-    return u, eigenvalues.sqrt().to(torch.float32), outside
+    if basis is not None and basis.shape[1] == 0:
+        basis = None
+    if basis is not None:
+        basis = basis.to(device=matrix.device, dtype=torch.float32)
+
+    def off_basis(columns: Tensor) -> Tensor:  # (I − M Mᵀ) on the d side
+        return columns if basis is None else columns - basis @ (basis.T @ columns)
+
+    def gaussian(rows: int) -> Tensor:
+        return torch.randn(rows, sketch, generator=generator, device=matrix.device, dtype=torch.float32)
+
+    d, n = matrix.shape
+    if d <= n:  # iterate on the d side: q spans the top left singular subspace
+        q = torch.linalg.qr(off_basis(matrix @ gaussian(n))).Q
+        for _ in range(power_iterations):
+            q = torch.linalg.qr(off_basis(matrix @ (matrix.T @ q))).Q
+        q = off_basis(q)  # in the projection's range to round-off already; kept there exactly enough
+        projected = (q.T @ matrix).to(torch.float64)  # sketch × n
+        eigenvalues, eigenvectors = torch.linalg.eigh(projected @ projected.T)  # ascending
+        eigenvalues, eigenvectors = eigenvalues.flip(0).clamp_min(0.0), eigenvectors.flip(1)
+        u, sigma = q @ eigenvectors.to(torch.float32), eigenvalues.sqrt()
+    else:  # tall: iterate on the n side (v spans the top right singular subspace), then U from M v = Q R
+        v = torch.linalg.qr(matrix.T @ off_basis(gaussian(d))).Q
+        for _ in range(power_iterations):
+            v = torch.linalg.qr(matrix.T @ off_basis(matrix @ v)).Q
+        projected = off_basis(matrix @ v)  # d × sketch
+        q, r = torch.linalg.qr(projected)
+        left, sigma, _ = torch.linalg.svd(r.to(torch.float64))
+        u = q @ left.to(torch.float32)
+    outside = None if energy is None else float((energy - projected.to(torch.float64).square().sum()).clamp_min(0.0))
+    return u, sigma.to(torch.float32), outside
 
 
 def exact_svd(matrix: Tensor, columns: int | None = None) -> tuple[Tensor, Tensor]:
@@ -187,19 +237,23 @@ def energy_rank(gradient: Tensor, basis: Tensor, threshold: float) -> tuple[int,
     Ĝ (descending σ; at least ``m`` of them) and ``captured_energy[j]`` is the left-hand side with ``m = j``
     (``captured_energy[0]`` is the energy M already holds).
 
-    Large layers (:func:`randomized_applies`) first try a randomized SVD: its Ritz values bound the exact captured
-    energy from below, and with the energy the sketch misses from above (Ky Fan), so when that bracket leaves one
-    ``m``, it is the exact one. Otherwise, and on small layers, the whole spectrum (:func:`exact_svd`).
+    Layers whose smaller side is at least :data:`RANDOMIZED_MIN_SIDE` first try randomized SVDs (a
+    :data:`GROWTH_FIRST_SKETCH`-column sketch, then a larger one if ``m`` lies beyond it): the Ritz values bound
+    the exact captured energy from below, and with the energy the sketch misses from above (Ky Fan), so when that
+    bracket leaves one ``m``, it is the exact one. Otherwise, and on small layers, the whole spectrum
+    (:func:`exact_svd`).
     """
     if not 0.0 < threshold <= 1.0:
         raise ValueError(f"energy threshold must be in (0, 1], got {threshold}")
     gradient = gradient.to(torch.float32)
-    if not torch.isfinite(gradient).all():
+    if not all_finite(gradient):
         raise ValueError("accumulated gradient has non-finite entries; check the loss and the data (NaN/inf)")
-    residual = project_off(gradient, basis)
-    if min(residual.shape) >= RANDOMIZED_MIN_SIDE:
+    if min(gradient.shape) >= RANDOMIZED_MIN_SIDE:
+        # read-only from here: an empty basis leaves the gradient as it is, without project_off's copy
+        residual = gradient if basis.shape[1] == 0 else project_off(gradient, basis)
         return _energy_rank_large(gradient, residual, threshold)
     # small layers: float32 throughout, as every basis of the tests and the CPU benchmark was grown
+    residual = project_off(gradient, basis)
     total = gradient.square().sum()
     u, s, _ = torch.linalg.svd(residual, full_matrices=False)
     if total <= 0:
@@ -216,23 +270,26 @@ def energy_rank(gradient: Tensor, basis: Tensor, threshold: float) -> tuple[int,
 def _energy_rank_large(gradient: Tensor, residual: Tensor, threshold: float) -> tuple[int, Tensor, Tensor, float]:
     """:func:`energy_rank` at or above :data:`RANDOMIZED_MIN_SIDE`: energies summed in float64, the randomized
     bracket first, the float64 Gram spectrum when the bracket does not settle ``m``."""
-    total = gradient.to(torch.float64).square().sum()
+    residual_energy = squared_norm(residual)
+    total = residual_energy if residual is gradient else squared_norm(gradient)
     if total <= 0:
         return 0, exact_svd(residual)[0], torch.zeros(1, dtype=torch.float32, device=gradient.device), 1.0
-    in_basis = (total - residual.to(torch.float64).square().sum()).clamp_min(0.0)
+    in_basis = (total - residual_energy).clamp_min(0.0)
 
     def cumulative(s: Tensor) -> Tensor:
         return torch.cat([in_basis.reshape(1), in_basis + torch.cumsum(s.to(torch.float64).square(), 0)]) / total
 
-    sketch = int(RANDOMIZED_MAX_SKETCH_SHARE * min(residual.shape))
-    u, s, outside = randomized_svd(residual, sketch)
-    captured = cumulative(s)
-    reached = torch.nonzero(captured >= threshold)
-    if reached.numel():
-        m = int(reached[0, 0])
-        # exact captured[j] lies in [captured[j], captured[j] + outside / total]: one m fits both ends
-        if m == 0 or float(captured[m - 1]) + outside / float(total) < threshold:
-            return m, u, captured.to(torch.float32), float(captured[0])
+    largest = int(RANDOMIZED_MAX_SKETCH_SHARE * min(residual.shape))
+    for sketch in sorted({min(GROWTH_FIRST_SKETCH, largest), largest}):
+        u, s, outside = randomized_svd(residual, sketch, energy=residual_energy)
+        captured = cumulative(s)
+        reached = torch.nonzero(captured >= threshold)
+        if reached.numel():
+            m = int(reached[0, 0])
+            # exact captured[j] lies in [captured[j], captured[j] + outside / total]: one m fits both ends
+            if m == 0 or float(captured[m - 1]) + outside / float(total) < threshold:
+                return m, u, captured.to(torch.float32), float(captured[0])
+            break  # m lies inside this sketch but the bracket leaves two: a larger sketch rarely tells them apart
     u, s = exact_svd(residual)
     captured = cumulative(s)
     reached = torch.nonzero(captured >= threshold)
@@ -316,7 +373,7 @@ class SkillSubspace:
             )
         new = orthonormalize_against(u[:, :take], basis)
         basis = torch.cat([basis, new], dim=1)
-        if orthonormality_error(basis) > _ORTHONORMAL_TOL:
+        if orthonormality_error(basis) > ORTHONORMAL_TOL:
             logger.debug("re-orthonormalizing a basis of rank %d after drift", basis.shape[1])
             basis = torch.linalg.qr(basis).Q
         self.basis = basis

@@ -76,6 +76,7 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
         pipeline.save_pretrained(base)
     parameters = sum(p.numel() for p in policy.parameters())
     del policy
+    gemm_before = gemm_gflops()
 
     def common(skill: str, out: str) -> list[str]:
         return [
@@ -135,7 +136,10 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
     base_bytes = (base / "model.safetensors").stat().st_size
     stage1_timing = state2["skills"][0]["metadata"]["timing_s"]
     stage2_timing = {k: v for k, v in state2["stage"]["record"]["metadata"]["timing_s"].items() if k.startswith("pre_")}
-    limits = svd_flop_limits(layers, rank, gemm_gflops())
+    # the rate drifts between minutes on this machine: the fastest of before and after the runs (the strictest limit)
+    rates = [gemm_before, gemm_gflops()]
+    limits = svd_flop_limits(layers, rank, max(rates))
+    limits["gemm_gflops_before_and_after_runs"] = [round(rate, 1) for rate in rates]
     limits["measured_over_limit"] = {
         "stage1_pre_svd": round(stage1_timing["pre_svd"] / limits["a_limit_s"], 2),
         "stage1_post_svd": round(stage1_timing["post_svd"] / limits["growth_limit_s"], 2),
@@ -186,21 +190,23 @@ def gemm_gflops(size: int = 2048, repeats: int = 5) -> float:
 def svd_flop_limits(layers: list, rank: int, gflops: float) -> dict:
     """The SVDs' flop limit: the matrix products of the randomized SVD (lerobot_orthoskill.subspace.randomized_svd,
     ``2·(2p + 2)·d_in·d_out·q`` flops a layer: the sketch, p power iterations of two products, the projection) at the
-    measured GEMM rate; for A the sketch is ``q = 2·rank + 8``, for the growth a quarter of the layer's smaller side.
-    Their QRs and the small eigenproblems are left out, so the limit is a floor."""
-    from lerobot_orthoskill.subspace import RANDOMIZED_MAX_SKETCH_SHARE, RANDOMIZED_POWER_ITERATIONS
+    measured GEMM rate; for A the sketch is ``q = 2·rank + 8``, for the growth its first sketch
+    (``GROWTH_FIRST_SKETCH`` columns, which settles Eq. 2 on most layers). Their QRs, the small eigenproblems, a
+    second skill's projection off the bases and the growth's larger sketches or full spectra where the first does
+    not settle are left out, so the limit is a floor."""
+    from lerobot_orthoskill.subspace import GROWTH_FIRST_SKETCH, RANDOMIZED_POWER_ITERATIONS
 
     passes = 2 * RANDOMIZED_POWER_ITERATIONS + 2
     a_flops = sum(2 * passes * d_in * d_out * min(2 * rank + 8, d_in, d_out) for _, _, d_in, d_out in layers)
     growth_flops = sum(
-        2 * passes * d_in * d_out * int(RANDOMIZED_MAX_SKETCH_SHARE * min(d_in, d_out)) for _, _, d_in, d_out in layers
+        2 * passes * d_in * d_out * min(GROWTH_FIRST_SKETCH, d_in, d_out) for _, _, d_in, d_out in layers
     )
     return {
         "gemm_gflops": round(gflops, 1),
         "formula": "2·(2p+2)·d_in·d_out·q flops per layer at the measured float32 GEMM rate",
         "power_iterations": RANDOMIZED_POWER_ITERATIONS,
         "a_sketch": 2 * rank + 8,
-        "growth_sketch": f"{RANDOMIZED_MAX_SKETCH_SHARE:g} of the smaller side",
+        "growth_sketch": GROWTH_FIRST_SKETCH,
         "a_gflop": round(a_flops / 1e9, 1),
         "growth_gflop": round(growth_flops / 1e9, 1),
         "a_limit_s": round(a_flops / 1e9 / gflops, 2),

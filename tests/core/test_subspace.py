@@ -159,12 +159,14 @@ def _float64_reference(gradient, basis, threshold):
     return int(torch.nonzero(captured / total >= threshold)[0, 0]), u
 
 
-@pytest.mark.parametrize("kind", ["low_rank", "flat"])
+@pytest.mark.parametrize("kind", ["low_rank", "mid_rank", "flat"])
 def test_large_layers_grow_by_the_exact_rule(kind, monkeypatch):
     """At or above RANDOMIZED_MIN_SIDE the growth takes a randomized SVD and keeps its m only when the Ky Fan bracket
-    proves it exact; a flat spectrum leaves the bracket open and falls back to the float64 Gram spectrum. Either way
+    proves it exact: the first, small sketch for the few directions of an accumulated gradient, a larger one when m
+    lies beyond it; a flat spectrum leaves the bracket open and falls back to the float64 Gram spectrum. Either way
     m and the directions are the float64 reference's."""
-    from lerobot_orthoskill.subspace import RANDOMIZED_MIN_SIDE, randomized_svd
+    import lerobot_orthoskill.subspace as subspace
+    from lerobot_orthoskill.subspace import GROWTH_FIRST_SKETCH, RANDOMIZED_MIN_SIDE, randomized_svd
 
     g = torch.Generator().manual_seed(3)
     d_in, d_out = RANDOMIZED_MIN_SIDE + 88, 2 * RANDOMIZED_MIN_SIDE
@@ -174,23 +176,39 @@ def test_large_layers_grow_by_the_exact_rule(kind, monkeypatch):
             @ torch.diag(torch.logspace(1, -2, 40))
             @ torch.randn(40, d_out, generator=g)
         )
+    elif kind == "mid_rank":  # more directions than the first sketch holds, fewer than a quarter of the side
+        gradient = (
+            torch.randn(d_in, 110, generator=g)
+            @ torch.diag(torch.logspace(0, -0.5, 110))
+            @ torch.randn(110, d_out, generator=g)
+        )
     else:  # every direction alike: no sketch of a quarter of the side can hold 99 % of it
         gradient = torch.randn(d_in, d_out, generator=g)
     basis = torch.linalg.qr(torch.randn(d_in, 32, generator=g)).Q
-    if kind == "low_rank":  # the bracket settles m: the full spectrum is never taken
-        import lerobot_orthoskill.subspace as subspace
-
+    sketches = []
+    original = subspace.randomized_svd
+    monkeypatch.setattr(subspace, "randomized_svd", lambda m, q, **k: sketches.append(q) or original(m, q, **k))
+    if kind != "flat":  # the bracket settles m: the full spectrum is never taken
         monkeypatch.setattr(subspace, "exact_svd", lambda *a, **k: pytest.fail("fell back to the full spectrum"))
     for threshold in (0.99, 0.9999):
+        sketches.clear()
         m, u, captured, _ = energy_rank(gradient, basis, threshold)
+        if kind == "low_rank":
+            assert sketches == [GROWTH_FIRST_SKETCH]
+        elif kind == "mid_rank":
+            assert m > GROWTH_FIRST_SKETCH and sketches == [GROWTH_FIRST_SKETCH, d_in // 4]
         expected, reference = _float64_reference(gradient, basis, threshold)
         assert m == expected and captured[m] >= threshold - 1e-6 and (m == 0 or captured[m - 1] < threshold)
         assert torch.linalg.svdvals(reference[:, :m].float().T @ u[:, :m]).min() > 0.9999
-    _, _, outside = randomized_svd(gradient, 64)
+    energy = float(gradient.double().square().sum())
+    assert randomized_svd(gradient, 64)[2] is None  # no energy given: nothing to bracket, no pass over it
+    _, _, outside = randomized_svd(gradient, 64, energy=energy)
     if kind == "low_rank":
-        assert outside < 1e-6 * float(gradient.double().square().sum())  # the sketch holds the whole range
+        assert outside < 1e-6 * energy  # the sketch holds the whole range
+    elif kind == "mid_rank":
+        assert 1e-3 * energy < outside < 0.5 * energy  # most of it, not all: m lies beyond this sketch
     else:
-        assert outside > 0.5 * float(gradient.double().square().sum())
+        assert outside > 0.5 * energy
 
 
 def test_exact_svd_of_large_matrices_matches_lapack():

@@ -279,13 +279,15 @@ def test_every_file_of_a_save_carries_its_save_id(saves):
 
 
 @pytest.mark.parametrize("extra", [0, 1, 4097])
-def test_file_digest_reads_in_chunks_to_the_digest_of_the_whole(tmp_path, extra, monkeypatch):
-    """The digest read chunk by chunk (so a model's pages are not all resident at once) is the one-shot digest of
-    the bytes, across chunk boundaries and for an empty file."""
+def test_file_digest_in_windows_is_the_digest_of_the_whole(tmp_path, extra, monkeypatch):
+    """The digest read through one memory-map window after another (so a model's pages are not all resident at
+    once) is the one-shot digest of the bytes, across window boundaries and for an empty file."""
+    import mmap
+
     import lerobot_orthoskill.files as files
 
-    monkeypatch.setattr(files, "DIGEST_CHUNK_BYTES", 4096)
-    for size in (0, 3 * 4096 + extra):
+    monkeypatch.setattr(files, "DIGEST_WINDOW_BYTES", mmap.ALLOCATIONGRANULARITY)
+    for size in (0, 3 * mmap.ALLOCATIONGRANULARITY + extra):
         data = os.urandom(size)
         path = tmp_path / f"{size}.bin"
         path.write_bytes(data)
