@@ -289,7 +289,7 @@ def _energy_rank_large(gradient: Tensor, residual: Tensor, threshold: float) -> 
             # exact captured[j] lies in [captured[j], captured[j] + outside / total]: one m fits both ends
             if m == 0 or float(captured[m - 1]) + outside / float(total) < threshold:
                 return m, u, captured.to(torch.float32), float(captured[0])
-            break  # m lies inside this sketch but the bracket leaves two: a larger sketch rarely tells them apart
+            break  # the bracket is open inside this sketch: the full spectrum decides
     u, s = exact_svd(residual)
     captured = cumulative(s)
     reached = torch.nonzero(captured >= threshold)
