@@ -5,7 +5,7 @@ X-VLA-0.9B's, random init, built offline).
 
     python -m orthoskill_bench.perf.inference_overhead --out benchmarks/results/inference_overhead.json
     python -m orthoskill_bench.perf.inference_overhead --sizes smolvla_real xvla_0.9b --batch-sizes 1 \
-        --skills 0 4 16 --reps 30 --warmup 1 --out benchmarks/results/inference_overhead_real_size.json
+        --skills 0 4 16 --reps 12 --warmup 1 --out benchmarks/results/inference_overhead_real_size.json
 
 The wrapped model is the base with the plugin's default decoder (``--policy.routing=affine`` on frozen features,
 ``routing_rank=16``) holding K experts, K routing bases and K feature statistics (random, as after K skills). Merged
@@ -49,7 +49,7 @@ ROUTING_RANK = 16
 BLOCKS = 3
 
 
-#: Real-size bases, random init, built offline: name → what builds them.
+#: Real-size bases, random init, built offline (:func:`build`): SmolVLA at smolvla_base's shapes, X-VLA at 0.9 B's.
 REAL_SIZES = ("smolvla_real", "xvla_0.9b")
 
 
