@@ -119,6 +119,20 @@ def test_an_expert_folded_into_x_vlas_domain_aware_decoder_equals_the_two_terms(
     assert decoder._folded is not None  # served by the DomainAwareLinear fold, not the two-term fallback
 
 
+def bind_random_experts(decoder, skills, rank=2, seed=0):
+    """``decoder`` with ``skills`` experts bound to random routing bases and affine statistics, as after that many
+    skills; returns it."""
+    generator = torch.Generator().manual_seed(seed)
+    for _ in range(skills):
+        index = decoder.add_expert()
+        decoder.set_routing_basis(
+            index, torch.linalg.qr(torch.randn(decoder.in_features, rank, generator=generator))[0]
+        )
+        directions = torch.linalg.qr(torch.randn(decoder.routing_dim, rank, generator=generator))[0]
+        decoder.set_routing_stats(index, torch.randn(decoder.routing_dim, generator=generator), directions)
+    return decoder
+
+
 def test_a_vlm_too_narrow_to_adapt_routes_on_its_output_once_per_chunk(tmp_path):
     from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla
 
@@ -128,13 +142,7 @@ def test_a_vlm_too_narrow_to_adapt_routes_on_its_output_once_per_chunk(tmp_path)
         policy, role_map, min_dims, rank=4, n_basis=2, routing_features="probe", routing_rank=2
     )
     assert adapter.layers[0].role is Role.ACTION_HEAD and adapter.routing_probe == "model.transformer.vlm_proj"
-    decoder = adapter.decoder
-    generator = torch.Generator().manual_seed(0)
-    for _ in range(2):
-        index = decoder.add_expert()
-        decoder.set_routing_basis(index, torch.linalg.qr(torch.randn(decoder.in_features, 2, generator=generator))[0])
-        directions = torch.linalg.qr(torch.randn(decoder.routing_dim, 2, generator=generator))[0]
-        decoder.set_routing_stats(index, torch.randn(decoder.routing_dim, generator=generator), directions)
+    decoder = bind_random_experts(adapter.decoder, 2)
     decisions = []
     handle = decoder.register_forward_hook(lambda module, args, out: decisions.append(id(module.last_decision)))
     batch = {k: v for k, v in xvla_batch(policy, batch_size=2).items() if k != "action"}
@@ -156,13 +164,7 @@ def test_a_vision_tower_wide_enough_to_adapt_leaves_the_router_on_the_text_encod
     adapter = OrthoSkillAdapter.from_role_map(policy, role_map, min_dims, rank=4, n_basis=2, routing_rank=2)
     assert adapter.layers[0].name.startswith("model.vlm.vision_tower.")
     assert adapter.routing_probe == "model.vlm.language_model.encoder.layers.0.self_attn.k_proj"
-    decoder = adapter.decoder
-    generator = torch.Generator().manual_seed(0)
-    for _ in range(2):
-        index = decoder.add_expert()
-        decoder.set_routing_basis(index, torch.linalg.qr(torch.randn(decoder.in_features, 2, generator=generator))[0])
-        directions = torch.linalg.qr(torch.randn(decoder.routing_dim, 2, generator=generator))[0]
-        decoder.set_routing_stats(index, torch.randn(decoder.routing_dim, generator=generator), directions)
+    decoder = bind_random_experts(adapter.decoder, 2)
     batch = {k: v for k, v in xvla_batch(policy, batch_size=3).items() if k != "action"}
     with torch.no_grad(), decoder.record_routing() as log:
         actions = policy.predict_action_chunk(batch)
