@@ -11,6 +11,7 @@ that the energy criterion (Eq. 2) needs, and the bases are reused for the whole 
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import warnings
@@ -61,6 +62,36 @@ def squared_norm(matrix: Tensor) -> Tensor:
     return (matrix * matrix).sum(dim=0).to(torch.float64).sum()
 
 
+def orthonormal_rows(rows: Tensor, passes: int = 2) -> tuple[Tensor, Tensor]:
+    """``(Q, R)`` with ``rows = Rᵀ Q``: float32 rows spanning those of ``rows`` (q × d, q ≤ d), orthonormal to
+    round-off with the default two passes, and the q × q upper-triangular ``R`` (float64) of the QR of ``rowsᵀ``.
+
+    Cholesky QR, GEMM-shaped where Householder QR works column by column (3–5× faster on a 136 × 2048 sketch). The
+    first pass factors the float64 Gram matrix and leaves an orthonormality error of about 1e-16·cond(rows)²: enough
+    to keep a power iteration's sketch well conditioned (``passes=1``). The second pass (CholeskyQR2, Fukaya et al.
+    2014) removes it; its rows are orthonormal to a few percent, so float32 serves. Rows that are dependent to
+    float64 precision (a gradient of lower rank than the sketch) fail a factorization and take Householder QR."""
+    wide = rows.to(torch.float64)
+    factor, failed = torch.linalg.cholesky_ex(wide @ wide.T)  # lower: Gram = L Lᵀ, so rows = L Q
+    if not failed:
+        q = torch.linalg.solve_triangular(factor, wide, upper=False).to(torch.float32)
+        if passes == 1:
+            return q, factor.T
+        second, failed = torch.linalg.cholesky_ex(q @ q.T)
+        if not failed:
+            return torch.linalg.solve_triangular(second, q, upper=False), second.T.to(torch.float64) @ factor.T
+    householder_q, householder_r = torch.linalg.qr(rows.T)
+    return householder_q.T, householder_r.to(torch.float64)
+
+
+@functools.lru_cache(maxsize=8)
+def _gaussian_sketch(length: int, sketch: int, seed: int, device: torch.device) -> Tensor:
+    """The seeded ``length × sketch`` Gaussian that starts a randomized SVD. Every layer of a shape draws the same
+    one, so it is drawn once (1 ms a layer at real size); callers only read it."""
+    generator = torch.Generator(device=device).manual_seed(seed)
+    return torch.randn(length, sketch, generator=generator, device=device, dtype=torch.float32)
+
+
 def randomized_svd(
     matrix: Tensor,
     sketch: int,
@@ -75,47 +106,54 @@ def randomized_svd(
     (the matrix's ``‖·‖²_F``, which the caller has summed); ``None`` when no ``energy`` is given.
 
     Subspace iteration on the Gram matrix of the smaller side (``M Mᵀ`` for a wide matrix, ``Mᵀ M`` for a tall
-    one): only that side's sketch is orthonormalized, one QR per pass (``torch.svd_lowrank`` takes one on each
-    side), and a tall matrix's ``U`` takes one QR of ``M V`` at the end. The small ``sketch × sketch``
-    decomposition runs in float64, so its smallest values keep their precision. Matrix products do the work: the
-    flop count is ``2·(2·power_iterations + 2)·d·n·sketch``.
+    one): only that side's sketch is orthonormalized, once a pass (:func:`orthonormal_rows`), and a tall matrix's
+    ``U`` takes one more of ``M V`` at the end. The sketches are kept as rows (sketch × d, sketch × n), so every
+    product is a short-wide matrix times the big one, which BLAS runs 1.2–1.6× faster than the big one times a
+    tall-thin matrix when the big one is a transposed view (as a torch weight gradient in the paper's layout is).
+    The small ``sketch × sketch`` decomposition runs in float64, so its smallest values keep their precision. Matrix
+    products do the work: the flop count is ``2·(2·power_iterations + 2)·d·n·sketch``.
 
     ``basis`` (d × m, orthonormal): decompose ``(I − basis basisᵀ) matrix`` without forming it, the projection
     applied to the thin sketches instead (``4·m·d·sketch`` flops a pass, against ``4·m·d·n`` once for the projected
     matrix); ``energy`` is then the projected matrix's."""
-    generator = torch.Generator(device=matrix.device).manual_seed(seed)
     matrix = matrix.to(torch.float32)
     if basis is not None and basis.shape[1] == 0:
         basis = None
     if basis is not None:
         basis = basis.to(device=matrix.device, dtype=torch.float32)
 
-    def off_basis(columns: Tensor) -> Tensor:  # (I − M Mᵀ) on the d side
-        return columns if basis is None else columns - basis @ (basis.T @ columns)
+    def off_basis(rows: Tensor) -> Tensor:  # (I − M Mᵀ) on the d side, applied to sketch rows
+        return rows if basis is None else rows - (rows @ basis) @ basis.T
 
-    def gaussian(rows: int) -> Tensor:
-        return torch.randn(rows, sketch, generator=generator, device=matrix.device, dtype=torch.float32)
+    def gaussian(length: int) -> Tensor:  # the draws of a (length × sketch) Gaussian, as rows
+        return _gaussian_sketch(length, sketch, seed, matrix.device).T
 
     d, n = matrix.shape
-    if d <= n:  # iterate on the d side: q spans the top left singular subspace
-        q = torch.linalg.qr(off_basis(matrix @ gaussian(n))).Q
-        for _ in range(power_iterations):
-            q = torch.linalg.qr(off_basis(matrix @ (matrix.T @ q))).Q
+    transposed = matrix.T
+    # a pass's sketch only has to stay well conditioned; the last one's rows must be orthonormal for Rayleigh-Ritz
+    def passes(iteration: int) -> int:
+        return 2 if iteration == power_iterations else 1
+
+    if d <= n:  # iterate on the d side: the rows of q span the top left singular subspace
+        q = orthonormal_rows(off_basis(gaussian(n) @ transposed), passes(0))[0]
+        for iteration in range(1, power_iterations + 1):
+            q = orthonormal_rows(off_basis((q @ matrix) @ transposed), passes(iteration))[0]
         q = off_basis(q)  # in the projection's range to round-off already; kept there exactly enough
-        projected = (q.T @ matrix).to(torch.float64)  # sketch × n
+        projected = (q @ matrix).to(torch.float64)  # sketch × n
         eigenvalues, eigenvectors = torch.linalg.eigh(projected @ projected.T)  # ascending
         eigenvalues, eigenvectors = eigenvalues.flip(0).clamp_min(0.0), eigenvectors.flip(1)
-        u, sigma = q @ eigenvectors.to(torch.float32), eigenvalues.sqrt()
-    else:  # tall: iterate on the n side (v spans the top right singular subspace), then U from M v = Q R
-        v = torch.linalg.qr(matrix.T @ off_basis(gaussian(d))).Q
-        for _ in range(power_iterations):
-            v = torch.linalg.qr(matrix.T @ off_basis(matrix @ v)).Q
-        projected = off_basis(matrix @ v)  # d × sketch
-        q, r = torch.linalg.qr(projected)
-        left, sigma, _ = torch.linalg.svd(r.to(torch.float64))
-        u = q @ left.to(torch.float32)
+        u, sigma = (eigenvectors.T.to(torch.float32) @ q).T, eigenvalues.sqrt()
+    else:  # tall: iterate on the n side (the rows of v span the top right singular subspace), then U from M v = Q R
+        v = orthonormal_rows(off_basis(gaussian(d)) @ matrix, passes(0))[0]
+        for iteration in range(1, power_iterations + 1):
+            v = orthonormal_rows(off_basis(v @ transposed) @ matrix, passes(iteration))[0]
+        projected = off_basis(v @ transposed)  # sketch × d: (M v)ᵀ
+        q, r = orthonormal_rows(projected)  # M v = qᵀ r, so its left singular vectors are qᵀ times r's
+        eigenvalues, left = torch.linalg.eigh(r @ r.T)  # r's left singular vectors, σ² ascending
+        sigma, left = eigenvalues.flip(0).clamp_min(0.0).sqrt(), left.flip(1)
+        u = (left.T.to(torch.float32) @ q).T
     outside = None if energy is None else float((energy - projected.to(torch.float64).square().sum()).clamp_min(0.0))
-    return u, sigma.to(torch.float32), outside
+    return u.contiguous(), sigma.to(torch.float32), outside
 
 
 def exact_svd(matrix: Tensor, columns: int | None = None) -> tuple[Tensor, Tensor]:
@@ -272,8 +310,9 @@ def _energy_rank_large(gradient: Tensor, residual: Tensor, threshold: float) -> 
     bracket first, the float64 Gram spectrum when the bracket does not settle ``m``."""
     residual_energy = squared_norm(residual)
     total = residual_energy if residual is gradient else squared_norm(gradient)
-    if total <= 0:
-        return 0, exact_svd(residual)[0], torch.zeros(1, dtype=torch.float32, device=gradient.device), 1.0
+    if total <= 0:  # a layer the skill's loss never reached: nothing to add, and no spectrum to take
+        no_directions = torch.zeros(gradient.shape[0], 0, dtype=torch.float32, device=gradient.device)
+        return 0, no_directions, torch.zeros(1, dtype=torch.float32, device=gradient.device), 1.0
     in_basis = (total - residual_energy).clamp_min(0.0)
 
     def cumulative(s: Tensor) -> Tensor:

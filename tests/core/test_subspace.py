@@ -222,3 +222,43 @@ def test_exact_svd_of_large_matrices_matches_lapack():
         torch.testing.assert_close(s.double(), s_ref, rtol=1e-5, atol=1e-6 * float(s_ref[0]))
         assert u.shape == (shape[0], 10)
         assert torch.linalg.svdvals(u_ref[:, :10].float().T @ u).min() > 0.9999
+
+
+@pytest.mark.parametrize("kind", ["well_conditioned", "decaying", "dependent", "zero"])
+def test_orthonormal_rows_factor_the_sketch(kind):
+    """The randomized SVD's orthonormalization: rows = Rᵀ Q with orthonormal rows Q and upper-triangular R, for a
+    sketch of a fast-decaying spectrum (cond 1e6, the Cholesky path) and for dependent or zero rows (a gradient of
+    lower rank than the sketch: Cholesky fails, Householder QR takes over). One pass keeps the span."""
+    from lerobot_orthoskill.subspace import orthonormal_rows
+
+    g = torch.Generator().manual_seed(5)
+    q, d = 40, 700
+    rows = torch.randn(q, d, generator=g)
+    if kind == "decaying":
+        rows = torch.diag(torch.logspace(0, -6, q)) @ torch.linalg.qr(rows.T).Q.T
+    elif kind == "dependent":
+        rows[q // 2 :] = rows[: q - q // 2] * 3.0
+    elif kind == "zero":
+        rows.zero_()
+    orthonormal, r = orthonormal_rows(rows)
+    assert orthonormal.dtype == torch.float32 and r.dtype == torch.float64
+    assert (orthonormal @ orthonormal.T - torch.eye(q)).abs().max() < 1e-5
+    assert torch.equal(r, r.triu())
+    scale = max(float(rows.abs().max()), 1.0)
+    assert (r.T.float() @ orthonormal - rows).abs().max() < 1e-5 * scale
+    if kind in ("well_conditioned", "decaying"):
+        once, _ = orthonormal_rows(rows, passes=1)
+        span = torch.linalg.qr(rows.double().T).Q
+        assert (once.double().T - span @ (span.T @ once.double().T)).abs().max() < 1e-5  # same row span
+
+
+def test_a_layer_without_gradient_grows_nothing_and_takes_no_spectrum(monkeypatch):
+    """A large layer the skill's loss never reached (all-zero G, as SmolVLA's unused last VLM layers are) adds no
+    direction, and the growth does not decompose the zero matrix."""
+    import lerobot_orthoskill.subspace as subspace
+
+    monkeypatch.setattr(subspace, "exact_svd", lambda *a, **k: pytest.fail("took the spectrum of a zero gradient"))
+    monkeypatch.setattr(subspace, "randomized_svd", lambda *a, **k: pytest.fail("sketched a zero gradient"))
+    space = SkillSubspace(subspace.RANDOMIZED_MIN_SIDE)
+    report = space.grow(torch.zeros(subspace.RANDOMIZED_MIN_SIDE, 600), 0.99)
+    assert report.added == 0 and space.rank == 0 and space.skill_dims == [0]
