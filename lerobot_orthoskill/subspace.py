@@ -69,7 +69,7 @@ def orthonormal_rows(rows: Tensor, passes: int = 2) -> tuple[Tensor, Tensor]:
     Cholesky QR, GEMM-shaped where Householder QR works column by column (3–5× faster on a 136 × 2048 sketch). The
     first pass factors the float64 Gram matrix and leaves an orthonormality error of about 1e-16·cond(rows)²: enough
     to keep a power iteration's sketch well conditioned (``passes=1``). The second pass (CholeskyQR2, Fukaya et al.
-    2014) removes it; its rows are orthonormal to a few percent, so float32 serves. Rows that are dependent to
+    2014) removes it; the Gram matrix it factors is near the identity, so float32 serves. Rows that are dependent to
     float64 precision (a gradient of lower rank than the sketch) fail a factorization and take Householder QR."""
     wide = rows.to(torch.float64)
     factor, failed = torch.linalg.cholesky_ex(wide @ wide.T)  # lower: Gram = L Lᵀ, so rows = L Q
@@ -130,6 +130,7 @@ def randomized_svd(
 
     d, n = matrix.shape
     transposed = matrix.T
+
     # a pass's sketch only has to stay well conditioned; the last one's rows must be orthonormal for Rayleigh-Ritz
     def passes(iteration: int) -> int:
         return 2 if iteration == power_iterations else 1

@@ -59,6 +59,7 @@ def _train(*args: str) -> list[str]:
 
 
 def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, rank: int) -> dict:
+    import torch
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
     from lerobot_orthoskill_envs.record import record_dataset
@@ -69,6 +70,7 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
     for skill, root in data.items():
         record_dataset(root, f"orthoskill/{skill}", [skill], episodes_per_task=2, image_size=64, progress=False)
     inputs, outputs = env_features(64)
+    torch.manual_seed(0)  # the same random base every run: its gradients set the grown dims the JSON reports
     policy = build_real_size_smolvla(workdir, inputs, outputs)
     base = workdir / "base"
     policy.save_pretrained(base)
@@ -76,7 +78,8 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
         pipeline.save_pretrained(base)
     parameters = sum(p.numel() for p in policy.parameters())
     del policy
-    gemm_before = gemm_gflops()
+    # the GEMM rate drifts by tens of percent between minutes on this machine: sampled before and after each run
+    rates = [gemm_gflops()]
 
     def common(skill: str, out: str) -> list[str]:
         return [
@@ -106,6 +109,7 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
         ),
         workdir / "orthoskill_1.log",
     )
+    rates.append(gemm_gflops())
     stage1 = workdir / "orthoskill_1" / "checkpoints" / "last" / "pretrained_model"
     state1 = json.loads((stage1 / "orthoskill_state.json").read_text())
     layers = state1["fingerprint"]["layers"]
@@ -122,10 +126,12 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
         ),
         workdir / "peft_lora.log",
     )
+    rates.append(gemm_gflops())
     runs["orthoskill_stage2"] = run_measured(
         _train(f"--policy.path={stage1}", f"--policy.skill={SECOND}", *common(SECOND, "orthoskill_2")),
         workdir / "orthoskill_2.log",
     )
+    rates.append(gemm_gflops())
     stage2 = workdir / "orthoskill_2" / "checkpoints" / "last" / "pretrained_model"
     state2 = json.loads((stage2 / "orthoskill_state.json").read_text())
     peft_ckpt = workdir / "peft_lora" / "checkpoints" / "last" / "pretrained_model"
@@ -136,10 +142,8 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
     base_bytes = (base / "model.safetensors").stat().st_size
     stage1_timing = state2["skills"][0]["metadata"]["timing_s"]
     stage2_timing = {k: v for k, v in state2["stage"]["record"]["metadata"]["timing_s"].items() if k.startswith("pre_")}
-    # the rate drifts between minutes on this machine: the fastest of before and after the runs (the strictest limit)
-    rates = [gemm_before, gemm_gflops()]
-    limits = svd_flop_limits(layers, rank, max(rates))
-    limits["gemm_gflops_before_and_after_runs"] = [round(rate, 1) for rate in rates]
+    limits = svd_flop_limits(layers, rank, max(rates))  # the fastest sample: the strictest limit
+    limits["gemm_gflops_before_and_after_each_run"] = [round(rate, 1) for rate in rates]
     limits["measured_over_limit"] = {
         "stage1_pre_svd": round(stage1_timing["pre_svd"] / limits["a_limit_s"], 2),
         "stage1_post_svd": round(stage1_timing["post_svd"] / limits["growth_limit_s"], 2),
