@@ -39,6 +39,7 @@ from .subspace import (
     all_finite,
     energy_share,
     input_space_gradient,
+    squared_norm,
     subspace_occupancy_ratio,
 )
 from .surgery import get_submodule, replace_submodule
@@ -271,7 +272,7 @@ class OrthoSkillAdapter:
                     energy_share(input_space_gradient(gradients[s.name]), lora_inits[s.name]),
                 )
                 for s in specs
-                if gradients[s.name].square().sum() > 0  # layers the loss never reaches say nothing
+                if squared_norm(gradients[s.name]) > 0  # layers the loss never reaches say nothing
             ]
             if shares:
                 by_role[role.value] = {

@@ -57,9 +57,11 @@ def all_finite(tensor: Tensor) -> bool:
 def squared_norm(matrix: Tensor) -> Tensor:
     """``‖matrix‖²_F`` as a float64 scalar tensor, without a float64 copy of the matrix."""
     matrix = matrix.to(torch.float32)
-    # float32 sums along one side (torch's cascade summation: ~1e-9 relative here), then float64: 3× faster than
-    # summing a float64 copy
-    return (matrix * matrix).sum(dim=0).to(torch.float64).sum()
+    # float32 column (or row) norms along the side contiguous in memory, one pass without a temporary, then their
+    # squares summed in float64: ~4e-8 relative on the real-size gradients, 3-20x faster than squaring then summing
+    # (which wrote a copy, and along the strided side of a transposed gradient took 27 ms for 12288 x 960)
+    along = 0 if matrix.stride(0) <= matrix.stride(1) else 1
+    return torch.linalg.vector_norm(matrix, dim=along).to(torch.float64).square().sum()
 
 
 def orthonormal_rows(rows: Tensor, passes: int = 2) -> tuple[Tensor, Tensor]:
@@ -204,11 +206,11 @@ def energy_share(matrix: Tensor, basis: Tensor) -> float:
     """``‖Mᵀ X‖² / ‖X‖²``: the share of ``matrix``'s energy (d_in × n) inside ``span(basis)`` (orthonormal
     columns); 0 for an empty basis or a zero matrix."""
     matrix = matrix.to(torch.float32)
-    total = matrix.square().sum()
+    total = squared_norm(matrix)
     if basis.shape[1] == 0 or total <= 0:
         return 0.0
     basis = basis.to(device=matrix.device, dtype=torch.float32)
-    return float((basis.T @ matrix).square().sum() / total)
+    return float(squared_norm(basis.T @ matrix) / total)
 
 
 def orthonormalize_against(columns: Tensor, basis: Tensor, min_norm: float = _NEW_DIRECTION_MIN_NORM) -> Tensor:
@@ -288,9 +290,7 @@ def energy_rank(gradient: Tensor, basis: Tensor, threshold: float) -> tuple[int,
     if not all_finite(gradient):
         raise ValueError("accumulated gradient has non-finite entries; check the loss and the data (NaN/inf)")
     if min(gradient.shape) >= RANDOMIZED_MIN_SIDE:
-        # read-only from here: an empty basis leaves the gradient as it is, without project_off's copy
-        residual = gradient if basis.shape[1] == 0 else project_off(gradient, basis)
-        return _energy_rank_large(gradient, residual, threshold)
+        return _energy_rank_large(gradient, basis, threshold)
     # small layers: float32 throughout, as every basis of the tests and the CPU benchmark was grown
     residual = project_off(gradient, basis)
     total = gradient.square().sum()
@@ -306,22 +306,28 @@ def energy_rank(gradient: Tensor, basis: Tensor, threshold: float) -> tuple[int,
     return m, u, captured, float(captured[0])
 
 
-def _energy_rank_large(gradient: Tensor, residual: Tensor, threshold: float) -> tuple[int, Tensor, Tensor, float]:
+def _energy_rank_large(gradient: Tensor, basis: Tensor, threshold: float) -> tuple[int, Tensor, Tensor, float]:
     """:func:`energy_rank` at or above :data:`RANDOMIZED_MIN_SIDE`: energies summed in float64, the randomized
-    bracket first, the float64 Gram spectrum when the bracket does not settle ``m``."""
-    residual_energy = squared_norm(residual)
-    total = residual_energy if residual is gradient else squared_norm(gradient)
+    bracket first, the float64 Gram spectrum when the bracket does not settle ``m``. The projection off ``basis``
+    is applied to the sketches (:func:`randomized_svd`), and ``Ĝ`` is formed only for the full spectrum: a copy of
+    the layer's size and two passes over it that a later skill's growth otherwise paid on every layer."""
+    total = squared_norm(gradient)
     if total <= 0:  # a layer the skill's loss never reached: nothing to add, and no spectrum to take
         no_directions = torch.zeros(gradient.shape[0], 0, dtype=torch.float32, device=gradient.device)
         return 0, no_directions, torch.zeros(1, dtype=torch.float32, device=gradient.device), 1.0
-    in_basis = (total - residual_energy).clamp_min(0.0)
+    if basis.shape[1] == 0:
+        in_basis, basis = torch.zeros((), dtype=torch.float64, device=gradient.device), None
+    else:
+        basis = basis.to(device=gradient.device, dtype=torch.float32)
+        in_basis = squared_norm(basis.T @ gradient).clamp_max(total)  # ‖Proj_M G‖² = ‖Mᵀ G‖², M orthonormal
+    residual_energy = total - in_basis  # ‖Ĝ‖²
 
     def cumulative(s: Tensor) -> Tensor:
         return torch.cat([in_basis.reshape(1), in_basis + torch.cumsum(s.to(torch.float64).square(), 0)]) / total
 
-    largest = int(RANDOMIZED_MAX_SKETCH_SHARE * min(residual.shape))
+    largest = int(RANDOMIZED_MAX_SKETCH_SHARE * min(gradient.shape))
     for sketch in sorted({min(GROWTH_FIRST_SKETCH, largest), largest}):
-        u, s, outside = randomized_svd(residual, sketch, energy=residual_energy)
+        u, s, outside = randomized_svd(gradient, sketch, energy=residual_energy, basis=basis)
         captured = cumulative(s)
         reached = torch.nonzero(captured >= threshold)
         if reached.numel():
@@ -330,7 +336,7 @@ def _energy_rank_large(gradient: Tensor, residual: Tensor, threshold: float) -> 
             if m == 0 or float(captured[m - 1]) + outside / float(total) < threshold:
                 return m, u, captured.to(torch.float32), float(captured[0])
             break  # the bracket is open inside this sketch: the full spectrum decides
-    u, s = exact_svd(residual)
+    u, s = exact_svd(gradient if basis is None else project_off(gradient, basis))
     captured = cumulative(s)
     reached = torch.nonzero(captured >= threshold)
     m = int(reached[0, 0]) if reached.numel() else s.numel()

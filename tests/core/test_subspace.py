@@ -188,8 +188,9 @@ def test_large_layers_grow_by_the_exact_rule(kind, monkeypatch):
     sketches = []
     original = subspace.randomized_svd
     monkeypatch.setattr(subspace, "randomized_svd", lambda m, q, **k: sketches.append(q) or original(m, q, **k))
-    if kind != "flat":  # the bracket settles m: the full spectrum is never taken
+    if kind != "flat":  # the bracket settles m: the full spectrum is never taken, nor the projected copy it needs
         monkeypatch.setattr(subspace, "exact_svd", lambda *a, **k: pytest.fail("fell back to the full spectrum"))
+        monkeypatch.setattr(subspace, "project_off", lambda *a, **k: pytest.fail("formed (I - MMᵀ)G"))
     for threshold in (0.99, 0.9999):
         sketches.clear()
         m, u, captured, _ = energy_rank(gradient, basis, threshold)
@@ -209,6 +210,20 @@ def test_large_layers_grow_by_the_exact_rule(kind, monkeypatch):
         assert 1e-3 * energy < outside < 0.5 * energy  # most of it, not all: m lies beyond this sketch
     else:
         assert outside > 0.5 * energy
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "transposed_view"])
+def test_squared_norm_matches_float64_in_either_layout(layout):
+    """The growth's energies: a paper-layout gradient is a transposed view of torch's weight gradient, and the
+    norm runs along whichever side is contiguous."""
+    from lerobot_orthoskill.subspace import squared_norm
+
+    g = torch.Generator().manual_seed(6)
+    weight_grad = torch.randn(700, 300, generator=g) * torch.logspace(0, -4, 300)
+    matrix = weight_grad.T.contiguous() if layout == "contiguous" else weight_grad.T
+    reference = weight_grad.double().square().sum()
+    assert squared_norm(matrix).dtype == torch.float64
+    assert abs(float(squared_norm(matrix) / reference) - 1) < 1e-6
 
 
 def test_exact_svd_of_large_matrices_matches_lapack():
