@@ -235,7 +235,9 @@ def _print_info(summary: dict) -> None:
             print(
                 f"      bookkeeping {spent:.1f} s (gradient passes {timing.get('pre_gradient_pass', 0):.1f} + "
                 f"{timing.get('post_gradient_pass', 0):.1f} s, SVDs {timing.get('pre_svd', 0):.2f} + "
-                f"{timing.get('post_svd', 0):.2f} s) vs training loop {timing.get('training_loop', 0):.1f} s{share}"
+                f"{timing.get('post_svd', 0):.2f} s, adapters and headroom "
+                f"{timing.get('adapter_install', 0) + timing.get('gradient_headroom', 0):.2f} s) "
+                f"vs training loop {timing.get('training_loop', 0):.1f} s{share}"
             )
         if record.get("saturated_layers"):
             print(f"      saturated layers: {len(record['saturated_layers'])}")

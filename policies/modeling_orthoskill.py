@@ -373,13 +373,18 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         gradients = self._gradient_pass("pre", data, shard=True)
         passed = time.perf_counter()
         inits = distributed.run_on_main_and_broadcast(lambda: self.adapter.lora_inits(gradients))
+        decomposed = time.perf_counter()
         device = next(self.base.parameters()).device
         self.adapter.begin_skill(skill, lora_inits={k: v.to(device) for k, v in inits.items()})
         self.adapter.decoder.to(device)
         self._stage = StageProgress(skill, data, guard=DivergenceGuard.of(self.config, skill))
         self._stage.add_time("pre_gradient_pass", passed - started)
-        self._stage.add_time("pre_svd", time.perf_counter() - passed)
+        self._stage.add_time("pre_svd", decomposed - passed)
+        # the LoRA modules' surgery is no SVD: timed apart, so the SVDs' record is what their flop limit measures
+        installed = time.perf_counter()
+        self._stage.add_time("adapter_install", installed - decomposed)
         self._stage.headroom = self.adapter.gradient_headroom(gradients, inits)
+        self._stage.add_time("gradient_headroom", time.perf_counter() - installed)
         for role, share in self._stage.headroom.items():
             logger.info(
                 "skill %r, %s: %.0f%% of its gradient's energy lies in the old skills' subspaces, %.0f%% in the new A",

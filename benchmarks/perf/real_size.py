@@ -58,7 +58,9 @@ def _train(*args: str) -> list[str]:
     return [sys.executable, "-m", "lerobot.scripts.lerobot_train", *args]
 
 
-def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, rank: int) -> dict:
+def smolvla_runs(
+    workdir: Path, steps: int, batch_size: int, grad_batches: int, rank: int, svd_repeat_count: int = 3
+) -> dict:
     import torch
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
@@ -141,14 +143,17 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
         by_role[role] = by_role.get(role, 0) + 1
     base_bytes = (base / "model.safetensors").stat().st_size
     stage1_timing = state2["skills"][0]["metadata"]["timing_s"]
-    stage2_timing = {k: v for k, v in state2["stage"]["record"]["metadata"]["timing_s"].items() if k.startswith("pre_")}
+    stage2_timing = state2["stage"]["record"]["metadata"]["timing_s"]  # its start, and its save's consolidation
     limits = svd_flop_limits(layers, rank, max(rates))  # the fastest sample: the strictest limit
     limits["gemm_gflops_before_and_after_each_run"] = [round(rate, 1) for rate in rates]
     limits["measured_over_limit"] = {
         "stage1_pre_svd": round(stage1_timing["pre_svd"] / limits["a_limit_s"], 2),
         "stage1_post_svd": round(stage1_timing["post_svd"] / limits["growth_limit_s"], 2),
         "stage2_pre_svd": round(stage2_timing["pre_svd"] / limits["a_limit_s"], 2),
+        "stage2_post_svd": round(stage2_timing["post_svd"] / limits["growth_limit_s"], 2),
     }
+    repeated = svd_repeats(base, data, stage1, limits, svd_repeat_count)
+    limits["repeated_over_limit_median"] = {name: record["median_over_limit"] for name, record in repeated.items()}
     return {
         "base": "SmolVLA at lerobot/smolvla_base's shapes (SmolVLM2-500M config, 16 VLM layers), random init",
         "parameters": parameters,
@@ -166,8 +171,9 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
             runs["orthoskill_stage1"]["peak_rss_gib"] / runs["peft_lora"]["peak_rss_gib"], 3
         ),
         "stage1_timing_s": stage1_timing,
-        "stage2_start_timing_s": stage2_timing,
+        "stage2_timing_s": stage2_timing,
         "svd_flop_limit": limits,
+        "svd_repeats_in_process": repeated,
         "added_dims_by_role": state2["skills"][0]["added_dims_by_role"],
         "checkpoint_bytes": {
             "base_model_safetensors": base_bytes,
@@ -177,6 +183,95 @@ def smolvla_runs(workdir: Path, steps: int, batch_size: int, grad_batches: int, 
             "orthoskill_stage2_vs_base": round(_bytes(stage2) / base_bytes, 4),
         },
     }
+
+
+def svd_repeats(base: Path, data: dict[str, Path], stage1: Path, limits: dict, repeats: int) -> dict:
+    """The runs' SVDs again, on their own gradients, ``repeats`` times each, with the GEMM rate sampled right before
+    each repeat and that repeat's limit taken at it: a run's record is one sample at whatever rate the machine had
+    then, and the rate swings by 2x between minutes here.
+
+    In this process, the stages start as ``lerobot-train`` starts them (:func:`orthoskill_bench.common.start_stage`
+    with the runs' settings: stage 1 from the base, stage 2 from stage 1's checkpoint); their gradient passes'
+    ``G′`` and ``G_k`` are caught on the way into the adapter, then ``lora_inits`` (A) and ``consolidate`` (the
+    growth and the routing basis) run on them again. Each stage's ``G_k`` is taken at its start (``B = 0``, where
+    the run took it after its few steps): the same shapes and nearly the same spectrum."""
+    import gc
+    import statistics
+    from functools import partial
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_orthoskill.adapter import OrthoSkillAdapter
+    from orthoskill_bench.common import start_stage
+
+    caught: dict[str, tuple] = {}
+
+    def catching(method: str):
+        original = getattr(OrthoSkillAdapter, method)
+
+        def wrapper(adapter, gradients, *args, **kwargs):
+            caught[method] = (adapter, gradients)
+            return original(adapter, gradients, *args, **kwargs)
+
+        return original, wrapper
+
+    def timed(work, gflop: float) -> dict:
+        samples = []
+        for _ in range(repeats):
+            rate = gemm_gflops()
+            started = time.perf_counter()
+            work()
+            seconds = time.perf_counter() - started
+            samples.append({"gemm_gflops": round(rate, 1), "seconds": round(seconds, 3), "over_limit": 0.0})
+            samples[-1]["over_limit"] = round(seconds / (gflop / rate), 2)
+        return {
+            "samples": samples,
+            "median_seconds": round(statistics.median(s["seconds"] for s in samples), 3),
+            "median_over_limit": statistics.median(s["over_limit"] for s in samples),
+        }
+
+    originals = {method: catching(method) for method in ("lora_inits", "consolidate")}
+    for method, (_, wrapper) in originals.items():
+        setattr(OrthoSkillAdapter, method, wrapper)
+    try:
+        meta = {skill: LeRobotDatasetMetadata(f"orthoskill/{skill}", root=root) for skill, root in data.items()}
+        settings = json.loads((stage1 / "config.json").read_text())
+        policy = start_stage(
+            FIRST,
+            meta[FIRST],
+            base=base,
+            device="cpu",
+            lora_rank=settings["lora_rank"],
+            grad_max_batches=settings["grad_max_batches"],
+            grad_batch_size=settings["grad_batch_size"],
+        )
+        adapter, pre = caught["lora_inits"]
+        result = {"stage1_pre_svd": timed(partial(adapter.lora_inits, pre), limits["a_gflop"])}
+        policy.consolidation()
+        adapter, post = caught["consolidate"]
+        result["stage1_post_svd"] = timed(partial(adapter.consolidate, post), limits["growth_gflop"])
+        del policy, adapter, pre, post
+        caught.clear()
+        gc.collect()  # one real-size model and its gradients in memory at a time
+        policy = start_stage(SECOND, meta[SECOND], previous=stage1)
+        adapter, pre = caught["lora_inits"]
+        result["stage2_pre_svd"] = timed(partial(adapter.lora_inits, pre), limits["a_gflop"])
+        policy.consolidation()  # the growth against stage 1's bases: the projection every later skill pays
+        adapter, post = caught["consolidate"]
+        result["stage2_post_svd"] = timed(partial(adapter.consolidate, post), limits["growth_gflop"])
+    finally:
+        for method, (original, _) in originals.items():
+            setattr(OrthoSkillAdapter, method, original)
+    return result
+
+
+def _cpu_model() -> str:
+    """The CPU's name: the GEMM rate, and with it the flop limit, differ by host (AVX-512 or not)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or "unknown"
+    return next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown")
 
 
 def gemm_gflops(size: int = 2048, repeats: int = 5) -> float:
@@ -275,6 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--grad-batches", type=int, default=2)
     parser.add_argument("--rank", type=int, default=64)
+    parser.add_argument("--svd-repeats", type=int, default=3, help="in-process repeats of each stage's SVDs")
     parser.add_argument("--workdir", type=Path, default=None, help="keep the runs here (default: a temp dir)")
     parser.add_argument("--meta-only", action="store_true", help="only the meta-device counts (seconds, no training)")
     args = parser.parse_args(argv)
@@ -282,6 +378,7 @@ def main(argv: list[str] | None = None) -> int:
 
     result = {
         "machine": {
+            "cpu": _cpu_model(),
             "cpu_count": os.cpu_count(),
             "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(),
@@ -293,7 +390,9 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory(prefix="real_size_") as tmp:
             workdir = args.workdir or Path(tmp)
             workdir.mkdir(parents=True, exist_ok=True)
-            result["smolvla_cpu"] = smolvla_runs(workdir, args.steps, args.batch_size, args.grad_batches, args.rank)
+            result["smolvla_cpu"] = smolvla_runs(
+                workdir, args.steps, args.batch_size, args.grad_batches, args.rank, args.svd_repeats
+            )
     write_json(args.out, result)
     print(json.dumps(result, indent=2))
     return 0

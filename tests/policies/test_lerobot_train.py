@@ -174,9 +174,18 @@ def test_each_stage_leaves_a_consolidated_skill_checkpoint(runs):
     record = s2["skills"][0]
     assert record["metadata"]["dataset"]["repo_id"] == "orthoskill/flip" and record["metadata"]["steps"] == STAGE_STEPS
     assert record["added_dims_by_role"]["vlm"] > 0 and record["added_dims_by_role"]["action_head"] > 0
-    # the run's bookkeeping cost is on record: both gradient passes, the SVDs and the training loop it is set against
+    # the run's bookkeeping cost is on record: both gradient passes, the SVDs, the adapters' install, the headroom
+    # report and the training loop it is set against
     timing = record["metadata"]["timing_s"]
-    assert set(timing) == {"pre_gradient_pass", "pre_svd", "post_gradient_pass", "post_svd", "training_loop"}
+    assert set(timing) == {
+        "pre_gradient_pass",
+        "pre_svd",
+        "adapter_install",
+        "gradient_headroom",
+        "post_gradient_pass",
+        "post_svd",
+        "training_loop",
+    }
     assert all(v > 0 for v in timing.values()) and record["metadata"]["post_skill_passes"] >= 1
     assert 0 < record["sor_by_role"]["vlm"] < 1 and 0 < record["sor_by_role"]["action_head"] < 1
     for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "orthoskill_state.safetensors"):
