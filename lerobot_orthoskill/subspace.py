@@ -71,8 +71,10 @@ def orthonormal_rows(rows: Tensor, passes: int = 2) -> tuple[Tensor, Tensor]:
     Cholesky QR, GEMM-shaped where Householder QR works column by column (3–5× faster on a 136 × 2048 sketch). The
     first pass factors the float64 Gram matrix and leaves an orthonormality error of about 1e-16·cond(rows)²: enough
     to keep a power iteration's sketch well conditioned (``passes=1``). The second pass (CholeskyQR2, Fukaya et al.
-    2014) removes it; the Gram matrix it factors is near the identity, so float32 serves. Rows that are dependent to
-    float64 precision (a gradient of lower rank than the sketch) fail a factorization and take Householder QR."""
+    2014) removes it; the Gram matrix it factors is near the identity, so float32 serves. Rows too ill-conditioned
+    for the float64 Gram (a gradient of lower rank than the sketch, or a power iteration's steep spectrum: condition
+    1e10–1e11 on the real-size gradients, where about half the factorizations fail) take Householder QR; where the
+    first factorization succeeds that far out, the second pass still returns rows orthonormal to 2e-6 there."""
     wide = rows.to(torch.float64)
     factor, failed = torch.linalg.cholesky_ex(wide @ wide.T)  # lower: Gram = L Lᵀ, so rows = L Q
     if not failed:

@@ -15,6 +15,11 @@ What runs, each as its own ``lerobot-train`` process (peak RSS from ``wait4``, t
 
 The pass and SVD seconds are the runs' own records (``orthoskill_state.json``); checkpoint bytes are the files on
 disk against the base's ``model.safetensors``. Images are rendered at 64 px and resized by SmolVLA to its 512 px.
+
+Then the SVDs' flop limit (:func:`svd_flop_limits`, its arithmetic written into the JSON) and, because the
+machine's GEMM rate drifts between minutes, each stage's SVDs repeated in-process on the runs' own gradients
+(:func:`svd_repeats`, ``--svd-repeats`` times against the rate sampled right before each), with a torch.profiler
+breakdown of one more run by op.
 """
 
 from __future__ import annotations
@@ -228,6 +233,7 @@ def svd_repeats(base: Path, data: dict[str, Path], stage1: Path, limits: dict, r
             "samples": samples,
             "median_seconds": round(statistics.median(s["seconds"] for s in samples), 3),
             "median_over_limit": statistics.median(s["over_limit"] for s in samples),
+            "self_cpu_share_by_op": op_shares(work),
         }
 
     originals = {method: catching(method) for method in ("lora_inits", "consolidate")}
@@ -263,6 +269,19 @@ def svd_repeats(base: Path, data: dict[str, Path], stage1: Path, limits: dict, r
         for method, (original, _) in originals.items():
             setattr(OrthoSkillAdapter, method, original)
     return result
+
+
+def op_shares(work, top: int = 8) -> dict[str, float]:
+    """One more run of ``work`` under torch.profiler: the ``top`` ops' shares of its self CPU time (where the time
+    goes beyond the products the flop limit counts)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as profiled:
+        work()
+    events = profiled.key_averages()
+    total = sum(event.self_cpu_time_total for event in events) or 1.0
+    ranked = sorted(events, key=lambda event: event.self_cpu_time_total, reverse=True)[:top]
+    return {event.key: round(event.self_cpu_time_total / total, 3) for event in ranked}
 
 
 def _cpu_model() -> str:

@@ -267,6 +267,24 @@ def test_orthonormal_rows_factor_the_sketch(kind):
         assert (once.double().T - span @ (span.T @ once.double().T)).abs().max() < 1e-5  # same row span
 
 
+@pytest.mark.parametrize("decades", [8, 11, 14])
+def test_orthonormal_rows_stay_orthonormal_past_cholesky_qr_s_range(decades):
+    """A power iteration steepens the sketch (condition 1e10-1e11 on the real-size gradients), past where
+    CholeskyQR2's bound holds (1e8): whether the float64 factorization fails (Householder) or succeeds with a far
+    from orthonormal first pass, the rows that come back are orthonormal, which Rayleigh-Ritz and the growth's
+    energy bracket rely on."""
+    from lerobot_orthoskill.subspace import orthonormal_rows
+
+    g = torch.Generator().manual_seed(decades)
+    q, d = 40, 700
+    for _ in range(5):
+        frame = torch.linalg.qr(torch.randn(d, q, generator=g, dtype=torch.float64)).Q.T
+        mix = torch.linalg.qr(torch.randn(q, q, generator=g, dtype=torch.float64)).Q
+        rows = (mix @ torch.diag(torch.logspace(0, -decades, q, dtype=torch.float64)) @ frame).float()
+        rows_q, _ = orthonormal_rows(rows)
+        assert (rows_q.double() @ rows_q.double().T - torch.eye(q, dtype=torch.float64)).abs().max() < 1e-5
+
+
 def test_a_layer_without_gradient_grows_nothing_and_takes_no_spectrum(monkeypatch):
     """A large layer the skill's loss never reached (all-zero G, as SmolVLA's unused last VLM layers are) adds no
     direction, and the growth does not decompose the zero matrix."""
