@@ -266,14 +266,17 @@ class OrthoSkillAdapter:
         room to learn in: this is the plasticity the method trades for keeping old skills."""
         by_role: dict[str, dict[str, float]] = {}
         for role, specs in layers_by_role(self.layers).items():
-            shares = [
-                (
-                    energy_share(input_space_gradient(gradients[s.name]), self.subspaces[s.name].basis),
-                    energy_share(input_space_gradient(gradients[s.name]), lora_inits[s.name]),
-                )
-                for s in specs
-                if squared_norm(gradients[s.name]) > 0  # layers the loss never reaches say nothing
-            ]
+            shares = []
+            for spec in specs:
+                gradient = input_space_gradient(gradients[spec.name])
+                total = squared_norm(gradient)  # summed once for both shares
+                if total > 0:  # layers the loss never reaches say nothing
+                    shares.append(
+                        (
+                            energy_share(gradient, self.subspaces[spec.name].basis, total=total),
+                            energy_share(gradient, lora_inits[spec.name], total=total),
+                        )
+                    )
             if shares:
                 by_role[role.value] = {
                     "in_old_subspaces": sum(old for old, _ in shares) / len(shares),

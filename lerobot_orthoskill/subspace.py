@@ -204,11 +204,11 @@ def project_off(matrix: Tensor, basis: Tensor) -> Tensor:
     return matrix - basis @ (basis.T @ matrix)
 
 
-def energy_share(matrix: Tensor, basis: Tensor) -> float:
+def energy_share(matrix: Tensor, basis: Tensor, total: Tensor | None = None) -> float:
     """``‖Mᵀ X‖² / ‖X‖²``: the share of ``matrix``'s energy (d_in × n) inside ``span(basis)`` (orthonormal
-    columns); 0 for an empty basis or a zero matrix."""
+    columns); 0 for an empty basis or a zero matrix. ``total``: ``‖X‖²`` where the caller has summed it."""
     matrix = matrix.to(torch.float32)
-    total = squared_norm(matrix)
+    total = squared_norm(matrix) if total is None else total
     if basis.shape[1] == 0 or total <= 0:
         return 0.0
     basis = basis.to(device=matrix.device, dtype=torch.float32)
