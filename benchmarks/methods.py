@@ -2,7 +2,8 @@
 
 Every continual method runs the same stages through the same CLI the user runs: stage 1 starts from the warm
 base, stage k from stage k−1's last checkpoint, each on that skill's dataset only (no replay), with the same
-steps, batch, learning-rate schedule, LoRA rank and adapted layers. Every peft method (and the single-skill row)
+steps, batch, learning-rate schedule, optimizer (the base's own preset: X-VLA's AdamW with its VLM at lr × 0.1),
+LoRA rank and adapted layers. Every peft method (and the single-skill row)
 also trains the velocity decoder in full (peft's ``modules_to_save``), the module orthoskill's MoE gives each
 skill an expert of: peft cannot put LoRA on X-VLA's ``DomainAwareLinear`` decoder, and a frozen one leaves some
 skills unlearnable (``orthoskill_bench.studies.decoder_reach``). Only the plugin's Frozen variants keep it frozen.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -10,7 +11,7 @@ from typing import Any
 
 import draccus
 from lerobot.configs import PreTrainedConfig
-from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
+from lerobot.optim import LRSchedulerConfig, OptimizerConfig
 
 from lerobot_orthoskill.options import BasisSource, LoraInitSvd, RoutingFeatures, RoutingRule, choice
 from lerobot_orthoskill.roles import DEFAULT_THRESHOLDS, BudgetConfig, Role
@@ -49,6 +50,19 @@ def _override(base: PreTrainedConfig, overrides: dict[str, Any]) -> PreTrainedCo
             f"its fields are {sorted(encoded)}"
         )
     return draccus.decode(PreTrainedConfig, {**encoded, **overrides})
+
+
+def _replace_known(preset: Any, changes: dict[str, Any], what: str) -> Any:
+    """``preset`` (a base's optimizer or scheduler preset) with the ``changes`` its dataclass has fields for: a
+    preset without an lr field could not train at the configured rate, so that one is refused."""
+    names = {f.name for f in dataclasses.fields(preset)}
+    rate = "lr" if what == "optimizer" else "peak_lr"
+    if rate not in names:
+        raise ValueError(
+            f"the base's {what} preset {type(preset).__name__} has no {rate!r} field, so --policy.optimizer_lr cannot "
+            f"apply: train with --use_policy_training_preset=false and --optimizer.type / --scheduler.type"
+        )
+    return dataclasses.replace(preset, **{k: v for k, v in changes.items() if k in names})
 
 
 def _valid_skill_name(name: str) -> bool:
@@ -164,10 +178,11 @@ class OrthoSkillConfig(PreTrainedConfig):
     # None: the base's built-in choice (gradient; activation on pi0.5), written into the checkpoint's config.
     basis_source: BasisSource | None = None
 
-    # ---- optimizer preset (paper: AdamW, peak 5e-5, 1000 warm-up steps, cosine)
+    # ---- optimizer and scheduler: the base's own presets (their class, parameter groups and betas: X-VLA's VLM at
+    # lr × 0.1), at the paper's peak lr and cosine schedule (AdamW, peak 5e-5, 1000 warm-up steps)
     optimizer_lr: float = 5e-5
-    optimizer_weight_decay: float = 0.0
-    optimizer_grad_clip_norm: float = 10.0
+    optimizer_weight_decay: float | None = None  # None: the base preset's
+    optimizer_grad_clip_norm: float | None = None  # None: the base preset's
     scheduler_warmup_steps: int = 1000
     scheduler_decay_steps: int = 40_000
     scheduler_decay_lr: float = 0.0
@@ -305,17 +320,27 @@ class OrthoSkillConfig(PreTrainedConfig):
         base.validate_features()
         self.input_features = dict(base.input_features)
 
-    def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(
-            lr=self.optimizer_lr,
-            weight_decay=self.optimizer_weight_decay,
-            grad_clip_norm=self.optimizer_grad_clip_norm,
-        )
+    def get_optimizer_preset(self) -> OptimizerConfig:
+        """The base's own optimizer preset (so a wrapped X-VLA keeps ``XVLAAdamWConfig``'s groups: its VLM at
+        lr × 0.1), at ``optimizer_lr`` and, where set, this config's weight decay and clipping. It groups what
+        :meth:`OrthoSkillPolicy.get_optim_params` hands it: only what trains, named as in the base."""
+        preset = self.require_base().get_optimizer_preset()
+        changes = {"lr": self.optimizer_lr}
+        if self.optimizer_weight_decay is not None:
+            changes["weight_decay"] = self.optimizer_weight_decay
+        if self.optimizer_grad_clip_norm is not None:
+            changes["grad_clip_norm"] = self.optimizer_grad_clip_norm
+        return _replace_known(preset, changes, "optimizer")
 
-    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
-        return CosineDecayWithWarmupSchedulerConfig(
-            peak_lr=self.optimizer_lr,
-            decay_lr=self.scheduler_decay_lr,
-            num_warmup_steps=self.scheduler_warmup_steps,
-            num_decay_steps=self.scheduler_decay_steps,
-        )
+    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
+        """The base's own scheduler preset, at this config's peak lr, warm-up and decay."""
+        preset = self.require_base().get_scheduler_preset()
+        if preset is None:
+            return None
+        changes = {
+            "peak_lr": self.optimizer_lr,
+            "decay_lr": self.scheduler_decay_lr,
+            "num_warmup_steps": self.scheduler_warmup_steps,
+            "num_decay_steps": self.scheduler_decay_steps,
+        }
+        return _replace_known(preset, changes, "scheduler")

@@ -469,13 +469,21 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             self._stage.steps += 1
             self._stage.last_step_at = time.perf_counter()
             if self._stage.guard is not None:  # a step that made the weights NaN/inf is stopped before its save
-                self._stage.guard.check_parameters(self.get_optim_params(), self._stage.steps)
+                self._stage.guard.check_parameters(self._trainable_tensors(), self._stage.steps)
 
     def reset(self) -> None:
         self.base.reset()
 
-    def get_optim_params(self) -> list[torch.nn.Parameter]:
-        """``B`` of every adapter and the open skill's expert, in a fixed order (optimizer resume relies on it)."""
+    def get_optim_params(self) -> dict[str, torch.nn.Parameter] | list[torch.nn.Parameter]:
+        """``B`` of every adapter and the open skill's expert, in a fixed order (optimizer resume relies on it), in
+        the form the base hands its own optimizer preset (:meth:`OrthoSkillConfig.get_optimizer_preset`): named
+        as in the base where the base names them (X-VLA: its preset groups the VLM by name), else a list."""
+        trainable = self.adapter.trainable_parameters()
+        if isinstance(self.base.get_optim_params(), dict):
+            return dict(trainable)
+        return list(trainable.values())
+
+    def _trainable_tensors(self) -> list[torch.nn.Parameter]:
         return list(self.adapter.trainable_parameters().values())
 
     @property
