@@ -1,6 +1,6 @@
 """``orthoskill-bench``: the continual-skill-learning benchmark on the bundled MuJoCo envs, end to end.
 
-    MUJOCO_GL=egl orthoskill-bench                      # the quick preset (~50 min on 2 CPU cores)
+    MUJOCO_GL=egl orthoskill-bench                      # the quick preset (its last cold run's time: README)
     MUJOCO_GL=egl orthoskill-bench --preset=full        # every method, three orderings (GPU recommended)
     MUJOCO_GL=egl orthoskill-bench --methods='[orthoskill,seqlora]' --stage_steps=300 --workdir=/tmp/b
 
@@ -26,7 +26,10 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     logging.basicConfig(level=logging.WARNING)
+    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")  # one `Map:` bar per episode otherwise
     warnings.filterwarnings("ignore", message=".*torchcodec.*")
+    # peft 0.22 warns on import about the transformers version LeRobot 0.6.1 pins: nothing a user can act on
+    warnings.filterwarnings("ignore", message="Support for Transformers < 5.6", category=FutureWarning)
     argv = sys.argv[1:] if argv is None else argv
     try:
         # explicit: LeRobot's loaders switch draccus' global config type to JSON inside a context manager, which

@@ -59,6 +59,21 @@ def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def output_to_log(log_dir: Path, kind: str) -> Path:
+    """Send this process's stdout and stderr (file descriptors 1 and 2: Python's, C libraries' and LeRobot's
+    progress bars and warnings alike) to ``<log_dir>/<kind>-<pid>.log``, so that a worker's third-party output stays
+    out of the benchmark's own log; its errors still reach the parent through the future. Returns the log's path."""
+    import os
+
+    log_dir.mkdir(parents=True, exist_ok=True)
+    path = log_dir / f"{kind}-{os.getpid()}.log"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    return path
+
+
 def dump_json(path: Path, payload: Any, default: Callable[[Any], Any] | None = None) -> None:
     """Write ``payload`` as indented JSON to ``path``, atomically (``default``: as :func:`json.dumps`'s)."""
     atomic_write_text(path, json.dumps(payload, indent=2, default=default))

@@ -76,21 +76,16 @@ class BenchConfig:
     spread: float = 0.5
     episodes: int = 50  # training demos per skill
     # DART: the skills' demos are recorded executing the expert's action plus this Gaussian tcp-position noise (m),
-    # labelled with the clean action (orthoskill-record --action-noise); the warm-up demos are plain. 0.01: with
-    # LoRA at 600 steps press 10 → 20 of 20, pick 3 → 6 of 20 (learnability study, third pass)
+    # labelled with the clean action (orthoskill-record --action-noise); the warm-up demos are plain
     action_noise: float = 0.01
     heldout_episodes: int = 3  # held-out demos per skill (offline retention matrix)
     warmup_tasks: list[str] = field(default_factory=lambda: list(CPU_WARMUP_TASKS))  # what the base is warmed up on
     warmup_episodes: int = 50  # demos per warm-up task
     warmup_steps: int = 3000  # lerobot-train steps of the base's warm-up
     warmup_lr: float = 1e-3  # peak learning rate of the warm-up (the stages use --lr)
-    # suite sizing: single-skill LoRA 16/13/11/20 of 20 at 400 steps, 17/20/19/20 at 800
     stage_steps: int = 800  # lerobot-train steps per skill
-    # the joint ceiling (every parameter, the warm-up's lr) at 1 × K × 800 steps: press_blue_first 15/20; at 2 ×: 20/20
-    # on all four (suite sizing)
     joint_step_factor: int = 2  # the joint ceiling trains joint_step_factor × K × stage_steps
     batch_size: int = 16  # frames per lerobot-train batch (warm-up and stages)
-    # LoRA learns faster at 1e-2 than at 3e-3 on all four skills (learnability study, second pass)
     lr: float = 1e-2  # peak learning rate of each stage
     chunk_size: int = 10  # the base's action chunk (steps predicted per call)
     n_action_steps: int = 5  # steps of each chunk executed before the next call
@@ -106,9 +101,7 @@ class BenchConfig:
     eval_seed: int = 100_000  # first sim seed of the evaluation (disjoint from the demo seeds)
     device: str = "cpu"  # torch device of the training and the evaluations
     rerun: bool = True  # also write a rerun recording of sample rollouts
-    # lerobot-train dataloader workers per stage. 0: the stage reads its frames itself; with the launcher's
-    # column-select reads that is cheaper than a spawned worker, which costs ~10 s to start and a core beside two
-    # chains (benchmarks/results/training_step.json, levers: 213 against 197 samples/s for two stages side by side)
+    # lerobot-train dataloader workers per stage (0: the stage reads its frames itself, without a spawned worker)
     num_workers: int = 0
     jobs: int = 2  # method chains trained at the same time (each stage is its own lerobot-train process)
     # torch threads of each lerobot-train stage and of the evaluations: part of the settings (not taken from the
@@ -333,9 +326,11 @@ def base_key(cfg: BenchConfig) -> dict[str, Any]:
 
 
 def training_key(cfg: BenchConfig) -> dict[str, Any]:
-    """What every stage of every method shares."""
+    """What every stage of every method shares: it names the runs' folder. Each stage and evaluation is keyed
+    in full on its own (:mod:`.keys`), so a setting left out here reruns what it changes all the same."""
     return {
         "base": base_key(cfg),
+        "data": data_key(cfg),
         "steps": cfg.stage_steps,
         "batch": cfg.batch_size,
         "lr": cfg.lr,

@@ -10,6 +10,7 @@ half-written dataset that a later run would trust.
 
 from __future__ import annotations
 
+import logging
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,13 @@ from pathlib import Path
 from lerobot_orthoskill_envs.spec import ObsType
 
 from .config import BenchConfig, config_hash, data_key, warmup_data_key
+from .keys import recorded_sources, sources, write_fingerprint
+
+logger = logging.getLogger(__name__)
+
+#: The recorder stores the cameras as images, which no video decoder reads: naming a backend keeps LeRobot from
+#: probing torchcodec (a traceback per process where FFmpeg's libraries are missing).
+IMAGE_DATASET_BACKEND = "pyav"
 
 
 @dataclass
@@ -80,6 +88,8 @@ def _record_skill(
         output_dir=partial,
     )
     shutil.rmtree(partial / "all")
+    for split in ("train", "heldout"):
+        write_fingerprint(partial / split, sources("envs"))
     shutil.rmtree(folder, ignore_errors=True)
     partial.rename(folder)
 
@@ -91,12 +101,19 @@ def _record_warmup(
 
     partial = _fresh(root)
     record_dataset(partial, repo_id, tasks, episodes, image_size, seed, obs_type=obs_type, progress=False)
+    write_fingerprint(partial, sources("envs"))
+    shutil.rmtree(root, ignore_errors=True)
     partial.rename(root)
 
 
-def _one_thread() -> None:
+def _recording_worker(log_dir: Path) -> None:
+    """A recording worker: one torch thread (the experts' physics, rendering and writing are single-threaded), its
+    output to a log under the workdir."""
     import torch
 
+    from .common import output_to_log
+
+    output_to_log(log_dir, "record")
     torch.set_num_threads(1)
 
 
@@ -115,8 +132,6 @@ def prepare_data(cfg: BenchConfig, progress: bool = True, part: str = "all", wor
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    from lerobot.datasets.dataset_tools import merge_datasets
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm.auto import tqdm
 
     if part not in ("warmup", "skills", "all"):
@@ -142,10 +157,10 @@ def prepare_data(cfg: BenchConfig, progress: bool = True, part: str = "all", wor
                 ),
             )
             for s in cfg.skills
-            if not ((data.root / s / "train").exists() and (data.root / s / "heldout").exists())
+            if not (_current(data.root / s / "train") and _current(data.root / s / "heldout"))
         ]
     repo_id, root = data.warmup
-    if part != "skills" and not root.exists():
+    if part != "skills" and not _current(root):
         work.append(
             (
                 _record_warmup,
@@ -162,14 +177,47 @@ def prepare_data(cfg: BenchConfig, progress: bool = True, part: str = "all", wor
         )
     if work:
         workers = max(1, min(workers or cfg.jobs, len(work)))
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_one_thread) as pool:
+        with ProcessPoolExecutor(
+            workers, mp_context=get_context("spawn"), initializer=_recording_worker, initargs=(cfg.workdir / "logs",)
+        ) as pool:
             futures = [pool.submit(fn, *args) for fn, args in work]
             for future in tqdm(futures, desc=f"recording demos ({part})", disable=not progress):
                 future.result()
     repo_id, root = data.joint
-    if part != "warmup" and not root.exists():
-        partial = _fresh(root)
-        parts = [LeRobotDataset(r, root=p) for r, p in (data.train(s) for s in sorted(cfg.skills))]
-        merge_datasets(parts, repo_id, output_dir=partial)
-        partial.rename(root)
+    rerecorded = any(fn is _record_skill for fn, _ in work)
+    if part != "warmup" and (rerecorded or not _current(root)):
+        parts = [data.train(s) for s in sorted(cfg.skills)]
+        with ProcessPoolExecutor(
+            1, mp_context=get_context("spawn"), initializer=_recording_worker, initargs=(cfg.workdir / "logs",)
+        ) as pool:  # (LeRobot's merge prints a bar per file: in a worker, it goes to the log)
+            pool.submit(_merge_joint, root, repo_id, parts).result()
     return data
+
+
+def _merge_joint(root: Path, repo_id: str, parts: list[tuple[str, Path]]) -> None:
+    """The skills' training demos as one dataset (LeRobot's ``merge_datasets``), for the joint ceiling."""
+    from lerobot.datasets.dataset_tools import merge_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    partial = _fresh(root)
+    datasets = [LeRobotDataset(r, root=p, video_backend=IMAGE_DATASET_BACKEND) for r, p in parts]
+    merge_datasets(datasets, repo_id, output_dir=partial)
+    write_fingerprint(partial, sources("envs"))
+    shutil.rmtree(root, ignore_errors=True)
+    partial.rename(root)
+
+
+def _current(root: Path) -> bool:
+    """Whether the dataset at ``root`` exists and was recorded by the envs installed now (else it is recorded
+    again, saying why: a changed expert or task changes the demos without changing the settings' key)."""
+    if not (root / "meta" / "info.json").exists():
+        return False
+    recorded = recorded_sources(root)
+    if recorded != sources("envs"):
+        logger.warning(
+            "orthoskill-bench: the demos at %s are recorded again: %s",
+            root,
+            "they hold no record of the envs that made them" if recorded is None else "the envs' sources changed",
+        )
+        return False
+    return True

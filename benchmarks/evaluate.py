@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .data import IMAGE_DATASET_BACKEND
 from .lerobot_train_compat import decode_only_queried_columns
 
 
@@ -114,7 +115,12 @@ def heldout_batch(policy_config, dataset_root: str | Path, repo_id: str, frames:
     from torch.utils.data import default_collate
 
     meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
-    dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy_config, meta))
+    dataset = LeRobotDataset(
+        repo_id,
+        root=dataset_root,
+        delta_timestamps=resolve_delta_timestamps(policy_config, meta),
+        video_backend=IMAGE_DATASET_BACKEND,
+    )
     index = np.linspace(0, len(dataset) - 1, min(frames, len(dataset))).round().astype(int)
     with decode_only_queried_columns():  # the same items, decoding only the cameras they use
         return default_collate([dataset[int(i)] for i in index])

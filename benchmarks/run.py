@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import platform
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
@@ -21,10 +23,10 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from . import regularizers, warm_base
+from . import keys, regularizers, warm_base
 from .common import dump_json
 from .config import BenchConfig, base_key, config_hash, training_key
-from .data import BenchData, prepare_data
+from .data import IMAGE_DATASET_BACKEND, BenchData, prepare_data
 from .methods import METHODS, Method, Regularizer, parse_regularizer, resolve
 from .train import adapted_layer_regex, common_args, merge_peft_checkpoint, stage_args, train_stage
 
@@ -86,13 +88,33 @@ def prepare_base(cfg: BenchConfig, data: BenchData) -> Path:
         f"--policy.path={init}",
         *common_args(cfg, data.warmup, folder / "warmup" / "run", cfg.warmup_steps, cfg.warmup_lr),
     ]
-    record = train_stage(folder / "warmup", args, cfg.threads)
+    # plain lerobot-train of X-VLA: none of this project's packages run in it (the envs reach it through the demos)
+    record = train_stage(folder / "warmup", args, cfg.threads, key=lambda: keys.stage_key(args, cfg.threads, None, ()))
     return Path(record["checkpoint"])
 
 
 # ---------------------------------------------------------------------- evaluation of one checkpoint
-def eval_key(cfg: BenchConfig) -> dict[str, Any]:
-    return {"v": 3, "rollouts": cfg.eval_rollouts, "seed": cfg.eval_seed, "frames": cfg.heldout_frames}
+def eval_key(cfg: BenchConfig, checkpoint: Path | None = None, data: BenchData | None = None) -> dict[str, Any]:
+    """What an evaluation's cells depend on: its settings, the evaluated weights (``checkpoint``), the held-out
+    demos (``data``) and the sources it runs (the envs; the core and plugin for an orthoskill checkpoint)."""
+    key: dict[str, Any] = {
+        "v": 4,
+        "rollouts": cfg.eval_rollouts,
+        "seed": cfg.eval_seed,
+        "frames": cfg.heldout_frames,
+        "spread": cfg.spread,
+        "image_size": cfg.image_size,
+        "obs_type": str(cfg.obs_type),
+        "device": cfg.device,
+        "threads": cfg.threads,
+    }
+    if checkpoint is not None:
+        orthoskill = (Path(checkpoint) / "orthoskill_state.json").exists()
+        key["checkpoint"] = keys.checkpoint_digest(checkpoint)
+        key["sources"] = keys.sources("envs", *(("core", "plugin") if orthoskill else ()))
+    if data is not None:
+        key["heldout"] = {s: keys.dataset_digest(data.heldout(s)[1]) for s in sorted(cfg.skills)}
+    return key
 
 
 def evaluate_checkpoint(
@@ -102,42 +124,57 @@ def evaluate_checkpoint(
     data: BenchData,
     cache: Path,
     oracle_experts: dict[str, int] | None = None,
+    key: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Sim success and held-out action error of ``checkpoint`` on each of ``skills`` (and, with
     ``oracle_experts``, sim success with the router replaced by the given expert per skill)."""
     from .evaluate import heldout_action_error, sim_success
 
-    key = config_hash(eval_key(cfg))
+    key = eval_key(cfg, checkpoint, data) if key is None else key
     result = json.loads(cache.read_text()) if cache.exists() else {}
+    if result and result.get("key") != key:
+        logger.warning(
+            "orthoskill-bench: the evaluation %s runs again: its inputs changed (%s)",
+            cache,
+            ", ".join(keys.changed_fields(result.get("key"), key)[:8]),
+        )
     if result.get("key") != key:
         result = {"key": key, "sim": {}, "heldout_fvu": {}, "oracle": {}}
+    computed = 0
     common = {"image_size": cfg.image_size, "obs_type": cfg.obs_type, "device": cfg.device, "spread": cfg.spread}
     for skill in skills:
         if skill not in result["sim"]:
             result["sim"][skill] = sim_success(
                 checkpoint, skill, rollouts=cfg.eval_rollouts, start_seed=cfg.eval_seed, **common
             )
+            computed += 1
             dump_json(cache, result, default=float)
         if skill not in result["heldout_fvu"]:
             repo_id, root = data.heldout(skill)
             result["heldout_fvu"][skill] = heldout_action_error(
                 checkpoint, root, repo_id, task=skill, frames=cfg.heldout_frames, **common
             )
+            computed += 1
             dump_json(cache, result, default=float)
     for skill, expert in (oracle_experts or {}).items():
         if skill not in result["oracle"]:
             result["oracle"][skill] = sim_success(
                 checkpoint, skill, rollouts=cfg.eval_rollouts, start_seed=cfg.eval_seed, oracle_expert=expert, **common
             )
+            computed += 1
             dump_json(cache, result, default=float)
-    return result
+    cells = len(result["sim"]) + len(result["heldout_fvu"]) + len(result["oracle"])
+    return {**result, "cells": {"computed": computed, "reused": cells - computed}}
 
 
-def _worker_start(threads: int) -> None:
-    """A worker of the pool: one fixed torch thread count (results must not depend on the machine), and the
-    imports done once, before the first task."""
+def _worker_start(threads: int, log_dir: Path) -> None:
+    """A worker of the pool: one fixed torch thread count (results must not depend on the machine), its output to
+    a log under the workdir, and the imports done once, before the first task."""
     import torch
 
+    from .common import output_to_log
+
+    output_to_log(log_dir, "worker")
     torch.set_num_threads(threads)
     Pipeline.preload()
 
@@ -171,17 +208,56 @@ class Pipeline:
         self.base: Path | None = None
         self.targets: str | None = None
         self.bar: tqdm | None = None
+        self.started = time.perf_counter()
+        #: what this run trained or reused: stage folder -> "trained" | "reused"; evaluation file -> cell counts
+        self.ledger: dict[str, dict[str, Any]] = {"stages": {}, "cells": {}}
 
-    def _tick(self, what: str) -> None:
-        if self.bar is not None:
+    def _tick(self, what: str, record: dict[str, Any] | None = None) -> None:
+        """One row's stage is done: the bar moves, and one line says which, how, and how long the run has left
+        (a log that is not a terminal shows the lines, not the bar)."""
+        if self.bar is None:
+            return
+        with self.shared_lock:
             self.bar.set_postfix_str(what, refresh=False)
             self.bar.update(1)
+            done, total = self.bar.n, self.bar.total
+            elapsed = time.perf_counter() - self.started
+            how = (
+                ""
+                if record is None
+                else (" (reused)" if record["reused"] else f" (trained {record['seconds'] / 60:.1f} min)")
+            )
+            eta = elapsed / done * (total - done) / 60 if done else float("nan")
+            self.bar.write(
+                f"orthoskill-bench: stage {done}/{total} done: {what}{how}; "
+                f"{elapsed / 60:.1f} min so far, about {eta:.0f} min left"
+            )
 
     def in_worker(self, fn, *args):
         """Run ``fn(*args)`` in the worker pool (or here when there is none) and return its result."""
         if self.workers is None:
             return fn(*args)
         return self.workers.submit(fn, *args).result()
+
+    def train(
+        self, folder: Path, args: list[str], extra_env: dict[str, str] | None = None, orthoskill: bool = False
+    ) -> dict[str, Any]:
+        """One stage through :func:`~.train.train_stage`, keyed by :func:`.keys.stage_key` (an orthoskill stage also
+        by the core's and the plugin's sources), and noted as trained or reused in :attr:`ledger`."""
+        packages = ("core", "plugin") if orthoskill else ()
+        key = keys.stage_key(args, self.cfg.threads, extra_env, packages)
+        record = train_stage(folder, args, self.cfg.threads, extra_env, key=key)
+        with self.shared_lock:
+            self.ledger["stages"].setdefault(str(folder), "reused" if record["reused"] else "trained")
+        return record
+
+    def evaluate(self, checkpoint: Path, skills: list[str], cache: Path, oracle: dict[str, int] | None = None):
+        """:func:`evaluate_checkpoint` in the worker pool, its computed and reused cells noted in :attr:`ledger`."""
+        key = eval_key(self.cfg, checkpoint, self.data)  # (here, not in the worker: one source of the digests)
+        evaluation = self.in_worker(evaluate_checkpoint, self.cfg, checkpoint, skills, self.data, cache, oracle, key)
+        with self.shared_lock:
+            self.ledger["cells"].setdefault(str(cache), evaluation["cells"])
+        return evaluation
 
     def chain(self, method: Method, order_index: int, ordering: list[str]) -> dict[str, Any]:
         cfg, data = self.cfg, self.data
@@ -204,7 +280,7 @@ class Pipeline:
                 record, evaluation = self.lora_from_base(skill)
                 stage.mkdir(parents=True, exist_ok=True)  # this method's own files after the stage (regularizer, merge)
             else:
-                record = train_stage(stage, args, self.cfg.threads, extra_env)
+                record = self.train(stage, args, extra_env, orthoskill=method.family == "orthoskill")
             checkpoint = Path(record["checkpoint"])
             if method.regularizer and not (stage / regularizers.STATE_FILE).exists():
                 self.in_worker(
@@ -221,9 +297,7 @@ class Pipeline:
             if method.decoder == "moe" and i == len(ordering) - 1:  # router vs oracle, after the last skill
                 oracle = {s: k for k, s in enumerate(ordering)}
             if not shared:
-                evaluation = self.in_worker(
-                    evaluate_checkpoint, cfg, checkpoint, ordering[: i + 1], data, stage / "eval.json", oracle
-                )
+                evaluation = self.evaluate(checkpoint, ordering[: i + 1], stage / "eval.json", oracle)
             stages.append(
                 {
                     "skill": skill,
@@ -233,7 +307,7 @@ class Pipeline:
                     "orthoskill": _orthoskill_info(checkpoint),
                 }
             )
-            self._tick(f"{method.name} {skill}")
+            self._tick(f"{method.name} {skill}", record)
             previous = checkpoint
             if method.fresh_adapter_per_skill:
                 previous = self.in_worker(merge_peft_checkpoint, checkpoint, stage / "merged")
@@ -250,16 +324,14 @@ class Pipeline:
         with lock:  # a second chain waits for the first one's run instead of racing it
             args = common_args(cfg, self.data.train(skill), folder / "run", cfg.stage_steps)
             args += stage_args(cfg, METHODS["seqlora"], skill, None, self.base, self.targets)
-            record = train_stage(folder, args, self.cfg.threads)
-            evaluation = self.in_worker(
-                evaluate_checkpoint, cfg, Path(record["checkpoint"]), [skill], self.data, folder / "eval.json"
-            )
+            record = self.train(folder, args)
+            evaluation = self.evaluate(Path(record["checkpoint"]), [skill], folder / "eval.json")
         return record, evaluation
 
     def single_skill(self, skill: str) -> dict[str, Any]:
         """One skill learned alone from the warm base (LoRA, the stages' recipe), evaluated on that skill."""
         record, evaluation = self.lora_from_base(skill)
-        self._tick(f"single {skill}")
+        self._tick(f"single {skill}", record)
         return {"checkpoint": record["checkpoint"], "train_seconds": record["seconds"], "eval": evaluation}
 
     @staticmethod
@@ -272,6 +344,12 @@ class Pipeline:
             "eval": {kind: {s: r["eval"][kind][s] for s, r in runs.items()} for kind in ("sim", "heldout_fvu")},
         }
 
+    def single_steps(self, method: Method) -> int:
+        """The training steps of a non-continual row (the joint ceiling's one run; the warm base trains none)."""
+        if method.family == "joint":
+            return self.cfg.joint_step_factor * self.cfg.stage_steps * len(self.cfg.skills)
+        return 0
+
     def single(self, method: Method) -> dict[str, Any]:
         """The joint upper bound (one run on all skills) or the warm base (no run): one evaluation row."""
         cfg, skills = self.cfg, self.cfg.skills
@@ -280,18 +358,18 @@ class Pipeline:
             # the ceiling: the warm-up's own recipe (every parameter, its lr) continued on all skills' data for
             # joint_step_factor × K × the stage steps; LoRA at the stages' lr for K × the stage steps did not read
             # the press pair's instruction (suite sizing)
-            steps = cfg.joint_step_factor * cfg.stage_steps * len(skills)
+            steps = self.single_steps(method)
             args = [
                 f"--policy.path={self.base}",
                 *common_args(cfg, self.data.joint, folder / "run", steps, cfg.warmup_lr),
             ]
-            record = train_stage(folder, args, self.cfg.threads)
+            record = self.train(folder, args)
             checkpoint, seconds = Path(record["checkpoint"]), record["seconds"]
         else:
             folder.mkdir(parents=True, exist_ok=True)
-            checkpoint, seconds = self.base, 0.0
-        evaluation = self.in_worker(evaluate_checkpoint, cfg, checkpoint, skills, self.data, folder / "eval.json")
-        self._tick(method.name)
+            record, checkpoint, seconds = None, self.base, 0.0
+        evaluation = self.evaluate(checkpoint, skills, folder / "eval.json")
+        self._tick(method.name, record)
         return {"method": method.name, "checkpoint": str(checkpoint), "train_seconds": seconds, "eval": evaluation}
 
     @staticmethod
@@ -310,13 +388,15 @@ class Pipeline:
 
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
-        started = time.perf_counter()
+        started = self.started = time.perf_counter()
         self.preload()
         import torch
 
         # what still runs here (the base's layer names; the report's latency and rollouts), at the stages' thread count
         torch.set_num_threads(cfg.threads)
         warmup = prepare_data(cfg, progress=self.progress, part="warmup")
+        marker = warm_base.base_folder(cfg) / "warmup" / "stage.json"
+        base_was_here = marker.exists()
         if cfg.use_committed_base:
             warm_base.install(cfg, data=warmup)
         if (warm_base.base_folder(cfg) / "warmup" / "stage.json").exists():  # installed, or trained earlier
@@ -337,18 +417,23 @@ class Pipeline:
         # LeRobot's config loading flips a process-wide draccus setting (not thread-safe), so model loading and
         # evaluation never run in two threads of one process: they go to spawned workers, one task at a time each
         workers = ProcessPoolExecutor(
-            max(1, cfg.jobs), mp_context=get_context("spawn"), initializer=_worker_start, initargs=(cfg.threads,)
+            max(1, cfg.jobs),
+            mp_context=get_context("spawn"),
+            initializer=_worker_start,
+            initargs=(cfg.threads, cfg.workdir / "logs"),
         )
         with (
             workers as self.workers,
-            tqdm(
-                total=total, desc="orthoskill-bench stages", **({} if self.progress else {"disable": True})
-            ) as self.bar,
+            tqdm(total=total, desc="orthoskill-bench stages", disable=not self.progress) as self.bar,
         ):
+            tasks = [((self.chain, m, i, o), (m, i), len(o) * cfg.stage_steps) for m, i, o in jobs]
+            tasks += [((self.single, m), (m, None), self.single_steps(m)) for m in singles]
+            tasks += [((self.single_skill, s), (METHODS["single"], s), cfg.stage_steps) for s in per_skill]
             with ThreadPoolExecutor(max_workers=max(1, cfg.jobs)) as pool:
-                futures = {pool.submit(self.chain, m, i, o): (m, i) for m, i, o in jobs}
-                futures.update({pool.submit(self.single, m): (m, None) for m in singles})
-                futures.update({pool.submit(self.single_skill, s): (METHODS["single"], s) for s in per_skill})
+                # longest first (by training steps; stable): the joint row's long stage starts while the chains run
+                # beside it, instead of running last and alone while the other core idles
+                submitted = {id(t): pool.submit(*t[0]) for t in longest_first(tasks)}
+                futures = {submitted[id(t)]: t[1] for t in tasks}  # in the methods' order, for a stable report
                 try:
                     for future in as_completed(futures):
                         future.result()  # fail fast: the first error stops the run (finished pieces stay cached)
@@ -357,7 +442,7 @@ class Pipeline:
                         pending.cancel()
                     raise
             single_runs = {}
-            for future, (method, index) in futures.items():  # in submission order, for a stable report
+            for future, (method, index) in futures.items():
                 if method.family == "single":
                     single_runs[index] = future.result()
                 elif index is None:
@@ -369,8 +454,55 @@ class Pipeline:
         self.bar = None
         self.workers = None
         results["base_checkpoint"] = str(self.base)
+        results["warm_base"] = warm_base_provenance(cfg, json.loads(marker.read_text()), base_was_here)
+        results["cache"] = ledger_totals(self.ledger)
+        results["provenance"] = {
+            "git": warm_base.git_state(),
+            "versions": warm_base.package_versions(),
+            "processor": cpu_name(),
+            "cpu_count": os.cpu_count(),
+        }
         results["seconds"] = time.perf_counter() - started
         return results
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo), else what platform knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def longest_first(tasks: list[tuple[Any, Any, int]]) -> list[tuple[Any, Any, int]]:
+    """``(call, label, training steps)`` tasks in the order to start them: the most steps first, ties in order."""
+    return sorted(tasks, key=lambda task: -task[2])
+
+
+def warm_base_provenance(cfg: BenchConfig, record: dict[str, Any], earlier: bool) -> dict[str, Any]:
+    """Whether the run's warm base was installed from the committed copy or trained, in this run or an earlier one
+    in the same workdir (``earlier``)."""
+    return {
+        "hash": warm_base.recipe_hash(cfg),
+        "installed": bool(record.get("committed_base")),
+        "this_run": not earlier,
+        "train_seconds": record.get("trained_seconds") if record.get("committed_base") else record.get("seconds"),
+    }
+
+
+def ledger_totals(ledger: dict[str, dict[str, Any]]) -> dict[str, int]:
+    """How many stages this run trained and reused, and how many evaluation cells it computed and reused."""
+    stages = list(ledger["stages"].values())
+    cells = list(ledger["cells"].values())
+    return {
+        "stages_trained": stages.count("trained"),
+        "stages_reused": stages.count("reused"),
+        "cells_computed": sum(c["computed"] for c in cells),
+        "cells_reused": sum(c["reused"] for c in cells),
+    }
 
 
 def stage_batches(cfg: BenchConfig, checkpoint: Path, dataset: tuple[str, Path], preprocessor) -> list[dict]:
@@ -384,7 +516,12 @@ def stage_batches(cfg: BenchConfig, checkpoint: Path, dataset: tuple[str, Path],
     repo_id, root = dataset
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     policy_cfg = PreTrainedConfig.from_pretrained(checkpoint)
-    frames = LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(policy_cfg, meta))
+    frames = LeRobotDataset(
+        repo_id,
+        root=root,
+        delta_timestamps=resolve_delta_timestamps(policy_cfg, meta),
+        video_backend=IMAGE_DATASET_BACKEND,
+    )
     from lerobot_orthoskill.gradients import gradient_batches
 
     from .lerobot_train_compat import decode_only_queried_columns

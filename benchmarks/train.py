@@ -9,16 +9,23 @@ is exercised by the plugin's tests instead.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from .common import dump_json
 from .config import BenchConfig
+from .data import IMAGE_DATASET_BACKEND
+from .keys import changed_fields
 from .methods import Method
+
+logger = logging.getLogger(__name__)
 
 # Every stage runs LeRobot's own lerobot-train main through the bench's launcher, which applies two LeRobot 0.6.1
 # fixes: non-LoRA PEFT configs and the column-select frame reads (see lerobot_train_compat).
@@ -71,6 +78,7 @@ def common_args(
     return [
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={root}",
+        f"--dataset.video_backend={IMAGE_DATASET_BACKEND}",
         f"--output_dir={output_dir}",
         f"--steps={steps}",
         f"--batch_size={cfg.batch_size}",
@@ -134,12 +142,29 @@ def run_lerobot_train(
 
 
 def train_stage(
-    folder: Path, args: list[str], threads: int | None = None, extra_env: dict[str, str] | None = None
+    folder: Path,
+    args: list[str],
+    threads: int | None = None,
+    extra_env: dict[str, str] | None = None,
+    key: dict[str, Any] | Callable[[], dict[str, Any]] | None = None,
 ) -> dict:
-    """Run one stage into ``folder`` unless it already finished; returns its ``stage.json``."""
+    """Run one stage into ``folder`` unless it already finished under the same ``key`` (:mod:`.keys`; None: any
+    finished run is reused); returns its ``stage.json`` with ``reused`` set for this run. A finished run under
+    another key is trained again, and the log names the fields that changed. ``key`` may be a function that computes
+    it (called only when a finished run is there to compare, and after a new run: its inputs exist by then)."""
     marker = folder / "stage.json"
     if marker.exists():
-        return json.loads(marker.read_text())
+        record = json.loads(marker.read_text())
+        if key is None or record.get("committed_base"):  # (an installed base passed its own checks)
+            return {**record, "reused": True}
+        key = key() if callable(key) else key
+        if record.get("key") == key:
+            return {**record, "reused": True}
+        logger.warning(
+            "orthoskill-bench: %s is trained again: its inputs changed (%s)",
+            folder,
+            ", ".join(changed_fields(record.get("key"), key)[:8]),
+        )
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
     started = time.perf_counter()
@@ -151,8 +176,10 @@ def train_stage(
         "seconds": time.perf_counter() - started,
         "checkpoint": str(last_checkpoint(folder / "run")),
     }
+    if key is not None:
+        record["key"] = key() if callable(key) else key
     dump_json(marker, record)
-    return record
+    return {**record, "reused": False}
 
 
 def merge_peft_checkpoint(checkpoint: Path, out: Path) -> Path:

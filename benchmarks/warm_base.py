@@ -1,16 +1,18 @@
 """Committed warm bases: a cold ``orthoskill-bench`` run installs the warmed-up X-VLA instead of training it.
 
 :func:`~orthoskill_bench.run.prepare_base` builds a random-init tiny X-VLA and warms it up with plain
-``lerobot-train`` (~8 min of the quick preset's cold run on 2 CPU cores). The result depends on the settings in
+``lerobot-train`` (the recipe's ``train_seconds`` say how long). The result depends on the settings in
 :func:`~orthoskill_bench.config.base_key` only, so a copy of it is committed under
 ``benchmarks/warm_bases/<config_hash(base_key(cfg))>/``::
 
     recipe.json           the base_key payload and its hash, the command and lerobot-train arguments that made it,
-                          the preset, versions, training seconds, a fingerprint of the warm-up demos, the sha256 of
-                          every file below
+                          the preset, versions, the commit it was exported from (never with uncommitted
+                          changes), training seconds, a summary of the warm-up demos, the sha256 of every file below
     pretrained_model/     the checkpoint: model.safetensors, config.json, the pre/post processors' json and
                           safetensors (no train_config.json: only --resume reads it)
     tokenizer/            the word-level tokenizer the checkpoint reads
+    demos/warmup.safetensors  the warm-up demos it was trained on: indices, states, actions (task strings in its
+                          metadata), what the install compares this checkout's recording with
 
 Paths under the exporting workdir's base folder in the json files are written as ``<warm-base-folder>`` and
 rewritten to this workdir's base folder on install, so the copy is relocatable and the installed json files are
@@ -21,8 +23,10 @@ byte for byte what a training in this workdir writes.
 It installs nothing when: no copy exists for this base_key's hash (a changed setting: the base trains as before);
 the copy fails its checks (a file's sha256, a missing file, a recipe for another key), with a warning, and the base
 trains as before — a committed base is a cache, and a cache that cannot be trusted costs minutes, never a wrong or
-failed run; or the warm-up demos recorded here differ from those it was trained on (the warm-up tasks changed
-without changing base_key), with a warning, likewise.
+failed run; or the warm-up demos recorded here are not those it was trained on (other tasks, episodes or frames, or
+a state or action more than :data:`DEMO_TOLERANCE` away: the warm-up tasks or experts changed without changing
+base_key), with a warning, likewise. The tolerance lets float differences between machines and MuJoCo versions
+pass: a bit-for-bit fingerprint failed every install once MuJoCo moved from 4.1 to 4.2.
 
     python -m orthoskill_bench.warm_base --preset=quick        # train (or reuse) that preset's base, export it
 """
@@ -46,6 +50,7 @@ from typing import Any
 
 from .config import BenchConfig, base_key, config_hash, preset_class
 from .data import BenchData, bench_data
+from .keys import demo_arrays
 from .train import last_checkpoint
 
 logger = logging.getLogger(__name__)
@@ -54,7 +59,7 @@ logger = logging.getLogger(__name__)
 COMMITTED_DIR = Path(__file__).resolve().parent / "warm_bases"
 #: Stands for the workdir's base folder (``<workdir>/base/<hash>``) in the committed json files.
 PLACEHOLDER = "<warm-base-folder>"
-FORMAT = 1
+FORMAT = 2  # 2: the warm-up demos stored beside the base (1: a fingerprint only)
 RECIPE = "recipe.json"
 MODEL_DIR = "pretrained_model"
 TOKENIZER_DIR = "tokenizer"
@@ -62,9 +67,13 @@ TOKENIZER_DIR = "tokenizer"
 #: the preprocessor: its tokenizer step's tokenizer_name).
 RELOCATED = ("config.json", "policy_preprocessor.json", "policy_postprocessor.json")
 PROCESSORS = ("policy_preprocessor.json", "policy_postprocessor.json")
-#: The warm-up demos' columns the fingerprint covers (not the images: rendering may differ between machines, and
-#: what the experts did is in the states and actions).
-DEMO_COLUMNS = ("episode_index", "frame_index", "task_index", "observation.state", "action")
+DEMOS_DIR = "demos"
+#: The warm-up demos the base was trained on, as the install compares them (states, actions, indices, tasks).
+DEMOS_FILE = f"{DEMOS_DIR}/warmup.safetensors"
+#: How far a state or action of the demos recorded here may lie from the committed ones (absolute, in their units:
+#: metres, radians, normalized gripper). Recordings of one commit on MuJoCo 4.1 and 4.2 differ by at most 6e-8 in
+#: the states and not at all in the actions; a moved target or a changed expert moves them by millimetres.
+DEMO_TOLERANCE = 1e-4
 
 
 class WarmBaseError(RuntimeError):
@@ -109,31 +118,7 @@ def _strings(node: Any):
             yield from _strings(value)
 
 
-def demos_fingerprint(root: Path) -> dict[str, Any]:
-    """What the warm-up demos at ``root`` hold (a LeRobotDataset v3): episode, frame and task indices, states,
-    actions and the task strings, hashed; images left out."""
-    import numpy as np
-    import pyarrow.parquet as pq
-
-    digest = hashlib.sha256()
-    frames = 0
-    episodes: set[int] = set()
-    for path in sorted((root / "data").rglob("*.parquet")):
-        table = pq.read_table(path, columns=list(DEMO_COLUMNS))
-        frames += table.num_rows
-        episodes.update(table.column("episode_index").to_pylist())
-        for name in DEMO_COLUMNS:
-            column = table.column(name).to_numpy(zero_copy_only=False)
-            values = np.stack(column) if column.dtype == object else column
-            digest.update(name.encode())
-            digest.update(np.ascontiguousarray(values).tobytes())
-    tasks = pq.read_table(root / "meta" / "tasks.parquet").to_pydict()
-    tasks = dict(sorted(zip(tasks["task_index"], tasks["task"], strict=True)))
-    digest.update(json.dumps(tasks).encode())
-    return {"sha256": digest.hexdigest(), "episodes": len(episodes), "frames": frames, "tasks": list(tasks.values())}
-
-
-def _versions() -> dict[str, str]:
+def package_versions() -> dict[str, str]:
     versions = {"python": platform.python_version(), "machine": platform.machine()}
     for name in ("lerobot", "torch", "transformers", "tokenizers", "safetensors", "mujoco", "numpy"):
         with contextlib.suppress(metadata.PackageNotFoundError):
@@ -141,7 +126,7 @@ def _versions() -> dict[str, str]:
     return versions
 
 
-def _git_state() -> dict[str, Any] | None:
+def git_state() -> dict[str, Any] | None:
     """The checkout's commit and whether the code the base depends on had uncommitted changes (None: no git)."""
     root = Path(__file__).resolve().parents[1]
     try:
@@ -177,14 +162,23 @@ def export(
     data: BenchData | None = None,
     committed_dir: Path | None = None,
     verify: bool = True,
+    require_committed_code: bool = True,
 ) -> Path:
     """Copy this cfg's trained base (``prepare_base`` ran) into ``committed_dir`` (default :data:`COMMITTED_DIR`)
     as ``<hash>/``, replacing an earlier copy of that hash; returns the folder. ``command``: what made it (for
     recipe.json); ``data``: where the warm-up demos are (default: this workdir's); ``verify``: install the copy
-    in a temporary folder and check that it loads to the same weights."""
+    in a temporary folder and check that it loads to the same weights; ``require_committed_code``: refuse a checkout
+    with uncommitted changes to the code the base depends on."""
     key = base_key(cfg)
     digest = config_hash(key)
     folder = base_folder(cfg)
+    git = git_state()
+    if require_committed_code and (git is None or git["uncommitted_changes"]):
+        raise WarmBaseError(
+            "the warm base is exported from committed code only (a copy made by uncommitted code cannot be told "
+            f"from the commit it names): {'no git checkout here' if git is None else 'the checkout has changes'} "
+            "under envs/, benchmarks/, policies/ or lerobot_orthoskill/; commit them (or stash them) and export again"
+        )
     marker = folder / "warmup" / "stage.json"
     if not marker.exists():
         raise WarmBaseError(f"no trained base at {folder} (no {marker}): run prepare_base first")
@@ -223,6 +217,8 @@ def export(
     for path in sorted(tokenizer.iterdir()):
         if path.is_file():
             shutil.copyfile(path, partial / TOKENIZER_DIR / path.name)
+    recorded = demo_arrays(demos)
+    write_demos(partial / DEMOS_FILE, recorded)
     for path in sorted(p for p in partial.rglob("*") if p.is_file()):
         files[path.relative_to(partial).as_posix()] = _sha256(path)
     train_command = [
@@ -242,9 +238,9 @@ def export(
         "lerobot_train": shlex.join(train_command),
         "train_seconds": record["seconds"],
         "step_dir": step_dir,
-        "warmup_demos": demos_fingerprint(demos),
-        "versions": _versions(),
-        "git": _git_state(),
+        "warmup_demos": demos_summary(recorded),
+        "versions": package_versions(),
+        "git": git,
         "exported": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "files": files,
     }
@@ -275,6 +271,64 @@ def check_export(cfg: BenchConfig, committed: Path, checkpoint: Path) -> None:
             raise WarmBaseError(f"the exported {committed} does not load to the weights of {checkpoint}")
 
 
+# ---------------------------------------------------------------------- the warm-up demos beside the base
+def write_demos(path: Path, demos: tuple[dict[str, Any], list[str]]) -> None:
+    """Store ``demos`` (:func:`~.keys.demo_arrays`) as the install compares them: their indices, states and actions
+    (safetensors) and their task strings (its metadata)."""
+    from safetensors.numpy import save_file
+
+    arrays, tasks = demos
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_file(dict(arrays), str(path), metadata={"tasks": json.dumps(tasks)})
+
+
+def demos_summary(demos: tuple[dict[str, Any], list[str]]) -> dict[str, Any]:
+    arrays, tasks = demos
+    episodes = len(set(arrays["episode_index"].tolist()))
+    return {"episodes": episodes, "frames": int(arrays["episode_index"].shape[0]), "tasks": tasks}
+
+
+def read_demos(path: Path) -> tuple[dict[str, Any], list[str]]:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="numpy") as f:
+        return {k: f.get_tensor(k) for k in f.keys()}, json.loads(f.metadata()["tasks"])  # noqa: SIM118
+
+
+def compare_demos(
+    reference: tuple[dict[str, Any], list[str]],
+    recorded: tuple[dict[str, Any], list[str]],
+    tolerance: float | None = None,
+) -> list[str]:
+    """How the ``recorded`` demos differ from the ``reference`` ones (empty: the same demos): other tasks, other
+    episode or frame indices, or a state or action more than ``tolerance`` (default :data:`DEMO_TOLERANCE`) away.
+    Float differences between machines and MuJoCo versions pass; a changed task or expert does not."""
+    import numpy as np
+
+    tolerance = DEMO_TOLERANCE if tolerance is None else tolerance
+    (ref, ref_tasks), (new, new_tasks) = reference, recorded
+    if ref_tasks != new_tasks:
+        return [f"tasks {new_tasks}, the base's {ref_tasks}"]
+    problems = []
+    if ref["episode_index"].shape != new["episode_index"].shape:
+        episodes = len(np.unique(new["episode_index"])), len(np.unique(ref["episode_index"]))
+        return [
+            f"{new['episode_index'].shape[0]} frames in {episodes[0]} episodes, the base's "
+            f"{ref['episode_index'].shape[0]} in {episodes[1]}"
+        ]
+    for name in ("episode_index", "frame_index", "task_index"):
+        if not np.array_equal(ref[name], new[name]):
+            problems.append(f"other {name} values")
+    for name in ("observation.state", "action"):
+        if ref[name].shape != new[name].shape:
+            problems.append(f"{name} of shape {new[name].shape}, the base's {ref[name].shape}")
+            continue
+        gap = float(np.abs(ref[name].astype(np.float64) - new[name].astype(np.float64)).max(initial=0.0))
+        if not gap <= tolerance:
+            problems.append(f"{name} up to {gap:.3g} away (tolerance {tolerance:g})")
+    return problems
+
+
 # ---------------------------------------------------------------------- install
 def check(committed: Path, digest: str) -> tuple[dict[str, Any] | None, list[str]]:
     """(recipe, problems) of the committed folder: a recipe for ``digest`` whose every file is there with its
@@ -290,16 +344,21 @@ def check(committed: Path, digest: str) -> tuple[dict[str, Any] | None, list[str
         problems.append(f"format {recipe.get('format')!r}, this code reads {FORMAT}")
     if not (recipe.get("hash") == digest == committed.name == config_hash(recipe.get("base_key"))):
         problems.append(f"its recipe is for base_key {recipe.get('hash')!r}, the folder and this run's is {digest}")
-    if not isinstance(recipe.get("warmup_demos"), dict) or "sha256" not in recipe["warmup_demos"]:
-        problems.append("its recipe has no fingerprint of the warm-up demos")
     files = recipe["files"]
-    expected = {f"{MODEL_DIR}/config.json", f"{MODEL_DIR}/model.safetensors", f"{TOKENIZER_DIR}/tokenizer.json"}
+    expected = {
+        f"{MODEL_DIR}/config.json",
+        f"{MODEL_DIR}/model.safetensors",
+        f"{TOKENIZER_DIR}/tokenizer.json",
+        DEMOS_FILE,
+    }
     if not expected <= set(files):
         problems.append(f"its recipe lists no {sorted(expected - set(files))}")
     for name, sha in files.items():
         parts = Path(name).parts
-        if len(parts) != 2 or parts[0] not in (MODEL_DIR, TOKENIZER_DIR) or parts[1] in ("", ".", ".."):
-            problems.append(f"its recipe lists a file outside {MODEL_DIR}/ and {TOKENIZER_DIR}/: {name!r}")
+        if len(parts) != 2 or parts[0] not in (MODEL_DIR, TOKENIZER_DIR, DEMOS_DIR) or parts[1] in ("", ".", ".."):
+            problems.append(
+                f"its recipe lists a file outside {MODEL_DIR}/, {TOKENIZER_DIR}/ and {DEMOS_DIR}/: {name!r}"
+            )
         elif not (committed / name).is_file():
             problems.append(f"{name} is missing")
         elif _sha256(committed / name) != sha:
@@ -330,6 +389,8 @@ def materialize(committed: Path, recipe: dict[str, Any], folder: Path) -> dict[s
     tokenizer.mkdir(parents=True, exist_ok=True)
     for name in recipe["files"]:
         kind, file = name.split("/")
+        if kind == DEMOS_DIR:  # what the install compared the demos with; not part of the checkpoint
+            continue
         data = (committed / name).read_bytes()
         if kind == MODEL_DIR:
             if file in RELOCATED:
@@ -391,19 +452,15 @@ def install(cfg: BenchConfig, folder: Path | None = None, data: BenchData | None
         return None
     demos = (data or bench_data(cfg)).warmup_root
     if (demos / "meta" / "info.json").exists():
-        recorded = demos_fingerprint(demos)
-        if recorded["sha256"] != recipe["warmup_demos"]["sha256"]:
+        differences = compare_demos(read_demos(committed / DEMOS_FILE), demo_arrays(demos))
+        if differences:
             logger.warning(
                 "the committed warm base %s was trained on other warm-up demos than this checkout records at %s "
-                "(%d episodes / %d frames, here %d / %d): the warm-up tasks or their experts changed without changing "
-                "base_key, so the base is trained instead. Re-export it (python -m orthoskill_bench.warm_base "
-                "--preset=%s).",
+                "(%s): the warm-up tasks or their experts changed without changing base_key, so the base is trained "
+                "instead. Re-export it (python -m orthoskill_bench.warm_base --preset=%s).",
                 committed,
                 demos,
-                recipe["warmup_demos"].get("episodes", -1),
-                recipe["warmup_demos"].get("frames", -1),
-                recorded["episodes"],
-                recorded["frames"],
+                "; ".join(differences),
                 cfg.preset,
             )
             return None

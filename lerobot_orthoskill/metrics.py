@@ -60,12 +60,16 @@ def continual_metrics(success) -> dict[str, float]:
 
 
 def over_orderings(matrices: Sequence) -> dict[str, dict[str, float]]:
-    """Each metric as mean and (population) std over the success matrices of several skill orderings."""
+    """Each metric as mean, (population) std and count ``n`` over the success matrices of several skill orderings."""
     if not matrices:
         raise ValueError("no success matrices to summarize")
     values = [continual_metrics(m) for m in matrices]
     return {
-        key: {"mean": float(np.mean([v[key] for v in values])), "std": float(np.std([v[key] for v in values]))}
+        key: {
+            "mean": float(np.mean([v[key] for v in values])),
+            "std": float(np.std([v[key] for v in values])),
+            "n": len(values),
+        }
         for key in values[0]
     }
 

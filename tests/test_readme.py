@@ -42,3 +42,29 @@ def test_what_is_here_matches_the_tree():
         assert not missing, f"README's What is here row for {folder}/ does not mention {missing}"
     for package in ("fixtures", "perf", "studies", "report"):
         assert (ROOT / "benchmarks" / package / "__init__.py").exists() and f"`{package}" in rows["benchmarks"]
+
+
+def test_the_results_section_is_made_from_the_committed_run():
+    """Every figure of the README's Results comes from docs/results/quick (results.json, cold_run.json)."""
+    from orthoskill_bench.report import readme
+
+    assert readme.main(["--check"]) == 0, "run python -m orthoskill_bench.report.readme and commit the README"
+
+
+def test_the_quick_presets_time_is_stated_once_from_its_cold_run():
+    """No typed-in run time of the default elsewhere: README, docs, --help and docstrings point at the Results."""
+    pattern = re.compile(r"(quick|default)[^.\n]{0,60}~?\d+(\.\d+)?\s*(–\d+\s*)?min", re.I)
+    places = [ROOT / "README.md", *(ROOT / "docs").glob("*.md"), *(ROOT / "benchmarks").glob("*.py")]
+    readme_text = (ROOT / "README.md").read_text()
+    results = readme_text.split("## Results", 1)[1].split("\n## ", 1)[0]
+    found = []
+    for path in places:
+        text = path.read_text()
+        if path.name == "README.md":
+            text = text.replace(results, "")
+        if path.name == "results.md":  # the history of earlier runs, each with its own time
+            continue
+        found += [
+            f"{path.relative_to(ROOT)}: {m.group(0)}" for m in pattern.finditer(text) if "smoke" not in m.group(0)
+        ]
+    assert not found, found

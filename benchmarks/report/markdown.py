@@ -18,8 +18,23 @@ from .summary import NAN, separated_pairs, summarize
 
 # ---------------------------------------------------------------------- report.md
 def _pm(entry: dict[str, float], percent: bool = False) -> str:
+    """mean ± std over the orderings; "± —" where there is one (no spread was measured)."""
     scale = 100 if percent else 1
-    return f"{entry['mean'] * scale:.2f} ± {entry['std'] * scale:.2f}"
+    spread = f"{entry['std'] * scale:.2f}" if entry.get("n", 2) > 1 else "—"
+    return f"{entry['mean'] * scale:.2f} ± {spread}"
+
+
+def ceiling_recipes(cfg: BenchConfig) -> dict[str, str]:
+    """How each non-continual row was trained, for the main table's footnotes."""
+    k = len(cfg.skills)
+    return {
+        "joint": f"every parameter on all {k} skills' demos at once, "
+        f"{cfg.joint_step_factor} × {k} × {cfg.stage_steps} = {cfg.joint_step_factor * k * cfg.stage_steps} "
+        f"lerobot-train steps at the warm-up's lr {cfg.warmup_lr}",
+        "single": f"LoRA rank {cfg.lora_rank} plus the velocity decoder in full on each skill alone from the warm "
+        f"base, {cfg.stage_steps} steps at lr {cfg.lr} (stage 1 of the peft chains)",
+        "base": "the warm base as installed or trained, no skill training",
+    }
 
 
 def _ci(pooled: dict[str, Any]) -> str:
@@ -41,6 +56,79 @@ def _matrix_table(
     return lines
 
 
+def _provenance_lines(result: dict[str, Any]) -> list[str]:
+    """What ran: the code's commit, the packages, the warm base, and what the cache gave."""
+    provenance = result.get("provenance") or {}
+    git = provenance.get("git")
+    code = (
+        "not a git checkout"
+        if git is None
+        else (f"commit `{git['commit'][:12]}`" + (" with uncommitted changes" if git["uncommitted_changes"] else ""))
+    )
+    versions = ", ".join(f"{k} {v}" for k, v in (provenance.get("versions") or {}).items())
+    base = result.get("warm_base") or {}
+    how = "installed from the committed copy" if base.get("installed") else "trained"
+    when = "in this run" if base.get("this_run") else "in an earlier run in this workdir"
+    cache = result.get("cache") or {}
+    return [
+        f"Code: {code}; {versions}; CPU: {provenance.get('processor', '?')}.",
+        f"Warm base `{base.get('hash', '?')}`: {how} {when}. "
+        f"Stages: {cache.get('stages_trained', '?')} trained, {cache.get('stages_reused', '?')} reused from the cache; "
+        f"evaluation cells: {cache.get('cells_computed', '?')} computed, {cache.get('cells_reused', '?')} reused "
+        "(a cached piece is reused only when its key, settings + inputs' content + sources, is unchanged).",
+    ]
+
+
+def main_table(cfg: BenchConfig, methods: dict[str, Any]) -> list[str]:
+    """The main table with its footnotes and definitions (the report's, and the README's Results)."""
+    lines = [
+        f"## Main table (sim success; mean ± std over {len(cfg.orderings)} ordering"
+        f"{'s' if len(cfg.orderings) > 1 else ', so no spread: —'})",
+        "",
+        "| method | FWT ↑ | NBT ↓ | AUC ↑ | Final SR (%) ↑ | Final SR 95 % interval | "
+        "final held-out FVU ↓ | FVU rise of old skills ↓ |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for entry in methods.values():
+        if "metrics" in entry:
+            m, r = entry["metrics"], entry["retention"]
+            lines.append(
+                f"| {entry['label']} | {_pm(m['fwt'])} | {_pm(m['nbt'])} | {_pm(m['auc'])} | "
+                f"{_pm(m['final_sr'], True)} | {_ci(entry['final_sr_ci'])} | "
+                f"{r['final_fvu']['mean']:.3f} | {r['mean_increase']['mean']:+.3f} |"
+            )
+    recipes = ceiling_recipes(cfg)
+    footnotes = []
+    for name, entry in methods.items():
+        if "final_sr" in entry:
+            mark = ""
+            if name in recipes:
+                footnotes.append(f"{len(footnotes) + 1}. {entry['label']}: {recipes[name]}.")
+                mark = f" ({len(footnotes)})"
+            lines.append(
+                f"| {entry['label']}{mark} | — | — | — | {100 * entry['final_sr']:.2f} | {_ci(entry['final_sr_ci'])} | "
+                f"{entry['final_fvu']:.3f} | — |"
+            )
+    lines += [
+        "",
+        *footnotes,
+        "",
+        "Every continual method trains each stage with the same steps, batch, lr schedule and optimizer: the base's "
+        "own preset (X-VLA's AdamW, its VLM parameters at lr × 0.1), on what that method trains.",
+        "",
+        "FWT, NBT, AUC and Final SR are the paper's definitions (`lerobot_orthoskill.metrics`) on the sim success "
+        "matrix: FWT is the mean of its diagonal R_kk (the paper's and LIBERO's, not GEM's transfer over a "
+        "random-init baseline). The interval is the 95 % Wilson interval of the last stage's rollouts taken "
+        "together (scipy's `binomtest(...).proportion_ci`). The last two columns come from the offline retention "
+        "matrix: the held-out action error as the fraction of the expert actions' variance left unexplained "
+        "(FVU; 0 exact, 1 = predicting their mean). They are its last row's mean (the verdicts below compare "
+        "medians over its cells: a few errors far above 1 dominate a mean) and the mean rise of each earlier "
+        "skill's error from right after learning it to the end.",
+        "",
+    ]
+    return lines
+
+
 def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: str, extras: dict[str, Any]) -> Path:
     summary = summarize(result)
     out.mkdir(parents=True, exist_ok=True)
@@ -50,9 +138,10 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
         "# orthoskill-bench report",
         "",
         f"Command: `{command}` (preset `{cfg.preset}`); machine: {platform.machine()}, "
-        f"{extras.get('cpu_count')} CPU cores; this invocation took {result['seconds'] / 60:.1f} min "
-        "(steps found in the cache are reused); "
+        f"{extras.get('cpu_count')} CPU cores; this invocation took {result['seconds'] / 60:.1f} min; "
         f"lerobot-train time of all stages {extras.get('train_minutes', float('nan')):.1f} min.",
+        "",
+        *_provenance_lines(result),
         "",
         f"Observation: both cameras at {cfg.image_size}×{cfg.image_size} + "
         + (
@@ -68,35 +157,7 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
         f"held-out error on {cfg.heldout_frames} frames per skill.",
         f"Orderings: {', '.join(' → '.join(o) for o in cfg.orderings)}.",
         "",
-        "## Main table (sim success; mean ± std over orderings)",
-        "",
-        "| method | FWT ↑ | NBT ↓ | AUC ↑ | Final SR (%) ↑ | Final SR 95 % interval | "
-        "final held-out FVU ↓ | FVU rise of old skills ↓ |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for entry in methods.values():
-        if "metrics" in entry:
-            m, r = entry["metrics"], entry["retention"]
-            lines.append(
-                f"| {entry['label']} | {_pm(m['fwt'])} | {_pm(m['nbt'])} | {_pm(m['auc'])} | "
-                f"{_pm(m['final_sr'], True)} | {_ci(entry['final_sr_ci'])} | "
-                f"{r['final_fvu']['mean']:.3f} | {r['mean_increase']['mean']:+.3f} |"
-            )
-    for entry in methods.values():
-        if "final_sr" in entry:
-            lines.append(
-                f"| {entry['label']} | — | — | — | {100 * entry['final_sr']:.2f} | {_ci(entry['final_sr_ci'])} | "
-                f"{entry['final_fvu']:.3f} | — |"
-            )
-    lines += [
-        "",
-        "FWT, NBT, AUC and Final SR are the paper's definitions (`lerobot_orthoskill.metrics`) on the sim success "
-        "matrix. The interval is the 95 % Wilson interval of the last stage's rollouts taken together (scipy's "
-        "`binomtest(...).proportion_ci`). The last two columns come from the offline retention matrix: the held-out "
-        "action error as the fraction of the expert actions' variance left unexplained (FVU; 0 exact, 1 = predicting "
-        "their mean) — its last row's mean, and the mean rise of each earlier skill's error from right after learning "
-        "it to the end.",
-        "",
+        *main_table(cfg, methods),
     ]
     pairs = separated_pairs(methods)
     lines += [

@@ -100,6 +100,8 @@ def summarize(result: dict[str, Any]) -> dict[str, Any]:
             "metrics": over_orderings(matrices),
             "retention": {
                 "final_fvu": _mean_std([float(np.mean(m[-1])) for m in retention]),
+                # a few skills' errors far above 1 dominate a mean: the verdicts compare medians over the cells
+                "final_fvu_median": float(np.median(np.concatenate([m[-1] for m in retention]))),
                 "mean_increase": _mean_std([_forgetting(m) for m in retention]),
             },
             "success_matrices": [m.tolist() for m in matrices],
@@ -153,7 +155,7 @@ def summarize(result: dict[str, Any]) -> dict[str, Any]:
 
 
 def _mean_std(values: list[float]) -> dict[str, float]:
-    return {"mean": float(np.mean(values)), "std": float(np.std(values))}
+    return {"mean": float(np.mean(values)), "std": float(np.std(values)), "n": len(values)}
 
 
 def _forgetting(mse: np.ndarray) -> float:
@@ -195,17 +197,23 @@ def honesty_notes(summary: dict) -> list[str]:
             if name == "orthoskill" or "metrics" not in other:
                 continue
             sr = ours["metrics"]["final_sr"]["mean"] - other["metrics"]["final_sr"]["mean"]
-            mse = other["retention"]["final_fvu"]["mean"] - ours["retention"]["final_fvu"]["mean"]
+            mse = other["retention"]["final_fvu_median"] - ours["retention"]["final_fvu_median"]
             rise = other["retention"]["mean_increase"]["mean"] - ours["retention"]["mean_increase"]["mean"]
             (lo_a, hi_a), (lo_b, hi_b) = ours["final_sr_ci"]["ci95"], other["final_sr_ci"]["ci95"]
             if lo_a > hi_b or lo_b > hi_a:
                 on_sr = f"{verdict(sr, 'Final SR')} ({sr * 100:+.1f} points, outside the 95 % intervals)"
             else:  # overlapping intervals: the rollouts cannot tell the two apart, whatever the sign
                 on_sr = f"cannot be told apart from it on Final SR ({sr * 100:+.1f} points, within the 95 % intervals)"
+            frozen = (
+                f" {other['label']} keeps the base's velocity decoder frozen, so a skill whose actions that decoder "
+                "cannot express is never learned by it: its gap rests on that, not on forgetting."
+                if METHODS[name].decoder == "frozen"
+                else ""
+            )
             notes.append(
                 f"- OrthoSkill vs {other['label']}: {on_sr}, "
-                f"{verdict(mse, 'final held-out FVU')} ({-mse:+.4g}), "
-                f"{verdict(rise, 'forgetting of old skills (FVU rise)')} ({-rise:+.4g})."
+                f"{verdict(mse, 'the median final held-out FVU')} ({-mse:+.4g}), "
+                f"{verdict(rise, 'forgetting of old skills (mean FVU rise)')} ({-rise:+.4g}).{frozen}"
             )
     return notes
 

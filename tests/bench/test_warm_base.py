@@ -23,6 +23,8 @@ def committed(tmp_path, monkeypatch):
     """A committed-bases folder of the test's own (never the package's), and lerobot-train forbidden."""
     folder = tmp_path / "warm_bases"
     monkeypatch.setattr(warm_base, "COMMITTED_DIR", folder)
+    # the export refuses uncommitted code; these tests run in any checkout (test_a_dirty_checkout_... checks that)
+    monkeypatch.setattr(warm_base, "git_state", lambda: {"commit": "0" * 40, "uncommitted_changes": False})
     return folder
 
 
@@ -61,6 +63,30 @@ def test_every_committed_base_passes_its_checks():
 
 
 # ---------------------------------------------------------------------- fast: a stand-in for the trained base
+def fake_demos(shift=0.0, frames=6, tasks=("reach the green target",)):
+    """Demos as :func:`orthoskill_bench.keys.demo_arrays` reads them: two episodes of one task."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    arrays = {
+        "episode_index": np.repeat([0, 1], frames // 2),
+        "frame_index": np.tile(np.arange(frames // 2), 2),
+        "task_index": np.zeros(frames, dtype=np.int64),
+        "observation.state": rng.standard_normal((frames, 4)).astype(np.float32),
+        "action": rng.standard_normal((frames, 3)).astype(np.float32) + np.float32(shift),
+    }
+    return arrays, list(tasks)
+
+
+def test_the_demos_compare_at_the_documented_tolerance():
+    reference = fake_demos()
+    assert warm_base.compare_demos(reference, fake_demos()) == []
+    assert warm_base.compare_demos(reference, fake_demos(shift=warm_base.DEMO_TOLERANCE / 10)) == []
+    assert "action up to 0.001" in warm_base.compare_demos(reference, fake_demos(shift=1e-3))[0]
+    assert "tasks" in warm_base.compare_demos(reference, fake_demos(tasks=("tap the red button",)))[0]
+    assert "frames" in warm_base.compare_demos(reference, fake_demos(frames=8))[0]
+
+
 @pytest.fixture
 def fake_trained(tmp_path, monkeypatch, committed):
     """A base folder laid out as prepare_base leaves a trained one (the init copied as its checkpoint, so no
@@ -68,7 +94,7 @@ def fake_trained(tmp_path, monkeypatch, committed):
     from orthoskill_bench.fixtures.tiny_bases import write_xvla_base
     from orthoskill_bench.run import build_bench_xvla
 
-    monkeypatch.setattr(warm_base, "demos_fingerprint", lambda root: {"sha256": "demos", "episodes": 1, "frames": 1})
+    monkeypatch.setattr(warm_base, "demo_arrays", lambda root: fake_demos())
     cfg = smoke(tmp_path / "w1")
     folder = warm_base.base_folder(cfg)
     write_xvla_base(build_bench_xvla(cfg, folder, cfg.seed), folder / "init", embodiment_normalization=True)
@@ -164,7 +190,7 @@ def test_other_warm_up_demos_are_not_the_ones_it_was_trained_on(fake_trained, co
     demos = bench_data(other).warmup_root
     (demos / "meta").mkdir(parents=True)
     (demos / "meta" / "info.json").write_text("{}")
-    monkeypatch.setattr(warm_base, "demos_fingerprint", lambda root: {"sha256": "changed", "episodes": 1, "frames": 2})
+    monkeypatch.setattr(warm_base, "demo_arrays", lambda root: fake_demos(shift=1e-3))
     with caplog.at_level(logging.WARNING, logger=warm_base.__name__):
         assert warm_base.install(other, data=bench_data(other)) is None
     assert "other warm-up demos" in caplog.text
@@ -233,3 +259,11 @@ def test_a_trained_base_exports_and_a_fresh_workdir_loads_it_without_lerobot_tra
         else:
             assert value == batch_b[key], key
     assert torch.equal(actions_a, actions_b)
+
+
+def test_a_checkout_with_uncommitted_changes_does_not_export(fake_trained, monkeypatch):
+    for state in (None, {"commit": "0" * 40, "uncommitted_changes": True}):
+        monkeypatch.setattr(warm_base, "git_state", lambda state=state: state)
+        with pytest.raises(warm_base.WarmBaseError, match="committed code only"):
+            warm_base.export(fake_trained)
+        assert not any(warm_base.COMMITTED_DIR.glob("*"))
