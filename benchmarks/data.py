@@ -25,6 +25,8 @@ logger = logging.getLogger(__name__)
 #: The recorder stores the cameras as images, which no video decoder reads: naming a backend keeps LeRobot from
 #: probing torchcodec (a traceback per process where FFmpeg's libraries are missing).
 IMAGE_DATASET_BACKEND = "pyav"
+#: The warm-up demos' seeds start here (the skills' at the run's seed): no warm-up episode repeats a skill's scene.
+WARMUP_SEED_OFFSET = 50_000
 
 
 @dataclass
@@ -170,7 +172,7 @@ def prepare_data(cfg: BenchConfig, progress: bool = True, part: str = "all", wor
                     list(cfg.warmup_tasks),
                     cfg.warmup_episodes,
                     cfg.image_size,
-                    cfg.seed + 50_000,
+                    cfg.seed + WARMUP_SEED_OFFSET,
                     obs_type,
                 ),
             )

@@ -62,6 +62,38 @@ def test_every_committed_base_passes_its_checks():
     assert default in {folder.name for folder in folders}, f"no committed warm base for the quick preset ({default})"
 
 
+def test_this_checkout_records_the_warm_up_demos_the_committed_base_was_trained_on(tmp_path):
+    """The first episodes of each warm-up task, recorded here as the quick preset records them, are the committed
+    base's at the install's tolerance: a changed task or expert fails here, not silently at a user's install."""
+    import numpy as np
+
+    from lerobot_orthoskill_envs.record import record_dataset
+    from orthoskill_bench.data import WARMUP_SEED_OFFSET
+    from orthoskill_bench.keys import demo_arrays
+
+    cfg = BenchConfig(preset="quick")
+    arrays, tasks = warm_base.read_demos(warm_base.committed_folder(cfg) / warm_base.DEMOS_FILE)
+    per_task, kept = 2, []
+    for task_index in range(len(tasks)):
+        episodes = np.unique(arrays["episode_index"][arrays["task_index"] == task_index])
+        kept += list(episodes[:per_task])
+    rows = np.isin(arrays["episode_index"], kept)
+    reference = {k: v[rows] for k, v in arrays.items()}
+    renumber = {old: new for new, old in enumerate(kept)}
+    reference["episode_index"] = np.array([renumber[e] for e in reference["episode_index"]])
+    record_dataset(
+        tmp_path / "warmup",
+        "orthoskill/warmup",
+        list(cfg.warmup_tasks),
+        per_task,
+        cfg.image_size,
+        cfg.seed + WARMUP_SEED_OFFSET,
+        obs_type=cfg.recorded_obs_type,
+        progress=False,
+    )
+    assert warm_base.compare_demos((reference, tasks), demo_arrays(tmp_path / "warmup")) == []
+
+
 # ---------------------------------------------------------------------- fast: a stand-in for the trained base
 def fake_demos(shift=0.0, frames=6, tasks=("reach the green target",)):
     """Demos as :func:`orthoskill_bench.keys.demo_arrays` reads them: two episodes of one task."""
