@@ -60,7 +60,8 @@ def test_mean_and_std_over_orderings():
     a = [[1.0, np.nan], [0.5, 1.0]]  # NBT 0.5, Final 0.75
     b = [[1.0, np.nan], [1.0, 0.5]]  # NBT 0.0, Final 0.75
     summary = over_orderings([a, b])
-    assert summary["nbt"] == {"mean": 0.25, "std": 0.25}
+    assert summary["nbt"] == {"mean": 0.25, "std": 0.25, "n": 2}
+    assert over_orderings([a])["nbt"] == {"mean": 0.5, "std": 0.0, "n": 1}  # one ordering: no spread measured
     assert summary["final_sr"]["mean"] == 0.75 and summary["final_sr"]["std"] == 0.0
     with pytest.raises(ValueError):
         over_orderings([])
