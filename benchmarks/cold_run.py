@@ -51,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     install = command.split(" && MUJOCO_GL=egl ", 1)[0]
     print(f"cold_run: {clone} at {commit.stdout.strip()[:12]}: {command}", flush=True)
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
+    active = os.environ.get("VIRTUAL_ENV")  # a venv this script runs from is not the new user's
+    if active:
+        env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep) if not p.startswith(active))
     started = time.perf_counter()
     # the install alone first, timed, then the whole command as the README gives it (its install is then a no-op
     # check of the same venv, a few seconds), so both times are measured and the command is the README's verbatim

@@ -267,6 +267,23 @@ def test_the_peft_baselines_train_the_velocity_decoder_and_carry_it_to_the_next_
     assert config["modules_to_save"] == ["model.transformer.action_decoder"]
 
 
+def test_every_method_trains_with_x_vlas_optimizer_groups(bench):
+    """Each stage's saved optimizer (lerobot-train's training_state) is X-VLA's AdamW preset: the same groups, betas
+    and lr ratio for orthoskill, the peft rows and the joint row; the orthoskill stages' VLM group is not empty."""
+    stages = sorted(bench.glob("runs/*/**/checkpoints/last/training_state/optimizer_param_groups.json"))
+    assert len(stages) >= 8, stages
+    seen = {}
+    for path in stages:
+        groups = {g["name"]: g for g in json.loads(path.read_text())}
+        assert set(groups) <= {"vlm", "soft_prompts", "other"} and "other" in groups, path
+        assert all(tuple(g["betas"]) == (0.9, 0.99) for g in groups.values()), path
+        if "vlm" in groups:
+            assert groups["vlm"]["initial_lr"] == pytest.approx(0.1 * groups["other"]["initial_lr"]), path
+        seen[path.relative_to(bench).parts[2]] = set(groups)
+    # (the joint row trains every parameter, so X-VLA's soft prompts too, in their own group)
+    assert seen["orthoskill"] == seen["seqlora"] == {"vlm", "other"} and {"vlm", "other"} <= seen["joint"]
+
+
 def test_wilson_intervals_and_separated_pairs():
     from orthoskill_bench.report import separated_pairs, wilson_interval
 
@@ -285,7 +302,7 @@ def test_the_verdict_on_final_sr_calls_overlapping_intervals_a_draw():
     from orthoskill_bench.report.summary import honesty_notes
 
     def method(label, sr, ci):
-        retention = {"final_fvu": {"mean": 0.1}, "mean_increase": {"mean": 0.1}}
+        retention = {"final_fvu": {"mean": 0.1}, "final_fvu_median": 0.1, "mean_increase": {"mean": 0.1}}
         return {
             "label": label,
             "metrics": {"final_sr": {"mean": sr}},
@@ -307,6 +324,7 @@ def test_the_verdict_on_final_sr_calls_overlapping_intervals_a_draw():
     assert "cannot be told apart from it on Final SR (+6.2 points, within the 95 % intervals)" in seq
     assert "beats it on Final SR" not in seq
     assert "beats it on Final SR (+27.5 points, outside the 95 % intervals)" in keep
+    assert "velocity decoder frozen" in keep and "frozen" not in seq  # a verdict that rests on a frozen decoder
 
 
 def test_obs_type_is_an_enum_checked_once_and_keys_the_caches_as_a_string_did():

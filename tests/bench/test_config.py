@@ -25,10 +25,11 @@ from orthoskill_bench.config import (
 
 #: What each preset resolved to when its values were ``None`` placeholders filled from a dict (issue 28): hashes of
 #: ``to_dict()`` (less the paths) and of the cache keys. A change here reruns, or re-downloads, everything cached.
+#: (The runs' folder key took the data key in issue 38, so different demos keep their runs apart.)
 PINNED = {
-    "quick": ("108e30158678", "ca2abad4cf4c", "9e07e29c1b8b", "352e1a4cc65f", "1889208614b4"),
-    "smoke": ("11efbb570813", "6f0aacc1e357", "e1df06b2b81e", "44b2bf9ef655", "6fb48996c90c"),
-    "full": ("d968c442770b", "41d11962430b", "e5d41a0512f4", "9a323075be8b", "55f8b490269e"),
+    "quick": ("108e30158678", "ca2abad4cf4c", "9e07e29c1b8b", "352e1a4cc65f", "0532bcd081ea"),
+    "smoke": ("11efbb570813", "6f0aacc1e357", "e1df06b2b81e", "44b2bf9ef655", "15bccffc5823"),
+    "full": ("d968c442770b", "41d11962430b", "e5d41a0512f4", "9a323075be8b", "ea1797104abc"),
 }
 
 
