@@ -78,18 +78,20 @@ def demos_fingerprint(root: Path) -> dict[str, Any]:
     the task strings, hashed; images left out."""
     import numpy as np
 
-    arrays, tasks = demo_arrays(root)
+    arrays, tasks = demos = demo_arrays(root)
     digest = hashlib.sha256()
     for name in DEMO_COLUMNS:
         digest.update(name.encode())
         digest.update(np.ascontiguousarray(arrays[name]).tobytes())
     digest.update(json.dumps(tasks).encode())
-    return {
-        "sha256": digest.hexdigest(),
-        "episodes": len(set(arrays["episode_index"].tolist())),
-        "frames": int(arrays["episode_index"].shape[0]),
-        "tasks": tasks,
-    }
+    return {"sha256": digest.hexdigest(), **demos_summary(demos)}
+
+
+def demos_summary(demos: tuple[dict[str, Any], list[str]]) -> dict[str, Any]:
+    """Episodes, frames and tasks of :func:`demo_arrays`' output."""
+    arrays, tasks = demos
+    episodes = len(set(arrays["episode_index"].tolist()))
+    return {"episodes": episodes, "frames": int(arrays["episode_index"].shape[0]), "tasks": tasks}
 
 
 def demo_arrays(root: Path) -> tuple[dict[str, Any], list[str]]:

@@ -50,7 +50,7 @@ from typing import Any
 
 from .config import BenchConfig, base_key, config_hash, preset_class
 from .data import BenchData, bench_data
-from .keys import demo_arrays
+from .keys import demo_arrays, demos_summary
 from .train import last_checkpoint
 
 logger = logging.getLogger(__name__)
@@ -280,12 +280,6 @@ def write_demos(path: Path, demos: tuple[dict[str, Any], list[str]]) -> None:
     arrays, tasks = demos
     path.parent.mkdir(parents=True, exist_ok=True)
     save_file(dict(arrays), str(path), metadata={"tasks": json.dumps(tasks)})
-
-
-def demos_summary(demos: tuple[dict[str, Any], list[str]]) -> dict[str, Any]:
-    arrays, tasks = demos
-    episodes = len(set(arrays["episode_index"].tolist()))
-    return {"episodes": episodes, "frames": int(arrays["episode_index"].shape[0]), "tasks": tasks}
 
 
 def read_demos(path: Path) -> tuple[dict[str, Any], list[str]]:

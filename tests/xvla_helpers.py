@@ -25,9 +25,9 @@ def xvla_batch(policy, batch_size=4, seed=0, tasks=None):
 FAST = {"lora_rank": 4, "n_basis": 4, "grad_max_batches": 2, "device": "cpu"}
 
 
-def save_mid_skill(root, folder):
-    """A tiny X-VLA orthoskill policy mid-skill "flip" (its state holds consolidated bases), saved to
-    ``root / folder``; the base and the dataset are written under ``root``."""
+def start_flip(root):
+    """A tiny X-VLA base (``root / "base"``), a synthetic dataset of skill "flip" (``root / "data" / "flip"``) and an
+    orthoskill policy that has begun that skill on it: ``(base folder, dataset metadata, policy)``."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
@@ -38,5 +38,12 @@ def save_mid_skill(root, folder):
     write_skill_dataset(root / "data" / "flip", "flip", episodes=2, frames=12)
     meta = LeRobotDatasetMetadata("orthoskill/flip", root=root / "data" / "flip")
     policy = OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base), skill="flip", **FAST), dataset_meta=meta)
+    return base, meta, policy
+
+
+def save_mid_skill(root, folder):
+    """A tiny X-VLA orthoskill policy mid-skill "flip" (its state holds consolidated bases), saved to
+    ``root / folder``; the base and the dataset are written under ``root``."""
+    _, _, policy = start_flip(root)
     policy.save_pretrained(root / folder)
     return policy

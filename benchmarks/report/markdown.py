@@ -270,6 +270,15 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
     lines += ["## Reading this report", "", *extras.get("notes", []), ""]
     report = out / "report.md"
     atomic_write_text(report, "\n".join(lines))
-    payload = {"config": cfg.to_dict(), "summary": summary, "extras": extras, "raw": result}
+    provenance = result.get("provenance") or {}
+    git = provenance.get("git") or {}
+    payload = {
+        "commit": git.get("commit"),  # what made this report (also under raw.provenance, with the versions)
+        "uncommitted_changes": git.get("uncommitted_changes"),
+        "config": cfg.to_dict(),
+        "summary": summary,
+        "extras": extras,
+        "raw": result,
+    }
     dump_json(out / "results.json", payload, default=float)
     return report

@@ -12,14 +12,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.processor import PolicyProcessorPipeline
+from xvla_helpers import start_flip
 
-from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
 from lerobot_policy_orthoskill.processor_orthoskill import make_orthoskill_pre_post_processors
-from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
 
 
 class TinyWristEnv(gym.Env):
@@ -59,13 +57,7 @@ class TinyWristEnv(gym.Env):
 def checkpoint(tmp_path_factory):
     """A skill checkpoint laid out as lerobot-train writes it (with its processor files)."""
     root = tmp_path_factory.mktemp("inference")
-    base = write_xvla_base(build_tiny_xvla(root), root / "base")
-    write_skill_dataset(root / "flip", "flip", episodes=2, frames=12)
-    meta = LeRobotDatasetMetadata("orthoskill/flip", root=root / "flip")
-    config = OrthoSkillConfig(
-        base_path=str(base), skill="flip", lora_rank=4, n_basis=4, grad_max_batches=2, device="cpu"
-    )
-    policy = OrthoSkillPolicy(config, dataset_meta=meta)
+    _, meta, policy = start_flip(root)
     folder = root / "ckpt"
     policy.save_pretrained(folder)
     pre, post = make_orthoskill_pre_post_processors(policy.config, dataset_stats=meta.stats)

@@ -4,25 +4,14 @@ from __future__ import annotations
 
 import pytest
 import torch
+from xvla_helpers import start_flip
 
 
 @pytest.fixture(scope="module")
 def xvla_stage(tmp_path_factory):
     """A tiny X-VLA base folder and an orthoskill policy that has begun a skill on a synthetic dataset."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
-    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
-
-    root = tmp_path_factory.mktemp("optimizer")
-    base = write_xvla_base(build_tiny_xvla(root), root / "base")
-    write_skill_dataset(root / "data", "flip", episodes=2, frames=12)
-    meta = LeRobotDatasetMetadata("orthoskill/flip", root=root / "data")
-    config = OrthoSkillConfig(
-        base_path=str(base), skill="flip", lora_rank=4, n_basis=4, grad_max_batches=2, device="cpu"
-    )
-    return base, OrthoSkillPolicy(config, dataset_meta=meta)
+    base, _, policy = start_flip(tmp_path_factory.mktemp("optimizer"))
+    return base, policy
 
 
 def _groups(optimizer: torch.optim.Optimizer) -> dict[str, dict]:

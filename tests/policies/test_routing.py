@@ -8,7 +8,7 @@ import pytest
 import safetensors.torch
 import torch
 from torch import nn
-from xvla_helpers import xvla_batch
+from xvla_helpers import start_flip, xvla_batch
 
 from lerobot_orthoskill import FeatureAwareMoEDecoder, OrthoSkillAdapter
 from lerobot_orthoskill.adapter import ROUTING_AFFINE_BASIS_KEY, ROUTING_MEAN_KEY
@@ -187,20 +187,8 @@ def test_the_post_skill_pass_measures_the_statistics_and_the_state_keeps_them():
 
 @pytest.fixture(scope="module")
 def skill_checkpoint(tmp_path_factory):
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
-    from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
-    from orthoskill_bench.fixtures.tiny_bases import build_tiny_xvla, write_skill_dataset, write_xvla_base
-
     root = tmp_path_factory.mktemp("routing")
-    base = write_xvla_base(build_tiny_xvla(root), root / "base")
-    write_skill_dataset(root / "flip", "flip", episodes=2, frames=12)
-    meta = LeRobotDatasetMetadata("orthoskill/flip", root=root / "flip")
-    config = OrthoSkillConfig(
-        base_path=str(base), skill="flip", lora_rank=4, n_basis=4, grad_max_batches=2, device="cpu"
-    )
-    OrthoSkillPolicy(config, dataset_meta=meta).save_pretrained(root / "ckpt")
+    start_flip(root)[2].save_pretrained(root / "ckpt")
     return root / "ckpt"
 
 
