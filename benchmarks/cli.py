@@ -54,13 +54,21 @@ def main(argv: list[str] | None = None) -> int:
     extras["base_parameters"] = sum(math.prod(s) for s in weight_shapes(base / MODEL_FILE).values())
     chains = result["continual"].get("orthoskill")
     cfg.report_dir.mkdir(parents=True, exist_ok=True)
-    if chains:
-        from .evaluate import env_config
+    from .evaluate import env_config
+    from .methods import METHODS
 
-        final = Path(chains[0]["stages"][-1]["checkpoint"])
-        extras["latency"] = inference_latency(
-            final, base, env_config(cfg.skills[0], cfg.image_size, cfg.obs_type, cfg.spread)
+    # every method that serves a routed bank: its last checkpoint against the base, one after the other (alone)
+    routed = [n for n in result["continual"] if METHODS[n].family == "orthoskill" and METHODS[n].decoder == "moe"]
+    extras["latency"] = {
+        name: inference_latency(
+            Path(result["continual"][name][0]["stages"][-1]["checkpoint"]),
+            base,
+            env_config(cfg.skills[0], cfg.image_size, cfg.obs_type, cfg.spread),
         )
+        for name in routed
+    }
+    if chains:
+        final = Path(chains[0]["stages"][-1]["checkpoint"])
         extras["latency_skills"] = len(chains[0]["ordering"])
         if cfg.rerun:
             record_rollouts(final, chains[0]["ordering"], cfg, cfg.report_dir / "rollouts.rrd")

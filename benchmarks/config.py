@@ -44,8 +44,22 @@ RECORDED_OBS_TYPE: dict[ObsType, ObsType] = {
     ObsType.PIXELS_AGENT_POS: ObsType.PIXELS_AGENT_POS_ENV_STATE,
 }
 
-#: The quick preset's methods: every baseline of the paper's main table (smoke runs the same).
-QUICK_METHODS = ("orthoskill", "keeplora", "seqlora", "inclora", "ewc", "olora", "peft_osf", "joint", "single", "base")
+#: The quick preset's methods: OrthoSkill's default and paper recipes, the routed LoRA bank, and every baseline of the
+#: paper's main table (smoke runs the same).
+QUICK_METHODS = (
+    "orthoskill",
+    "orthoskill_paper",
+    "routed_lora_bank",
+    "keeplora",
+    "seqlora",
+    "inclora",
+    "ewc",
+    "olora",
+    "peft_osf",
+    "joint",
+    "single",
+    "base",
+)
 
 
 # The quick preset, the CPU default: the CPU suite (four short primitives in two conflicting pairs), sized by

@@ -10,8 +10,16 @@ skills unlearnable (``orthoskill_bench.studies.decoder_reach``). Only the plugin
 Only the recipe differs:
 
 ============================  =================================================================================
-``orthoskill``                ``--policy.type=orthoskill``, ε_VLM 0.99 / ε_Head 0.9999, MoE decoder (the paper)
-``keeplora``                  the same plugin, unified ε = 0.999 (paper Table 5), frozen decoder (Unified-Frozen)
+``orthoskill``                ``--policy.type=orthoskill`` with no method flags: the plugin's default recipe (the VLM's
+                              orthogonal adapters merged, bases from its inputs at ε_VLM 0.99; each skill's ActionHead
+                              adapters and decoder expert routed)
+``orthoskill_paper``          the paper's recipe: every adapter orthogonal and merged, gradient bases, ε_VLM 0.99 /
+                              ε_Head 0.9999, MoE decoder (``--policy.recipe=paper``)
+``routed_lora_bank``          the field's strongest design without replay or a task id (CLARE's, CORAL's): one LoRA
+                              adapter per skill on every adapted layer, trained from the warm base on that skill alone,
+                              never merged, picked with its decoder expert by the same router
+                              (``--policy.skill_adapters=all``)
+``keeplora``                  the paper's recipe, unified ε = 0.999 (paper Table 5), frozen decoder (Unified-Frozen)
 ``separated_frozen``          ε 0.99 / 0.9999, frozen decoder (ablation)
 ``unified_moe``               ε 0.999 / 0.999, MoE decoder (ablation)
 ``seqlora``                   LeRobot's ``--peft.method_type=LORA``: one adapter, trained on skill after skill
@@ -60,19 +68,41 @@ class Method:
     fresh_adapter_per_skill: bool = False  # IncLoRA: merge after each skill, start a new adapter
     regularizer: Regularizer | None = None
     reg_lambda: float | None = None
+    # orthoskill: the plugin's defaults, with no method flag (eps_* and decoder then say what they resolve to)
+    default_recipe: bool = False
+    args: tuple[str, ...] = ()  # orthoskill: further first-stage flags of the recipe
 
     @property
     def continual(self) -> bool:
         return self.family in ("orthoskill", "peft")
 
 
+#: The paper's recipe (its bases, thresholds and merged adapters), under which its ablation cells differ.
+PAPER = ("--policy.recipe=paper",)
+
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
-        Method("orthoskill", "OrthoSkill (Separated-MoE)", "orthoskill", 0.99, 0.9999, "moe"),
-        Method("keeplora", "KeepLoRA (Unified-Frozen)", "orthoskill", 0.999, 0.999, "frozen"),
-        Method("separated_frozen", "Separated-Frozen", "orthoskill", 0.99, 0.9999, "frozen"),
-        Method("unified_moe", "Unified-MoE", "orthoskill", 0.999, 0.999, "moe"),
+        Method("orthoskill", "OrthoSkill", "orthoskill", 0.99, None, "moe", default_recipe=True),
+        Method(
+            "orthoskill_paper",
+            "OrthoSkill (paper recipe)",
+            "orthoskill",
+            0.99,
+            0.9999,
+            "moe",
+            args=("--policy.recipe=paper",),
+        ),
+        Method(
+            "routed_lora_bank",
+            "Routed LoRA bank (one adapter per skill)",
+            "orthoskill",
+            decoder="moe",
+            args=("--policy.skill_adapters=all",),
+        ),
+        Method("keeplora", "KeepLoRA (Unified-Frozen)", "orthoskill", 0.999, 0.999, "frozen", args=PAPER),
+        Method("separated_frozen", "Separated-Frozen", "orthoskill", 0.99, 0.9999, "frozen", args=PAPER),
+        Method("unified_moe", "Unified-MoE", "orthoskill", 0.999, 0.999, "moe", args=PAPER),
         Method("seqlora", "SeqLoRA (peft LORA)", "peft", peft_type="LORA"),
         Method("inclora", "IncLoRA (fresh LoRA per skill)", "peft", peft_type="LORA", fresh_adapter_per_skill=True),
         Method("peft_osf", "peft OSF", "peft", peft_type="OSF"),
@@ -97,7 +127,7 @@ ABLATION_CELLS = {
     ("Unified", "Frozen"): "keeplora",
     ("Separated", "Frozen"): "separated_frozen",
     ("Unified", "MoE"): "unified_moe",
-    ("Separated", "MoE"): "orthoskill",
+    ("Separated", "MoE"): "orthoskill_paper",
 }
 
 

@@ -294,7 +294,8 @@ class Pipeline:
                     stage / regularizers.STATE_FILE,
                 )
             oracle = None
-            if method.decoder == "moe" and i == len(ordering) - 1:  # router vs oracle, after the last skill
+            # router vs oracle after the last skill, for the default (the other routed rows share its router)
+            if method.name == "orthoskill" and i == len(ordering) - 1:
                 oracle = {s: k for k, s in enumerate(ordering)}
             if not shared:
                 evaluation = self.evaluate(checkpoint, ordering[: i + 1], stage / "eval.json", oracle)

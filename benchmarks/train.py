@@ -95,6 +95,15 @@ def common_args(
     ]
 
 
+def recipe_args(method: Method) -> list[str]:
+    """An orthoskill method's recipe flags: none for the plugin's default recipe, else its thresholds, decoder and
+    further flags."""
+    if method.default_recipe:
+        return list(method.args)
+    flags = [f"--policy.{name}={getattr(method, name)}" for name in ("eps_vlm", "eps_head", "decoder")]
+    return [flag for flag in flags if not flag.endswith("=None")] + list(method.args)
+
+
 def stage_args(
     cfg: BenchConfig, method: Method, skill: str, previous: Path | None, base: Path, targets: str
 ) -> list[str]:
@@ -107,9 +116,7 @@ def stage_args(
                 f"--policy.skill={skill}",
                 f"--policy.lora_rank={cfg.lora_rank}",
                 f"--policy.n_basis={cfg.n_basis}",
-                f"--policy.eps_vlm={method.eps_vlm}",
-                f"--policy.eps_head={method.eps_head}",
-                f"--policy.decoder={method.decoder}",
+                *recipe_args(method),
                 f"--policy.grad_max_batches={cfg.grad_max_batches}",
                 f"--policy.grad_batch_size={cfg.grad_batch_size}",
                 f"--policy.grad_seed={cfg.seed}",

@@ -20,6 +20,7 @@ _EXPORTS = {
     "RoutingDecision": "decoder",
     "accumulate_gradients": "gradients",
     "OrthogonalLoraLinear": "lora",
+    "RoutedLoraLinear": "bank",
     "orthogonal_lora_init": "lora",
     "area_under_curve": "metrics",
     "continual_metrics": "metrics",
@@ -27,6 +28,8 @@ _EXPORTS = {
     "forward_transfer": "metrics",
     "negative_backward_transfer": "metrics",
     "BasisSource": "options",
+    "Recipe": "options",
+    "SkillAdapters": "options",
     "LoraInitSvd": "options",
     "ROUTER_RULES": "options",
     "RoutingFeatures": "options",
@@ -64,11 +67,14 @@ __all__ = [
     "LoraInitSvd",
     "OrthoSkillAdapter",
     "OrthogonalLoraLinear",
+    "Recipe",
     "Role",
     "RoleMap",
+    "RoutedLoraLinear",
     "RoutingDecision",
     "RoutingFeatures",
     "RoutingRule",
+    "SkillAdapters",
     "SkillRecord",
     "SkillSubspace",
     "SubspaceCapacityWarning",
@@ -106,6 +112,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:
     from .adapter import DECODER_EXPERT_KEY, OrthoSkillAdapter, SkillRecord
+    from .bank import RoutedLoraLinear
     from .decoder import FeatureAwareMoEDecoder, RoutingDecision
     from .gradients import accumulate_gradients
     from .lora import OrthogonalLoraLinear, orthogonal_lora_init
@@ -116,7 +123,7 @@ if TYPE_CHECKING:
         forward_transfer,
         negative_backward_transfer,
     )
-    from .options import ROUTER_RULES, BasisSource, LoraInitSvd, RoutingFeatures, RoutingRule
+    from .options import ROUTER_RULES, BasisSource, LoraInitSvd, Recipe, RoutingFeatures, RoutingRule, SkillAdapters
     from .roles import DEFAULT_THRESHOLDS, BudgetConfig, LayerSpec, Role, RoleMap, discover_layers
     from .routing import FeatureMoments, affine_scores, route, routing_basis_from_gradient, routing_energies
     from .subspace import (

@@ -28,7 +28,8 @@ import torch
 from torch import Tensor, nn
 from torch.profiler import record_function
 
-from .decoder import FeatureAwareMoEDecoder, linear_dims
+from .bank import RoutedLoraLinear
+from .decoder import FeatureAwareMoEDecoder, RoutingDecision, linear_dims
 from .gradients import accumulate_gradients
 from .lora import OrthogonalLoraLinear, orthogonal_lora_init
 from .options import BasisSource, LoraInitSvd, RoutingFeatures, RoutingRule, choice
@@ -150,20 +151,43 @@ class OrthoSkillAdapter:
         routing_features: str = RoutingFeatures.PROBE,
         routing_probe: str | None = None,
         basis_source: str = BasisSource.GRADIENT,
+        routed_roles: Sequence[Role | str] = (),
+        routed_rank: int | None = None,
     ) -> None:
         """``decoder_experts=False``: the paper's Frozen-decoder ablation (e.g. KeepLoRA), the decoder wrapped with an
         empty bank so its output is exactly the base's. ``routing_rule``: the router's rule at inference (the
         post-skill pass measures what every rule needs, ``routing_rank`` principal directions per skill for the
         affine one). ``routing_features``: what the affine rule reads, the decoder's input or the input of the
         ``routing_probe`` layer (default: the first adapted layer), which frozen modules compute, so no later skill
-        moves an old skill's routing features (docs/design.md, "What the router reads")."""
+        moves an old skill's routing features (docs/design.md, "What the router reads"). ``routed_roles``: the roles
+        whose layers get routed skill adapters (:class:`~lerobot_orthoskill.bank.RoutedLoraLinear`: one adapter of
+        ``routed_rank`` per skill, picked by the same router as the decoder expert, never merged) instead of the
+        orthogonal adapters merged into shared weights."""
         if rank <= 0:
             raise ValueError(f"LoRA rank must be positive, got {rank}")
         too_small = [layer.name for layer in layers if layer.in_features < rank]
         if too_small:
             raise ValueError(f"LoRA rank {rank} exceeds the input size of {too_small[:3]}; use a smaller rank")
         self.model = model
-        self.layers = list(layers)
+        routed = {Role(role) for role in routed_roles}
+        self.layers = [layer for layer in layers if layer.role not in routed]
+        self.routed_layers = [layer for layer in layers if layer.role in routed]
+        self.routed_rank = rank if routed_rank is None else int(routed_rank)
+        if self.routed_layers and not decoder_experts:
+            raise ValueError(
+                "routed skill adapters follow the decoder experts' routing: they need the MoE decoder "
+                "(decoder_experts=True), or no routed roles"
+            )
+        if self.routed_layers and RoutingFeatures(routing_features) is not RoutingFeatures.PROBE:
+            raise ValueError(
+                "routed skill adapters run before the decoder, so the router must decide from the probe's features: "
+                "use routing_features='probe', or no routed roles"
+            )
+        too_small = [layer.name for layer in self.routed_layers if layer.in_features < self.routed_rank]
+        if too_small:
+            raise ValueError(
+                f"skill adapter rank {self.routed_rank} exceeds the input size of {too_small[:3]}; use a smaller rank"
+            )
         self.decoder_name = decoder_name
         self.rank = rank
         self.lora_alpha = lora_alpha
@@ -175,8 +199,8 @@ class OrthoSkillAdapter:
         self.routing_probe: str | None = None
         routing_dim = None
         if self.routing_features is RoutingFeatures.PROBE:
-            self.routing_probe = routing_probe or self.layers[0].name
-            routing_dim = _input_width(model, self.routing_probe, self.layers)
+            self.routing_probe = routing_probe or layers[0].name
+            routing_dim = _input_width(model, self.routing_probe, layers)
         elif routing_probe is not None:
             raise ValueError("routing_probe is read with routing_features='probe' only")
         decoder = get_submodule(model, decoder_name)
@@ -191,6 +215,12 @@ class OrthoSkillAdapter:
             )
             replace_submodule(model, decoder_name, decoder)
         self.decoder: FeatureAwareMoEDecoder = decoder
+        for layer in self.routed_layers:
+            module = get_submodule(model, layer.name)
+            if not isinstance(module, RoutedLoraLinear):
+                module = RoutedLoraLinear(module, self.routed_rank, lora_alpha)
+                replace_submodule(model, layer.name, module)
+            module.set_route(self._route_skill_adapters)
         self._probe_listeners: list[Callable[[Tensor], None]] = []
         self._probe_handle = None
         self._attach_probe()
@@ -229,7 +259,7 @@ class OrthoSkillAdapter:
     def pre_skill_targets(self) -> dict[str, nn.Parameter]:
         """The weights whose gradients ``G′`` :meth:`begin_skill` needs."""
         self._require_plain_layers("the pre-skill gradient pass")
-        return {layer.name: get_submodule(self.model, layer.name).weight for layer in self.layers}
+        return {layer.name: get_submodule(self.model, layer.name).weight for layer in self.layers + self.routed_layers}
 
     @record_function("orthoskill.lora_init_svd")
     def lora_inits(self, gradients: Mapping[str, Tensor]) -> dict[str, Tensor]:
@@ -238,21 +268,22 @@ class OrthoSkillAdapter:
         Split from :meth:`begin_skill` so a distributed trainer can run the SVDs once (rank 0) and
         broadcast the result.
         """
-        missing = [layer.name for layer in self.layers if layer.name not in gradients]
+        missing = [layer.name for layer in self.layers + self.routed_layers if layer.name not in gradients]
         if missing:
             raise ValueError(f"pre-skill gradients are missing for {len(missing)} layers, e.g. {missing[:3]}")
         inits = {}
-        for layer in self.layers:
+        for layer in self.layers + self.routed_layers:
             gradient = gradients[layer.name]
             if not all_finite(gradient):
                 raise ValueError(
                     f"pre-skill gradient of {layer.name} has NaN/inf entries: the loss diverged on this skill's "
                     "data; check the dataset (non-finite actions/states) and the base's normalization stats"
                 )
-            basis = self.subspaces[layer.name].basis.to(gradient.device)
-            inits[layer.name] = orthogonal_lora_init(
-                input_space_gradient(gradient), basis, self.rank, self.lora_init_svd
-            )
+            if layer.name in self.subspaces:
+                basis, rank = self.subspaces[layer.name].basis.to(gradient.device), self.rank
+            else:  # a routed skill adapter shares nothing with older skills: the gradient's own top directions
+                basis, rank = gradient.new_zeros(layer.in_features, 0, dtype=torch.float32), self.routed_rank
+            inits[layer.name] = orthogonal_lora_init(input_space_gradient(gradient), basis, rank, self.lora_init_svd)
         return inits
 
     @torch.no_grad()
@@ -303,6 +334,15 @@ class OrthoSkillAdapter:
         inits = self.lora_inits(gradients) if lora_inits is None else lora_inits
         self.install_adapters(inits)
         index = self.decoder.add_expert() if self.decoder_experts else None
+        for layer in self.routed_layers:
+            down = inits[layer.name]
+            if tuple(down.shape) != (layer.in_features, self.routed_rank):
+                raise ValueError(
+                    f"A of {layer.name} must be ({layer.in_features}, {self.routed_rank}), got {tuple(down.shape)}"
+                )
+            slot = get_submodule(self.model, layer.name).add_slot(down)
+            if slot != index:
+                raise RuntimeError(f"{layer.name} has adapter slot {slot} for expert {index}: the bank is out of step")
         self.reopen_skill(name, index)
 
     def install_adapters(self, lora_inits: Mapping[str, Tensor]) -> None:
@@ -326,6 +366,8 @@ class OrthoSkillAdapter:
             raise RuntimeError("prepare_for needs a freshly wrapped model")
         for _ in range(snapshot.num_experts):
             self.decoder.add_expert()
+            for layer in self.routed_layers:
+                get_submodule(self.model, layer.name).add_slot()
         if snapshot.stage is not None:
             self.install_adapters({spec.name: torch.zeros(spec.in_features, self.rank) for spec in self.layers})
 
@@ -354,6 +396,8 @@ class OrthoSkillAdapter:
             expert.requires_grad_(False)
         if expert_index is not None:
             self.decoder.experts[expert_index].requires_grad_(True)
+        for layer in self.routed_layers:
+            get_submodule(self.model, layer.name).train_slot(expert_index)
         self.current_skill = name
 
     def trainable_parameters(self) -> dict[str, nn.Parameter]:
@@ -367,6 +411,8 @@ class OrthoSkillAdapter:
                 params[f"{layer.name}.lora_B.weight"] = module.up_projection
         index = self.decoder.active_expert
         if index is not None:
+            for layer in self.routed_layers:
+                params[f"{layer.name}.lora_B.{index}"] = get_submodule(self.model, layer.name).lora_B[index]
             params[f"{self.decoder_name}.experts.{index}"] = self.decoder.experts[index]
         return params
 
@@ -464,6 +510,8 @@ class OrthoSkillAdapter:
                     record.index, consolidation.routing_mean, consolidation.routing_affine_basis
                 )
             self.decoder.experts[record.index].requires_grad_(False)
+        for layer in self.routed_layers:
+            get_submodule(self.model, layer.name).train_slot(None)
         self.decoder.active_expert = None
         self.skills.append(record)
         self.current_skill = None
@@ -581,6 +629,36 @@ class OrthoSkillAdapter:
         }
 
     # ------------------------------------------------------------------ internals
+    def forget_routing_context(self) -> None:
+        """Drop the probe's features of the last pass. Call it before each inference pass (the plugin does, at every
+        ``predict_action_chunk`` / ``select_action``): a routed adapter that runs before the probe then fails with a
+        clear error instead of serving the previous chunk's decision."""
+        self.decoder.set_routing_context(None)
+
+    def _route_skill_adapters(self, features: Tensor) -> RoutingDecision | None:
+        """The decision a routed skill adapter serves: the decoder's (the skill being trained, an oracle id, or the
+        router's once-per-chunk choice from the probe's features); None for the base layer alone (no skill yet, or
+        the pre-skill pass, where the new skill's adapter is still zero)."""
+        decoder = self.decoder
+        if decoder._base_only:
+            return None
+        decided = decoder._context_decision
+        if (
+            decided is not None
+            and decoder.active_expert is None
+            and decoder._oracle is None
+            and decided.experts.shape[0] == features.shape[0]
+        ):
+            return decided  # the chunk's decision, already made (what select_experts returns, without its checks)
+        if not decoder.num_experts:
+            return None
+        if decoder.active_expert is None and decoder._oracle is None and decoder.rule != RoutingRule.AFFINE:
+            raise RuntimeError(
+                "routed skill adapters run before the decoder, so the router must decide from the probe's features "
+                f"(rule 'affine'); the decoder's rule is {decoder.rule!r}"
+            )
+        return decoder.select_experts(features)
+
     def _attach_probe(self) -> None:
         """Hook the routing probe's current module (surgery replaces it: LoRA in, merge out) so that its input
         reaches the decoder's router, and the post-skill pass's statistics, at every forward pass."""

@@ -7,8 +7,8 @@ What a current save writes never goes through here. Each entry says which versio
 * state format 1, before the integrity block (:data:`UNDIGESTED_VERSIONS`: save ids only, no digests);
 * checkpoints from before the affine routing rule: no feature-statistics buffers in the weights
   (:data:`OPTIONAL_WEIGHT_SUFFIXES`) nor in a saved consolidation; their experts route by the paper's rule;
-* config.json files from before ``routing_features`` existed: the state's fingerprint says what the bank's routing
-  statistics were measured on (:func:`settings_missing_from_config`).
+* config.json files from before ``routing_features`` or ``skill_adapters`` existed: the state's fingerprint says what
+  the bank's routing statistics were measured on, and that no adapter was routed (:func:`settings_missing_from_config`).
 
 Dependency-free, like :mod:`.options`.
 """
@@ -46,15 +46,16 @@ def required_weights(missing: set[str]) -> set[str]:
 
 def settings_missing_from_config(config_json: Mapping[str, Any], fingerprint: Mapping[str, Any]) -> dict[str, Any]:
     """Settings a checkpoint's config.json does not carry because it was written before they existed, read from its
-    state's fingerprint: a state without a routing probe routed on the decoder's input."""
-    if "routing_features" in config_json:
-        return {}
-    probe = fingerprint.get("routing_probe")
-    return (
-        {"routing_features": "decoder", "routing_probe": None}
-        if probe is None
-        else {
-            "routing_features": "probe",
-            "routing_probe": probe[0],
-        }
-    )
+    state's fingerprint: a state without a routing probe routed on the decoder's input, and one without routed layers
+    had every adapter orthogonal and merged (the paper's recipe, the only one then)."""
+    missing: dict[str, Any] = {}
+    if "routing_features" not in config_json:
+        probe = fingerprint.get("routing_probe")
+        missing.update(
+            {"routing_features": "decoder", "routing_probe": None}
+            if probe is None
+            else {"routing_features": "probe", "routing_probe": probe[0]}
+        )
+    if "skill_adapters" not in config_json and "routed_layers" not in fingerprint:
+        missing.update({"recipe": "paper", "skill_adapters": "none"})
+    return missing

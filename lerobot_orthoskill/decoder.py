@@ -406,7 +406,8 @@ class FeatureAwareMoEDecoder(nn.Module):
         if self._context is None:
             raise RuntimeError(
                 "the router reads the probe's features (routing_features='probe') but none were set before this "
-                "decoder call: the routing probe layer did not run first (check OrthoSkillAdapter's routing_probe)"
+                "call: the routing probe layer did not run first (check OrthoSkillAdapter's routing_probe; routed "
+                "skill adapters must run after it)"
             )
         if self._context.shape[0] != batch:
             raise RuntimeError(

@@ -67,3 +67,22 @@ def choice[E: StrEnum](enum: type[E], value: str, what: str, allowed: tuple[E, .
         listing = f"{', '.join(names[:-1])} or {names[-1]}" if len(names) > 1 else names[0]
         raise ValueError(f"{what} must be one of {listing}, got {value!r}") from None
     return member
+
+
+class Recipe(StrEnum):
+    """The method's recipe: the defaults of the options it sets (each can still be set on its own)."""
+
+    # the plugin's default: the ActionHead's adapters routed per skill (SkillAdapters.ACTION_HEAD), the VLM's
+    # orthogonal and merged with bases grown from the layers' inputs (BasisSource.ACTIVATION) at ε 0.99
+    ROUTED = "routed"
+    # the paper's: every adapter orthogonal and merged, gradient bases (the base's built-in choice), ε 0.99 / 0.9999
+    PAPER = "paper"
+
+
+class SkillAdapters(StrEnum):
+    """Which roles' layers get routed skill adapters (:mod:`lerobot_orthoskill.bank`): one adapter per skill, picked by
+    the router with the decoder expert and never merged, instead of orthogonal adapters merged into shared weights."""
+
+    NONE = "none"  # the paper: every adapted layer orthogonal and merged
+    ACTION_HEAD = "action_head"  # the ActionHead's layers routed per skill, the VLM's orthogonal and merged
+    ALL = "all"  # every adapted layer routed per skill (a routed LoRA bank: the shared weights never change)

@@ -119,6 +119,11 @@ def fingerprint(adapter: OrthoSkillAdapter) -> dict[str, Any]:
         found["decoder_experts"] = False
     if adapter.routing_probe is not None:  # likewise: states without it routed on the decoder's input
         found["routing_probe"] = [adapter.routing_probe, adapter.decoder.routing_dim]
+    if adapter.routed_layers:  # likewise: states without them route the decoder expert alone
+        found["routed_layers"] = [
+            [spec.name, spec.role.value, spec.in_features, spec.out_features] for spec in adapter.routed_layers
+        ]
+        found["routed_rank"] = adapter.routed_rank
     return found
 
 
@@ -314,6 +319,15 @@ class AdapterState:
             problems.append(f"LoRA rank {saved.get('rank')} vs {ours['rank']}")
         if saved.get("decoder") != ours["decoder"]:
             problems.append(f"decoder {saved.get('decoder')} vs {ours['decoder']}")
+        if (saved.get("routed_layers"), saved.get("routed_rank")) != (
+            ours.get("routed_layers"),
+            ours.get("routed_rank"),
+        ):
+            problems.append(
+                f"routed skill adapters: {len(saved.get('routed_layers') or [])} layers at rank "
+                f"{saved.get('routed_rank')} in the checkpoint, {len(ours.get('routed_layers') or [])} at rank "
+                f"{ours.get('routed_rank')} here (--policy.skill_adapters / skill_adapter_rank)"
+            )
         if saved.get("routing_probe") != ours.get("routing_probe"):
             problems.append(
                 f"routing features: the checkpoint's statistics are of {_routing_source(saved)}, this model routes on "

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -78,6 +79,10 @@ def _normalization(checkpoint: Path, records: list[dict]) -> dict:
     return {"from": source, "record": record, "features": features}
 
 
+#: A routed skill adapter's factor in a state dict: ``<layer>.lora_A.<slot>`` / ``<layer>.lora_B.<slot>``.
+ROUTED_FACTOR = re.compile(r"\.lora_[AB]\.\d+$")
+
+
 def checkpoint_summary(checkpoint: str | Path) -> dict:
     """Everything ``orthoskill info`` prints, as a dict."""
     checkpoint = Path(checkpoint)
@@ -90,10 +95,12 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     meta = saved.meta
     decoder_name, d_in, d_out, n_basis = meta["fingerprint"]["decoder"]
     shapes = checkpoint_format.weight_shapes(checkpoint / MODEL_FILE)
-    counts = {"base": 0, "experts": 0, "routing": 0, "lora": 0}
+    counts = {"base": 0, "experts": 0, "routing": 0, "skill_adapters": 0, "lora": 0}
     for key, shape in shapes.items():
         if ".experts." in key:
             counts["experts"] += math.prod(shape)
+        elif ROUTED_FACTOR.search(key):  # routed skill adapters (peft's open-stage LoRA ends in ".weight")
+            counts["skill_adapters"] += math.prod(shape)
         elif key.endswith(("routing_bases", "routing_means", "routing_affine_bases")):
             counts["routing"] += math.prod(shape)
         elif key.endswith(("has_routing_basis", "has_routing_stats")):
@@ -119,7 +126,10 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
     d_route = int(affine[-2]) if affine else d_in
     # a frozen decoder (--policy.decoder=frozen) adds nothing per skill
     per_skill = d_in * (d_out + n_basis) + (d_route * (1 + routing_rank) if affine else 0)
-    per_skill = per_skill if meta["fingerprint"].get("decoder_experts", True) else 0
+    # routed skill adapters: A (r × d_in) and B (d_out × r) per skill on each routed layer
+    routed_rank = meta["fingerprint"].get("routed_rank", 0)
+    routed = sum(routed_rank * (d_i + d_o) for _, _, d_i, d_o in meta["fingerprint"].get("routed_layers", []))
+    per_skill = per_skill + routed if meta["fingerprint"].get("decoder_experts", True) else 0
     base, processors = _base_and_processors(checkpoint)
     return {
         "checkpoint": str(checkpoint),
@@ -144,7 +154,8 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
         "adapted_layers": len(meta["fingerprint"]["layers"]),
         "parameters": counts,
         "floats_per_skill_at_inference": per_skill,
-        "inference_overhead_vs_base": (counts["experts"] + counts["routing"]) / max(counts["base"], 1),
+        "inference_overhead_vs_base": (counts["experts"] + counts["routing"] + counts["skill_adapters"])
+        / max(counts["base"], 1),
         "subspace_basis_floats": bases,
     }
 
@@ -260,7 +271,7 @@ def _print_info(summary: dict) -> None:
     )
     print(
         f"inference footprint: +{summary['floats_per_skill_at_inference']:,} floats per skill "
-        f"(d_h·(d_a + n_basis) + d_route·(1 + routing rank)); "
+        f"(d_h·(d_a + n_basis) + d_route·(1 + routing rank) + r·(d_in + d_out) per routed layer); "
         f"total {summary['inference_overhead_vs_base']:.4%} of the base"
     )
     print(

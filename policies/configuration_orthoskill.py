@@ -13,7 +13,15 @@ import draccus
 from lerobot.configs import PreTrainedConfig
 from lerobot.optim import LRSchedulerConfig, OptimizerConfig
 
-from lerobot_orthoskill.options import BasisSource, LoraInitSvd, RoutingFeatures, RoutingRule, choice
+from lerobot_orthoskill.options import (
+    BasisSource,
+    LoraInitSvd,
+    Recipe,
+    RoutingFeatures,
+    RoutingRule,
+    SkillAdapters,
+    choice,
+)
 from lerobot_orthoskill.roles import DEFAULT_THRESHOLDS, BudgetConfig, Role
 
 logger = logging.getLogger(__name__)
@@ -98,6 +106,11 @@ class OrthoSkillConfig(PreTrainedConfig):
     # kept (bases stay protected) but renamed "<name>@<expert>" and taken out of routing.
     overwrite_skill: bool = False
 
+    # ---- the recipe: "routed" (the default: each skill's ActionHead adapters routed with its decoder expert, the VLM's
+    # orthogonal and merged with activation bases) or "paper" (every adapter orthogonal and merged, gradient bases,
+    # ε 0.99 / 0.9999). It sets the defaults of skill_adapters, basis_source and the thresholds; each can be set apart.
+    recipe: Recipe = Recipe.ROUTED
+
     # ---- orthogonal LoRA (paper Table 5: rank 64, scaling 1)
     lora_rank: int = 64
     lora_alpha: float | None = None  # None: alpha = rank (scaling 1)
@@ -130,6 +143,13 @@ class OrthoSkillConfig(PreTrainedConfig):
     # "decoder", the decoder's input at every denoising step (what the paper rule always reads)
     routing_features: RoutingFeatures = RoutingFeatures.PROBE
     routing_probe: str | None = None  # a module name (policy.base.named_modules()); None: the first adapted layer
+    # Routed skill adapters (lerobot_orthoskill.bank): the roles whose layers get one LoRA adapter per skill, picked by
+    # the same router as the decoder expert and never merged ("action_head"; "all": a routed LoRA bank), instead of
+    # orthogonal adapters merged into the shared weights ("none", the paper). Each needs the MoE decoder and the
+    # probe's routing features. None: the recipe's ("action_head" for "routed" where it can be routed: with the MoE
+    # decoder, the probe's features and the affine or oracle rule; else "none").
+    skill_adapters: SkillAdapters | None = None
+    skill_adapter_rank: int = 8  # rank of each skill's routed adapters
 
     # ---- gradient passes (pre-skill G′, post-skill G_k)
     grad_max_batches: int | None = 64
@@ -175,7 +195,8 @@ class OrthoSkillConfig(PreTrainedConfig):
     divergence_window: int = 20
     # What the post-skill pass grows each layer's basis M from: "gradient" (the paper, G_k) or "activation" (the
     # layer's inputs, GPM-style: every direction the skill's inputs take, so more of the input space is used).
-    # None: the base's built-in choice (gradient; activation on pi0.5), written into the checkpoint's config.
+    # None: the recipe's ("routed", where it routes: activation; else the base's built-in choice, gradient, activation
+    # on pi0.5), written into the checkpoint's config.
     basis_source: BasisSource | None = None
 
     # ---- optimizer and scheduler: the base's own presets (their class, parameter groups and betas: X-VLA's VLM at
@@ -229,6 +250,30 @@ class OrthoSkillConfig(PreTrainedConfig):
             raise ValueError(f"--policy.routing_rank must be positive, got {self.routing_rank}")
         if self.routing_probe is not None and self.routing_features is not RoutingFeatures.PROBE:
             raise ValueError("--policy.routing_probe is read with --policy.routing_features=probe only")
+        self.recipe = choice(Recipe, self.recipe, "--policy.recipe")
+        if self.skill_adapters is None:
+            routable = (
+                self.decoder is DecoderMode.MOE
+                and self.routing_features is RoutingFeatures.PROBE
+                and self.routing is not RoutingRule.PAPER
+            )
+            routed = self.recipe is Recipe.ROUTED and routable
+            self.skill_adapters = SkillAdapters.ACTION_HEAD if routed else SkillAdapters.NONE
+        self.skill_adapters = choice(SkillAdapters, self.skill_adapters, "--policy.skill_adapters")
+        if self.skill_adapter_rank <= 0:
+            raise ValueError(f"--policy.skill_adapter_rank must be positive, got {self.skill_adapter_rank}")
+        if self.skill_adapters is not SkillAdapters.NONE:
+            if self.decoder is not DecoderMode.MOE:
+                raise ValueError(
+                    f"--policy.skill_adapters={self.skill_adapters} routes each skill's adapters with its decoder "
+                    "expert: it needs --policy.decoder=moe (or --policy.skill_adapters=none)"
+                )
+            if self.routing_features is not RoutingFeatures.PROBE or self.routing is RoutingRule.PAPER:
+                raise ValueError(
+                    f"--policy.skill_adapters={self.skill_adapters} is routed before the decoder runs, from the "
+                    "probe's features: it needs --policy.routing_features=probe and --policy.routing=affine (or "
+                    "oracle); or pass --policy.skill_adapters=none"
+                )
         self._base: PreTrainedConfig | None = None
         if self.base_config is not None:
             if "type" not in self.base_config:
@@ -258,6 +303,9 @@ class OrthoSkillConfig(PreTrainedConfig):
         config so that a checkpoint says what its bases grew from and at which thresholds."""
         from .role_maps import default_basis_source
 
+        if self.basis_source is None and self.recipe is Recipe.ROUTED and self.skill_adapters is not SkillAdapters.NONE:
+            # the routed recipe's VLM: its shared adapters protect every direction an old skill's inputs take
+            self.basis_source = BasisSource.ACTIVATION
         if self.basis_source is None and self._base is not None:
             self.basis_source = default_basis_source(self._base.type, bool(self.role_map))
         activation = self.basis_source is BasisSource.ACTIVATION

@@ -45,7 +45,8 @@ from torch import Tensor
 
 from lerobot_orthoskill import OrthoSkillAdapter, SubspaceCapacityWarning, compat, distributed
 from lerobot_orthoskill.adapter import AdapterSnapshot, Consolidation
-from lerobot_orthoskill.options import RoutingFeatures, RoutingRule
+from lerobot_orthoskill.options import Recipe, RoutingFeatures, RoutingRule, SkillAdapters
+from lerobot_orthoskill.roles import Role
 from lerobot_orthoskill.state import AdapterState
 
 from . import checkpoint
@@ -61,6 +62,13 @@ from .stage import (
 )
 
 logger = logging.getLogger(__name__)
+
+#: The roles whose layers each ``--policy.skill_adapters`` choice routes per skill.
+ROUTED_ROLES: dict[SkillAdapters, tuple[Role, ...]] = {
+    SkillAdapters.NONE: (),
+    SkillAdapters.ACTION_HEAD: (Role.ACTION_HEAD,),
+    SkillAdapters.ALL: (Role.VLM, Role.ACTION_HEAD),
+}
 
 #: Batch key holding per-sample skill indices, read when ``routing == "oracle"``.
 SKILL_INDEX_KEY = "skill_index"
@@ -136,6 +144,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
             routing_features=config.routing_features,
             routing_probe=config.routing_probe,
             basis_source=config.basis_source,
+            routed_roles=ROUTED_ROLES[config.skill_adapters],
+            routed_rank=config.skill_adapter_rank,
         )
         self.base.requires_grad_(False)
         self._stage: StageProgress | None = None
@@ -495,6 +505,8 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         return self.adapter.decoder.record_routing()
 
     def _routed(self, batch: dict[str, Tensor]):
+        # each pass routes on its own probe features: none are left over from the last one
+        self.adapter.forget_routing_context()
         if self.config.routing is RoutingRule.ORACLE:
             if SKILL_INDEX_KEY not in batch:
                 raise KeyError(f"routing='oracle' needs per-sample skill indices in batch[{SKILL_INDEX_KEY!r}]")
@@ -533,7 +545,8 @@ def _read_settings_missing_from_config(
         return  # the config was read from this very file already: nothing older to fill in
     missing = compat.settings_missing_from_config(written, saved.meta["fingerprint"])
     for name, value in missing.items():
-        setattr(config, name, RoutingFeatures(value) if name == "routing_features" else value)
+        enum = {"routing_features": RoutingFeatures, "skill_adapters": SkillAdapters, "recipe": Recipe}.get(name)
+        setattr(config, name, value if enum is None else enum(value))
     if missing:
         logger.info("%s: written before %s existed; its state gives %s", source, sorted(missing), missing)
 

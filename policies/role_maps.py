@@ -117,8 +117,9 @@ BUILTIN_ROLES: dict[str, BaseRoles] = {
             name="xvla",
             # Florence's text encoder reads the image tokens and the instruction's as one sequence per sample. At
             # X-VLA-0.9B's sizes the first adapted layer is a window attention of the vision tower, which sees one
-            # row per image window, not per sample (the router cannot read it).
-            routing_probe="model.vlm.language_model.encoder.layers.0.self_attn.k_proj",
+            # row per image window, not per sample (the router cannot read it). The query projection runs first of
+            # the layer's three, so routed skill adapters on the VLM come after the router's decision.
+            routing_probe="model.vlm.language_model.encoder.layers.0.self_attn.q_proj",
             # With a VLM narrower than the action head nothing before the head is adapted, and the first adapted
             # layer (block 0's qkv) reads the noisy action tokens at every denoising step: route on the VLM's
             # output instead, which is frozen then and the same tensor at every step of a chunk.

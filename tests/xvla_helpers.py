@@ -25,9 +25,10 @@ def xvla_batch(policy, batch_size=4, seed=0, tasks=None):
 FAST = {"lora_rank": 4, "n_basis": 4, "grad_max_batches": 2, "device": "cpu"}
 
 
-def start_flip(root):
+def start_flip(root, **config):
     """A tiny X-VLA base (``root / "base"``), a synthetic dataset of skill "flip" (``root / "data" / "flip"``) and an
-    orthoskill policy that has begun that skill on it: ``(base folder, dataset metadata, policy)``."""
+    orthoskill policy that has begun that skill on it (``config``: further OrthoSkillConfig fields): ``(base folder,
+    dataset metadata, policy)``."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
@@ -37,7 +38,7 @@ def start_flip(root):
     base = write_xvla_base(build_tiny_xvla(root), root / "base")
     write_skill_dataset(root / "data" / "flip", "flip", episodes=2, frames=12)
     meta = LeRobotDatasetMetadata("orthoskill/flip", root=root / "data" / "flip")
-    policy = OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base), skill="flip", **FAST), dataset_meta=meta)
+    policy = OrthoSkillPolicy(OrthoSkillConfig(base_path=str(base), skill="flip", **(FAST | config)), dataset_meta=meta)
     return base, meta, policy
 
 

@@ -8,8 +8,11 @@ X-VLA-0.9B's, random init, built offline).
         --skills 0 4 16 --reps 12 --warmup 1 --out benchmarks/results/inference_overhead_real_size.json
 
 The wrapped model is the base with the plugin's default decoder (``--policy.routing=affine`` on frozen features,
-``routing_rank=16``) holding K experts, K routing bases and K feature statistics (random, as after K skills). Merged
-adapters change weight values only, so the rest of the model is the base's computation.
+``routing_rank=16``) holding K experts, K routing bases and K feature statistics (random, as after K skills), and the
+default recipe's routed ActionHead adapters (``--policy.skill_adapters=action_head``, rank 8): K adapters per
+ActionHead layer, the chosen skill's folded in once per decision (``--skill-adapters none``: the paper's recipe, the
+decoder bank alone). The VLM's merged adapters change weight values only, so the rest of the model is the base's
+computation.
 
 How it is timed. One model object is measured in both states: *bare* (the base decoder put back in place of the
 MoE decoder, the router's probe hook removed) and *wrapped*; the switch happens between calls, outside the timed
@@ -20,8 +23,9 @@ block's ratio is kept too, as a measure of the machine's drift). The decoder alo
 (later calls of a chunk, served by the chunk's plan) and the router's decisions per chunk are counted. Memory: the
 parameter + buffer bytes in each state, and, on CUDA, the peak allocated during a call.
 
-``in_chunk_ratio``: the two places where the states compute differently (the module at the decoder's name, the
-routing probe's pre-hooks) are timed inside real chunks by hooks of their own, and their extra milliseconds are put
+``in_chunk_ratio``: the places where the states compute differently (the module at the decoder's name, the routing
+probe's pre-hooks, each routed ActionHead layer against the plain linear layer) are timed inside real chunks by
+hooks of their own, and their extra milliseconds are put
 over the base's chunk. At real size a chunk takes seconds and two chunks of the same state differ by several per
 cent on this machine, far more than the wrapper's cost, so the end-to-end ratio cannot resolve 1 %; this one can.
 On CUDA the hooks time the launches, not the kernels: there the end-to-end ratio is the measure.
@@ -45,6 +49,8 @@ from orthoskill_bench.common import SIZES, build_xvla, interleaved_timings, pair
 
 #: ``--policy.routing_rank``'s default: principal directions per skill of the affine rule.
 ROUTING_RANK = 16
+#: ``--policy.skill_adapter_rank``'s default: rank of each skill's routed ActionHead adapters.
+SKILL_ADAPTER_RANK = 8
 #: Each row's calls are timed in this many interleaved blocks (the ratio pools every pair).
 BLOCKS = 3
 
@@ -77,10 +83,19 @@ def build(size: str, workdir: Path, dtype: str = "float32"):
     return build_xvla(size, workdir, dtype=dtype)
 
 
-def wrap(base, skills: int, n_basis: int = 3, rule: str = "affine", routing_rank: int = ROUTING_RANK):
+def wrap(
+    base,
+    skills: int,
+    n_basis: int = 3,
+    rule: str = "affine",
+    routing_rank: int = ROUTING_RANK,
+    skill_adapters: str = "action_head",
+):
     """A copy of ``base`` with the plugin's default decoder (``--policy.routing=affine``, ``routing_features=probe``)
-    holding ``skills`` experts with routing bases and statistics, as after that many skills → ``(model, adapter)``."""
+    holding ``skills`` experts with routing bases and statistics, and (``skill_adapters``) each skill's routed
+    adapters on those roles' layers, as after that many skills → ``(model, adapter)``."""
     from lerobot_orthoskill import OrthoSkillAdapter
+    from lerobot_policy_orthoskill.modeling_orthoskill import ROUTED_ROLES
     from lerobot_policy_orthoskill.role_maps import resolve_roles
 
     wrapped = copy.deepcopy(base)
@@ -94,6 +109,8 @@ def wrap(base, skills: int, n_basis: int = 3, rule: str = "affine", routing_rank
         routing_rule=rule,
         routing_rank=routing_rank,
         routing_features="probe",
+        routed_roles=ROUTED_ROLES[skill_adapters],
+        routed_rank=SKILL_ADAPTER_RANK,
     )
     decoder = adapter.decoder
     generator = torch.Generator().manual_seed(skills)
@@ -105,6 +122,12 @@ def wrap(base, skills: int, n_basis: int = 3, rule: str = "affine", routing_rank
         decoder.set_routing_basis(index, basis)
         directions, _ = torch.linalg.qr(torch.randn(decoder.routing_dim, decoder.routing_rank, generator=generator))
         decoder.set_routing_stats(index, torch.randn(decoder.routing_dim, generator=generator), directions)
+        for spec in adapter.routed_layers:
+            layer = wrapped.get_submodule(spec.name)
+            down, _ = torch.linalg.qr(torch.randn(spec.in_features, SKILL_ADAPTER_RANK, generator=generator))
+            slot = layer.add_slot(down)
+            with torch.no_grad():
+                layer.lora_B[slot].normal_(0, 1e-3, generator=generator)
     return wrapped.eval(), adapter
 
 
@@ -114,7 +137,10 @@ def bare(model, adapter):
     from lerobot_orthoskill.surgery import replace_submodule
 
     decoder = adapter.decoder
+    routed = {spec.name: model.get_submodule(spec.name) for spec in adapter.routed_layers}
     replace_submodule(model, adapter.decoder_name, decoder.base)
+    for name, layer in routed.items():
+        replace_submodule(model, name, layer.base_layer)
     if adapter._probe_handle is not None:
         adapter._probe_handle.remove()
         adapter._probe_handle = None
@@ -122,6 +148,8 @@ def bare(model, adapter):
         yield model
     finally:
         replace_submodule(model, adapter.decoder_name, decoder)
+        for name, layer in routed.items():
+            replace_submodule(model, name, layer)
         adapter._attach_probe()
 
 
@@ -199,7 +227,7 @@ def chunk_differences_ms(model, adapter, batch, chunks: int) -> dict[str, dict[s
     routing probe's pre-hooks (the router's hook vs none). Every other op is the base's own on the same tensors.
     Medians over ``chunks`` chunks per state, the states alternating."""
     samples: dict[str, dict[str, list[float]]] = {
-        state: {"decoder": [], "probe_hook": []} for state in ("base", "wrapped")
+        state: {"decoder": [], "probe_hook": [], "skill_adapters": []} for state in ("base", "wrapped")
     }
 
     def one_chunk(state: str) -> None:
@@ -207,9 +235,14 @@ def chunk_differences_ms(model, adapter, batch, chunks: int) -> dict[str, dict[s
         probe = model.get_submodule(adapter.routing_probe) if adapter.routing_probe else None
         with spans_of(decoder) as decoder_spans, contextlib.ExitStack() as stack:
             probe_spans = stack.enter_context(spans_of(probe, around_pre_hooks=True)) if probe is not None else []
+            routed_spans = [
+                stack.enter_context(spans_of(model.get_submodule(spec.name))) for spec in adapter.routed_layers
+            ]
+            adapter.forget_routing_context()  # as the policy does before each pass
             timed_call(model, batch)
         samples[state]["decoder"].append(1e3 * sum(decoder_spans))
         samples[state]["probe_hook"].append(1e3 * sum(probe_spans))
+        samples[state]["skill_adapters"].append(1e3 * sum(sum(spans) for spans in routed_spans))
 
     for _ in range(chunks):
         with bare(model, adapter):
@@ -237,9 +270,12 @@ def decoder_call_overhead_us(decoder, args, reps: int = 2000) -> dict[str, float
     return result
 
 
-def measure_skills(base, k: int, batch: dict, reps: int, device: str, label: str, warmup: int = 3) -> dict:
-    """One row: the base with ``k`` skills' decoder bank, bare vs wrapped, on ``batch``."""
-    model, adapter = wrap(base, k)
+def measure_skills(
+    base, k: int, batch: dict, reps: int, device: str, label: str, warmup: int = 3, skill_adapters: str = "action_head"
+) -> dict:
+    """One row: the base with ``k`` skills' bank (decoder experts, and ``skill_adapters``' routed adapters), bare vs
+    wrapped, on ``batch``."""
+    model, adapter = wrap(base, k, skill_adapters=skill_adapters)
     model.to(device)
     peaks = {"base": 0, "wrapped": 0}
 
@@ -268,6 +304,10 @@ def measure_skills(base, k: int, batch: dict, reps: int, device: str, label: str
         base_bytes = held_bytes(model)
         base_parameters = sum(p.numel() for p in model.parameters())
     wrapped_bytes = held_bytes(model)
+    # the chosen skill's folded copy of each routed layer, kept while the decision stays (not a parameter)
+    folded = [model.get_submodule(spec.name)._folded for spec in adapter.routed_layers]
+    folded_bytes = sum(f[1].numel() * f[1].element_size() for f in folded if f is not None)
+    routed_layers = len(adapter.routed_layers)
     routing_probe = adapter.routing_probe
     model = adapter = None  # a real-size copy is gigabytes (the timing closures hold these names): free it now
     return {
@@ -291,6 +331,9 @@ def measure_skills(base, k: int, batch: dict, reps: int, device: str, label: str
         "base_bytes": base_bytes,
         "wrapped_bytes": wrapped_bytes,
         "bytes_ratio": wrapped_bytes / base_bytes,
+        "routed_layers": routed_layers,
+        "folded_bytes": folded_bytes,
+        "bytes_ratio_with_folds": (wrapped_bytes + folded_bytes) / base_bytes,
         "base_parameters": base_parameters,
         "cuda_peak_ratio": peaks["wrapped"] / peaks["base"] if peaks["base"] else None,
     }
@@ -305,12 +348,19 @@ def measure(
     device: str,
     dtype: str = "float32",
     warmup: int = 3,
+    skill_adapters: str = "action_head",
 ) -> list[dict]:
     base = build(size, workdir, dtype)
     batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in inputs(base, batch_size).items()}
     return [
-        {"size": size, "base": base.config.type, "batch_size": batch_size, "dtype": dtype}
-        | measure_skills(base, k, batch, reps, device, f"{size} K={k} batch {batch_size}", warmup)
+        {
+            "size": size,
+            "base": base.config.type,
+            "batch_size": batch_size,
+            "dtype": dtype,
+            "skill_adapters": skill_adapters,
+        }
+        | measure_skills(base, k, batch, reps, device, f"{size} K={k} batch {batch_size}", warmup, skill_adapters)
         for k in skills
     ]
 
@@ -326,6 +376,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--warmup", type=int, default=3, help="untimed rounds before each block")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="X-VLA's dtype option")
+    parser.add_argument(
+        "--skill-adapters",
+        default="action_head",
+        choices=["action_head", "none", "all"],
+        help="the routed adapters of the wrapped state: the default recipe's (action_head), the paper's (none)",
+    )
     parser.add_argument("--quick", action="store_true", help="tiny base, K = 0 and 16, batch 1, 5 reps (a smoke run)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/inference_overhead.json"))
     args = parser.parse_args(argv)
@@ -336,7 +392,15 @@ def main(argv: list[str] | None = None) -> None:
         for size in args.sizes:
             for batch_size in args.batch_sizes:
                 rows += measure(
-                    size, args.skills, args.reps, batch_size, Path(workdir) / size, args.device, args.dtype, args.warmup
+                    size,
+                    args.skills,
+                    args.reps,
+                    batch_size,
+                    Path(workdir) / size,
+                    args.device,
+                    args.dtype,
+                    args.warmup,
+                    args.skill_adapters,
                 )
     for row in rows:
         print(

@@ -129,6 +129,36 @@ def main_table(cfg: BenchConfig, methods: dict[str, Any]) -> list[str]:
     return lines
 
 
+def footprint_section(methods: dict[str, Any], extras: dict[str, Any]) -> list[str]:
+    """Per method that adds to the base at inference: floats per skill, the share of the base, and the latency of
+    its last checkpoint's ``predict_action_chunk`` against the base's."""
+    foot = [(n, e) for n, e in methods.items() if "floats_per_skill" in e]
+    latency = extras.get("latency") or {}
+    if not foot:
+        return []
+    reps = next(iter(latency.values()), {}).get("reps")
+    lines = [
+        "## Footprint and latency",
+        "",
+        f"`predict_action_chunk` of each method's last checkpoint ({extras.get('latency_skills')} skills) against "
+        f"its base: median of {reps} interleaved calls, batch 1, one torch thread (the ratio is the median of the "
+        "per-pair ratios; `benchmarks/perf/inference_overhead.py` measures it at K = 0–16 and at real size).",
+        "",
+        "| method | floats added per skill | share of the base | subspace bases (training only) "
+        "| latency (ms) | base (ms) | ratio |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, entry in foot:
+        lat = latency.get(name)
+        timing = "— | — | —" if lat is None else f"{lat['wrapped_ms']:.1f} | {lat['base_ms']:.1f} | {lat['ratio']:.3f}"
+        lines.append(
+            f"| {entry['label']} | {entry['floats_per_skill']:,} | "
+            f"{entry['floats_per_skill'] / entry['base_parameters']:.2%} of {entry['base_parameters']:,} | "
+            f"{entry['subspace_basis_floats']:,} | {timing} |"
+        )
+    return [*lines, ""]
+
+
 def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: str, extras: dict[str, Any]) -> Path:
     summary = summarize(result)
     out.mkdir(parents=True, exist_ok=True)
@@ -229,37 +259,22 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
         lines += ["## Router", ""]
         for _name, entry in routed:
             order = entry["orderings"][0]
+            oracle = (
+                f" Router Final SR {100 * entry['metrics']['final_sr']['mean']:.2f} % vs oracle routing "
+                f"{100 * entry['oracle_final_sr']['mean']:.2f} %."
+                if "oracle_final_sr" in entry
+                else ""
+            )
             lines += [
                 f"**{entry['label']}**: share of decoder calls (all denoising steps) of each skill's episodes "
-                f"sent to each expert after the last skill; mean diagonal {entry['routing_accuracy']:.1%}. "
-                f"Router Final SR {100 * entry['metrics']['final_sr']['mean']:.2f} % vs oracle routing "
-                f"{100 * entry['oracle_final_sr']['mean']:.2f} %.",
+                f"sent to each expert after the last skill; mean diagonal {entry['routing_accuracy']:.1%}.{oracle}",
                 "",
             ]
             lines += ["| skill \\ expert | " + " | ".join(order) + " |", "|---" * (len(order) + 1) + "|"]
             for skill, row in zip(order, entry["routing_confusion"][0], strict=True):
                 lines.append(f"| {skill} | " + " | ".join(f"{v:.1%}" for v in row) + " |")
             lines.append("")
-    foot = [(n, e) for n, e in methods.items() if "floats_per_skill" in e]
-    if foot or "latency" in extras:
-        lines += ["## Footprint and latency", ""]
-        for _name, entry in foot:
-            lines.append(
-                f"- {entry['label']}: {entry['floats_per_skill']:,} floats added per skill at inference "
-                f"({entry['floats_per_skill'] / entry['base_parameters']:.2%} of the "
-                f"{entry['base_parameters']:,}-parameter base); "
-                "subspace bases (training-time state, not needed at inference): "
-                f"{entry['subspace_basis_floats']:,} floats."
-            )
-        if "latency" in extras:
-            lat = extras["latency"]
-            lines.append(
-                f"- `predict_action_chunk`, orthoskill checkpoint ({extras.get('latency_skills')} experts) "
-                f"vs its base, median of {lat['reps']} interleaved calls, batch 1: {lat['wrapped_ms']:.1f} ms vs "
-                f"{lat['base_ms']:.1f} ms (median per-pair ratio {lat['ratio']:.3f}; "
-                "`benchmarks/perf/inference_overhead.py` measures it at K = 0–16)."
-            )
-        lines.append("")
+    lines += footprint_section(methods, extras)
     if plots:
         lines += ["## Plots", "", *[f"![{p}]({p})" for p in plots], ""]
     if extras.get("rerun"):

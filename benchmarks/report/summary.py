@@ -129,8 +129,11 @@ def summarize(result: dict[str, Any]) -> dict[str, Any]:
         if all(c is not None for c in conf):
             entry["routing_confusion"] = [c.tolist() for c in conf]
             entry["routing_accuracy"] = float(np.mean([np.mean(np.diag(c)) for c in conf]))
-            oracle = [c["stages"][-1]["eval"]["oracle"] for c in chains]
-            entry["oracle_final_sr"] = _mean_std([float(np.mean([o[s]["success_rate"] for s in o])) for o in oracle])
+            oracle = [c["stages"][-1]["eval"].get("oracle") for c in chains]
+            if all(oracle):
+                entry["oracle_final_sr"] = _mean_std(
+                    [float(np.mean([o[s]["success_rate"] for s in o])) for o in oracle]
+                )
         info = chains[0]["stages"][-1].get("orthoskill")
         if info:
             entry["floats_per_skill"] = info["floats_per_skill_at_inference"]

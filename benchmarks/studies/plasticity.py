@@ -9,21 +9,27 @@ press_blue_first: two conflicting skills in one scene with a skill of the other 
 preset's warm base, on its demos, at its steps, batch, schedule and evaluation seeds, in variants that change one
 thing each:
 
-* ``paper``: the benchmark's OrthoSkill (gradient bases, ε 0.99 / 0.9999, rank 8, lr 1e-2);
+* ``paper``: the benchmark's "OrthoSkill (paper recipe)" (gradient bases, ε 0.99 / 0.9999, rank 8, lr 1e-2);
 * ``activation``: bases grown from the layers' inputs (``--policy.basis_source=activation``, GPM-style);
 * ``activation_head099``: the same at ε_head 0.99 (the plugin's thresholds for activation bases);
 * ``passes64``: gradient passes over 64 batches of 8 frames (the plugin's default) where the preset reads 16;
 * ``rank16``: LoRA rank 16;
 * ``lr3x``: three times the learning rate;
 * ``alone``: one stage of press_blue_first from the warm base (no old subspace): the frozen ``A`` and the
-  ``B``-only update at k = 1.
+  ``B``-only update at k = 1;
+* ``routed_head``: each skill's ActionHead adapters routed with its decoder expert (``--policy.skill_adapters=
+  action_head``), the VLM's orthogonal and merged with gradient bases;
+* ``routed_head_activation``: the same with the VLM's bases grown from its inputs (the plugin's default recipe);
+* ``routed_head_frozen_vlm``: routed ActionHead adapters, the VLM not adapted at all;
+* ``routed_all``: a routed LoRA bank (``--policy.skill_adapters=all``): every adapted layer routed, nothing shared.
 
 After every stage it evaluates every skill learned so far (20 rollouts each) and reads from the checkpoint where
 the stage's pre-skill gradient lay (``pre_skill_gradient`` in the skill's record: the share of its energy inside
 the old skills' bases, which the projection takes away, and inside the frozen ``A``) and each role's occupancy. On
 every skill's held-out frames it measures what the stage did to them (:func:`leak_report`). Writes
-``docs/results/plasticity/plasticity.json``; ``docs/results/plasticity/README.md`` reads it. Nothing here chooses a
-default: the benchmark's OrthoSkill row stays the paper's recipe.
+``docs/results/plasticity/plasticity.json``; ``docs/results/plasticity/README.md`` reads it. Every variant changes
+the paper's recipe (``--policy.recipe=paper``); the plugin's default recipe was chosen from the routed variants on
+this chain (docs/design.md, "The default recipe routes each skill's ActionHead").
 """
 
 from __future__ import annotations
@@ -39,7 +45,30 @@ from orthoskill_bench.studies import machine, quick_stage_setup
 from orthoskill_bench.studies.decoder_reach import loss_curve
 
 REPO = Path(__file__).resolve().parents[2]  # the repository (this file is benchmarks/studies/…)
-VARIANTS = ("paper", "activation", "activation_head099", "passes64", "rank16", "lr3x", "alone")
+#: The ActionHead only (the VLM frozen): X-VLA's built-in map less its VLM; the router reads the VLM's output, the
+#: input of ``vlm_proj`` (what the built-in map reads when no VLM layer is wide enough).
+HEAD_ONLY = [
+    '--policy.role_map={"vlm": [], "action_head": ["model.transformer"], '
+    '"decoder": "model.transformer.action_decoder"}',
+    "--policy.routing_probe=model.transformer.vlm_proj",
+]
+#: Each variant's first-stage arguments (later stages read them from the checkpoint they start from).
+VARIANT_ARGS: dict[str, list[str]] = {
+    "paper": [],
+    "activation": ["--policy.basis_source=activation"],
+    "activation_head099": ["--policy.basis_source=activation", "--policy.eps_head=0.99"],
+    "passes64": ["--policy.grad_max_batches=64"],
+    "rank16": [],
+    "lr3x": [],
+    "alone": [],
+    # router-selected capacity: each skill's own ActionHead adapters, picked with its decoder expert
+    "routed_head": ["--policy.skill_adapters=action_head"],
+    "routed_head_activation": ["--policy.skill_adapters=action_head", "--policy.basis_source=activation"],
+    "routed_head_frozen_vlm": ["--policy.skill_adapters=action_head", *HEAD_ONLY],
+    # a routed LoRA bank: every adapted layer routed per skill, nothing shared ever written
+    "routed_all": ["--policy.skill_adapters=all"],
+}
+VARIANTS = tuple(VARIANT_ARGS)
 CHAIN_LENGTH = 3
 ALONE_SKILL = "press_blue_first"
 
@@ -54,12 +83,7 @@ def variant_plan(variant: str, cfg) -> tuple[Any, list[str], float, list[str]]:
     if variant == "rank16":
         cfg = dataclasses.replace(cfg, lora_rank=16)
     lr = 3 * cfg.lr if variant == "lr3x" else cfg.lr
-    extra = {
-        "activation": ["--policy.basis_source=activation"],
-        "activation_head099": ["--policy.basis_source=activation", "--policy.eps_head=0.99"],
-        "passes64": ["--policy.grad_max_batches=64"],
-    }.get(variant, [])
-    return cfg, skills, lr, extra
+    return cfg, skills, lr, list(VARIANT_ARGS[variant])
 
 
 def stage_record(checkpoint: Path) -> dict[str, Any]:
@@ -83,7 +107,7 @@ def variant_args(variant: str, cfg, data, base: Path, skill: str, previous: Path
     cfg, _, lr, extra = variant_plan(variant, cfg)
     args = [
         *common_args(cfg, data.train(skill), out, cfg.stage_steps, lr=lr),
-        *stage_args(cfg, METHODS["orthoskill"], skill, previous, base, ""),
+        *stage_args(cfg, METHODS["orthoskill_paper"], skill, previous, base, ""),
     ]
     if previous is None:
         changed = {a.split("=", 1)[0] for a in extra}
@@ -223,7 +247,7 @@ def table(payload: dict[str, Any]) -> str:
             def pair(key: str, grad=grad) -> str:
                 return " / ".join(f"{grad.get(role, {}).get(key, 0.0):.2f}" for role in ("vlm", "action_head"))
 
-            sor = " / ".join(f"{stage['sor_by_role'][role]:.2f}" for role in ("vlm", "action_head"))
+            sor = " / ".join(f"{stage['sor_by_role'].get(role, 0.0):.2f}" for role in ("vlm", "action_head"))
             lines.append(
                 f"| {run['variant']} | {stage['skill']} | {' | '.join(cells)} | {final:.3f} "
                 f"| {pair('in_old_subspaces')} | {pair('in_lora')} | {sor} |"
@@ -239,7 +263,9 @@ def table(payload: dict[str, Any]) -> str:
                 own = " (its own)" if skill == stage["skill"] else ""
 
                 def pair(key: str, by_role=by_role) -> str:
-                    return " / ".join(f"{by_role[role][key]:.2f}" for role in ("vlm", "action_head"))
+                    return " / ".join(
+                        f"{by_role[role][key]:.2f}" if role in by_role else "—" for role in ("vlm", "action_head")
+                    )
 
                 lines.append(
                     f"| {run['variant']} | {stage['skill']} | {skill}{own} | {pair('protected')} "

@@ -15,7 +15,7 @@ from orthoskill_bench.methods import METHODS
 
 TINY = [
     "--orderings=[[press_red_first,slide_left]]",
-    "--methods=[orthoskill,keeplora,seqlora,ewc,olora,joint,single,base]",
+    "--methods=[orthoskill,orthoskill_paper,routed_lora_bank,keeplora,seqlora,ewc,olora,joint,single,base]",
     "--episodes=2",
     "--heldout_episodes=1",
     "--warmup_episodes=2",
@@ -65,12 +65,23 @@ def test_the_run_writes_the_report_the_plots_and_a_rerun_recording(bench):
 
 def test_matrices_have_the_paper_layout(bench):
     summary = results(bench)["summary"]["methods"]
-    assert set(summary) == {"orthoskill", "keeplora", "seqlora", "ewc", "olora", "joint", "single", "base"}
+    assert set(summary) == {
+        "orthoskill",
+        "orthoskill_paper",
+        "routed_lora_bank",
+        "keeplora",
+        "seqlora",
+        "ewc",
+        "olora",
+        "joint",
+        "single",
+        "base",
+    }
     for name, entry in summary.items():  # every success rate carries its 95 % Wilson interval
         low, high = entry["final_sr_ci"]["ci95"]
         assert 0 <= low <= entry["final_sr_ci"]["rate"] <= high <= 1, name
     assert set(summary["single"]["per_skill_sr"]) == {"press_red_first", "slide_left"}
-    for name in ("orthoskill", "keeplora", "seqlora", "ewc", "olora"):
+    for name in ("orthoskill", "orthoskill_paper", "routed_lora_bank", "keeplora", "seqlora", "ewc", "olora"):
         for key in ("success_matrices", "retention_matrices"):
             (matrix,) = summary[name][key]
             matrix = np.asarray(matrix, dtype=float)
@@ -80,9 +91,17 @@ def test_matrices_have_the_paper_layout(bench):
     confusion = np.asarray(summary["orthoskill"]["routing_confusion"][0])
     assert confusion.shape == (2, 2) and np.allclose(confusion.sum(axis=1), 1.0)
     assert summary["orthoskill"]["floats_per_skill"] > 0 and "routing_confusion" not in summary["keeplora"]
-    sor = summary["orthoskill"]["sor_curves"][0]
+    sor = summary["orthoskill_paper"]["sor_curves"][0]
     assert set(sor) == {"vlm", "action_head"} and all(len(v) == 2 for v in sor.values())
     assert sor["vlm"][1] >= sor["vlm"][0]  # bases only grow
+    # the default's ActionHead is routed per skill: its only shared adapters are the VLM's
+    assert summary["orthoskill"]["sor_curves"][0]["action_head"] == [0.0, 0.0]
+    bank = summary["routed_lora_bank"]
+    assert (
+        bank["floats_per_skill"]
+        > summary["orthoskill"]["floats_per_skill"]
+        > summary["orthoskill_paper"]["floats_per_skill"]
+    )
     assert set(summary["joint"]["per_skill_sr"]) == {"press_red_first", "slide_left"}
 
 
@@ -122,6 +141,8 @@ def test_config_presets_and_errors():
     # CI's smoke preset the same methods
     assert {
         "orthoskill",
+        "orthoskill_paper",
+        "routed_lora_bank",
         "keeplora",
         "seqlora",
         "inclora",

@@ -25,11 +25,12 @@ from orthoskill_bench.config import (
 
 #: What each preset resolved to when its values were ``None`` placeholders filled from a dict (issue 28): hashes of
 #: ``to_dict()`` (less the paths) and of the cache keys. A change here reruns, or re-downloads, everything cached.
-#: (The runs' folder key took the data key in issue 38, so different demos keep their runs apart.)
+#: (The runs' folder key took the data key in issue 38, so different demos keep their runs apart. Issue 39 added two
+#: methods to every preset, which changes only the settings' hash.)
 PINNED = {
-    "quick": ("108e30158678", "ca2abad4cf4c", "9e07e29c1b8b", "352e1a4cc65f", "0532bcd081ea"),
-    "smoke": ("11efbb570813", "6f0aacc1e357", "e1df06b2b81e", "44b2bf9ef655", "15bccffc5823"),
-    "full": ("d968c442770b", "41d11962430b", "e5d41a0512f4", "9a323075be8b", "ea1797104abc"),
+    "quick": ("d2c16e87b454", "ca2abad4cf4c", "9e07e29c1b8b", "352e1a4cc65f", "0532bcd081ea"),
+    "smoke": ("f00a73a3e4c7", "6f0aacc1e357", "e1df06b2b81e", "44b2bf9ef655", "15bccffc5823"),
+    "full": ("d36f6b0deb75", "41d11962430b", "e5d41a0512f4", "9a323075be8b", "ea1797104abc"),
 }
 
 

@@ -33,7 +33,10 @@ def test_each_variant_changes_one_thing_on_its_first_stage(cfg):
         "passes64": {"--policy.grad_max_batches=64"},
         "rank16": {"--policy.lora_rank=16"},
         "lr3x": {f"--policy.optimizer_lr={3 * cfg.lr}"},
+        "routed_head": {"--policy.skill_adapters=action_head"},
+        "routed_head_activation": {"--policy.skill_adapters=action_head", "--policy.basis_source=activation"},
     }
+    assert "--policy.recipe=paper" in paper  # the paper's recipe, whatever the plugin's default
     for variant, added in changes.items():
         assert set(first_stage(variant, cfg)) - paper == added, variant
     head = first_stage("activation_head099", cfg)

@@ -173,7 +173,8 @@ def test_each_stage_leaves_a_consolidated_skill_checkpoint(runs):
     assert [r["name"] for r in s2["skills"]] == ["flip"] and s2["stage"]["skill"] == "pick"
     record = s2["skills"][0]
     assert record["metadata"]["dataset"]["repo_id"] == "orthoskill/flip" and record["metadata"]["steps"] == STAGE_STEPS
-    assert record["added_dims_by_role"]["vlm"] > 0 and record["added_dims_by_role"]["action_head"] > 0
+    # the default recipe: the VLM's adapters orthogonal and merged (its bases grow), the ActionHead's routed per skill
+    assert record["added_dims_by_role"]["vlm"] > 0 and record["added_dims_by_role"]["action_head"] == 0
     # the run's bookkeeping cost is on record: both gradient passes, the SVDs, the adapters' install, the headroom
     # report and the training loop it is set against
     timing = record["metadata"]["timing_s"]
@@ -187,12 +188,16 @@ def test_each_stage_leaves_a_consolidated_skill_checkpoint(runs):
         "training_loop",
     }
     assert all(v > 0 for v in timing.values()) and record["metadata"]["post_skill_passes"] >= 1
-    assert 0 < record["sor_by_role"]["vlm"] < 1 and 0 < record["sor_by_role"]["action_head"] < 1
+    assert 0 < record["sor_by_role"]["vlm"] < 1 and record["sor_by_role"]["action_head"] == 0  # no shared head basis
     for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "orthoskill_state.safetensors"):
         assert (pick / name).is_file()
-    # what the bases grew from is resolved once (the base's default) and written into the checkpoint's config
-    grown_from = json.loads((flip / "config.json").read_text())["basis_source"]
-    assert grown_from == ("activation" if runs["kind"] == "pi05" else "gradient")
+    # what the bases grew from is resolved once (the recipe's: the layers' inputs) and written into the config
+    written = json.loads((flip / "config.json").read_text())
+    assert (written["recipe"], written["skill_adapters"], written["basis_source"]) == (
+        "routed",
+        "action_head",
+        "activation",
+    )
     # Loaded for inference the stage is closed: merged, both skills routable, nothing trainable.
     policy = _load(runs, pick)
     assert policy.config.base.type == runs["kind"]
@@ -211,11 +216,14 @@ def test_each_stage_leaves_a_consolidated_skill_checkpoint(runs):
         assert not np.allclose(kept[key]["mean"], np.asarray(pick_stats[key]["mean"]))
 
 
-def test_stage_one_expert_is_bit_identical_after_stage_two(runs):
+def test_stage_one_expert_and_actionhead_adapters_are_bit_identical_after_stage_two(runs):
     w1 = weights(last_checkpoint(runs["out"] / "flip"))
     w2 = weights(last_checkpoint(runs["out"] / "pick"))
     key = next(k for k in w1 if k.endswith("experts.0"))
     assert torch.equal(w1[key], w2[key])
+    routed = [k for k in w1 if k.endswith((".lora_A.0", ".lora_B.0"))]
+    assert routed and all(torch.equal(w1[k], w2[k]) for k in routed)
+    assert all(k[:-1] + "1" in w2 for k in routed)  # pick has its own slot beside it
     assert not torch.equal(
         w2[key.replace("experts.0", "experts.1")], torch.zeros_like(w2[key.replace("experts.0", "experts.1")])
     )
@@ -232,9 +240,9 @@ def test_old_skill_features_drift_far_less_than_with_sequential_lora(runs):
     from peft import LoraConfig, inject_adapter_in_model
 
     seq = copy.deepcopy(after_flip)
-    targets = [spec.name for spec in seq.adapter.layers]
+    targets = [spec.name for spec in seq.adapter.layers] + [f"{s.name}.base_layer" for s in seq.adapter.routed_layers]
     inject_adapter_in_model(LoraConfig(r=4, lora_alpha=4, target_modules=targets, lora_dropout=0.0), seq.base)
-    params = [p for n, p in seq.base.named_parameters() if "lora_" in n]
+    params = [p for n, p in seq.base.named_parameters() if ".default." in n]  # peft's adapter, not the bank
     assert params and all(p.requires_grad for p in params)
     optimizer = torch.optim.AdamW(params, lr=1e-3, weight_decay=0.0)
     pick_batches = _batches(seq, runs, "pick", n=32, as_trained=True)  # what orthoskill's stage 2 trained on

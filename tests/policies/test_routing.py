@@ -188,7 +188,7 @@ def test_the_post_skill_pass_measures_the_statistics_and_the_state_keeps_them():
 @pytest.fixture(scope="module")
 def skill_checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("routing")
-    start_flip(root)[2].save_pretrained(root / "ckpt")
+    start_flip(root, recipe="paper")[2].save_pretrained(root / "ckpt")  # (the old test rebuilds a paper-era file)
     return root / "ckpt"
 
 
@@ -213,7 +213,7 @@ def test_a_checkpoint_from_before_the_affine_rule_loads_and_keeps_the_paper_rule
     shutil.copytree(skill_checkpoint, old)
     config = json.loads((old / "config.json").read_text())
     config["routing"] = "router"
-    for field in ("routing_features", "routing_probe"):  # fields written since
+    for field in ("routing_features", "routing_probe", "recipe", "skill_adapters", "skill_adapter_rank"):  # since
         config.pop(field)
     (old / "config.json").write_text(json.dumps(config))
     state = json.loads((old / STATE_JSON).read_text())
@@ -394,14 +394,18 @@ def test_external_features_are_decided_once_per_context_and_checked():
     torch.testing.assert_close(compiled(x), eager)
 
 
-def test_a_policy_routes_on_its_first_adapted_layer_once_per_chunk(skill_checkpoint, monkeypatch):
+def test_a_policy_routes_on_its_text_encoders_first_layer_once_per_chunk(skill_checkpoint, monkeypatch):
     import lerobot_orthoskill.decoder as decoder_module
     from lerobot_policy_orthoskill.cli import checkpoint_summary
     from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
 
     policy = OrthoSkillPolicy.from_pretrained(skill_checkpoint)
     adapter = policy.adapter
-    assert adapter.routing_probe == adapter.layers[0].name and policy.config.routing_features == "probe"
+    # the first query projection of the text encoder: the first adapted module to run, reading images and instruction
+    assert adapter.routing_probe == "model.vlm.language_model.encoder.layers.0.self_attn.q_proj"
+    assert (
+        adapter.routing_probe in {layer.name for layer in adapter.layers} and policy.config.routing_features == "probe"
+    )
     assert adapter.decoder.routing_dim == adapter.layers[0].in_features
     state = json.loads((skill_checkpoint / "orthoskill_state.json").read_text())
     assert state["fingerprint"]["routing_probe"] == [adapter.routing_probe, adapter.decoder.routing_dim]

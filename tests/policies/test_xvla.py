@@ -163,7 +163,7 @@ def test_a_vision_tower_wide_enough_to_adapt_leaves_the_router_on_the_text_encod
     role_map, min_dims = resolve_roles("xvla", policy)
     adapter = OrthoSkillAdapter.from_role_map(policy, role_map, min_dims, rank=4, n_basis=2, routing_rank=2)
     assert adapter.layers[0].name.startswith("model.vlm.vision_tower.")
-    assert adapter.routing_probe == "model.vlm.language_model.encoder.layers.0.self_attn.k_proj"
+    assert adapter.routing_probe == "model.vlm.language_model.encoder.layers.0.self_attn.q_proj"
     decoder = bind_random_experts(adapter.decoder, 2)
     batch = {k: v for k, v in xvla_batch(policy, batch_size=3).items() if k != "action"}
     with torch.no_grad(), decoder.record_routing() as log:
