@@ -75,6 +75,10 @@ def _input_width(model: nn.Module, name: str, layers: Sequence[LayerSpec]) -> in
         ) from err
 
 
+class _ProbeRead(Exception):
+    """Stops :meth:`OrthoSkillAdapter.read_routing_context`'s pass once the probe's features are read."""
+
+
 @dataclass
 class SkillRecord:
     """What learning one skill did to the model."""
@@ -223,6 +227,7 @@ class OrthoSkillAdapter:
             module.set_route(self._route_skill_adapters)
         self._probe_listeners: list[Callable[[Tensor], None]] = []
         self._probe_handle = None
+        self._stop_at_probe = False
         self._attach_probe()
         self.subspaces = {layer.name: SkillSubspace(layer.in_features) for layer in self.layers}
         self.skills: list[SkillRecord] = []
@@ -629,6 +634,27 @@ class OrthoSkillAdapter:
         }
 
     # ------------------------------------------------------------------ internals
+    def read_routing_context(self, forward: Callable[[], Any]) -> None:
+        """Run ``forward`` (a pass of the model) only as far as the routing probe, every routed adapter and expert
+        bypassed and no RNG consumed, so that the router has the probe's features before the real pass. Needed where
+        routed adapters run before the probe in a pass: SmolVLA's and pi0's training forward embed the action tokens
+        (ActionHead layers) before the VLM's first layer (at inference the VLM's prefix pass comes first)."""
+        self.forget_routing_context()
+        previous, self._stop_at_probe = self._stop_at_probe, True
+        try:
+            devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+            with torch.no_grad(), torch.random.fork_rng(devices=devices), self.decoder.base_only():
+                forward()
+        except _ProbeRead:
+            pass
+        finally:
+            self._stop_at_probe = previous
+        if self.decoder._context is None:
+            raise RuntimeError(
+                f"the routing probe {self.routing_probe} did not run in the pass: it cannot route this model's "
+                "routed skill adapters"
+            )
+
     def forget_routing_context(self) -> None:
         """Drop the probe's features of the last pass. Call it before each inference pass (the plugin does, at every
         ``predict_action_chunk`` / ``select_action``): a routed adapter that runs before the probe then fails with a
@@ -679,6 +705,8 @@ class OrthoSkillAdapter:
         self.decoder.set_routing_context(features)  # detached there
         for listener in self._probe_listeners:
             listener(self.decoder._context)
+        if self._stop_at_probe:
+            raise _ProbeRead
 
     def _require_plain_layers(self, what: str) -> None:
         adapted = [n.name for n in self.layers if isinstance(get_submodule(self.model, n.name), OrthogonalLoraLinear)]

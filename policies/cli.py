@@ -147,6 +147,9 @@ def checkpoint_summary(checkpoint: str | Path) -> dict:
             "routing_rank": routing_rank,
             "routing_features": "decoder input" if probe is None else f"input of {probe[0]}",
             "d_route": d_route,
+            "routed_layers": len(meta["fingerprint"].get("routed_layers", [])),
+            "skill_adapter_rank": routed_rank,
+            "skill_adapter_floats": routed,
         },
         "integrity": None
         if "integrity" not in meta

@@ -517,6 +517,10 @@ class OrthoSkillPolicy(PreTrainedPolicy):
         if self.training and self._stage is not None and self._stage.first_step_at is None:
             self._stage.first_step_at = time.perf_counter()
         with self._routed(batch):
+            decoder = self.adapter.decoder
+            if self.adapter.routed_layers and decoder.active_expert is None and decoder._oracle is None:
+                # routed adapters may run before the probe in a training-style pass (SmolVLA, pi0): read it first
+                self.adapter.read_routing_context(lambda: self.base.forward(batch))
             loss, output = self.base.forward(batch)
         if self.training and self._stage is not None and self._stage.guard is not None:
             self._stage.guard.observe(loss, self._stage.steps + 1)  # before backward: a diverged step never applies

@@ -222,7 +222,7 @@ def write_report(cfg: BenchConfig, result: dict[str, Any], out: Path, command: s
         for name, entry in sor_rows:
             method, curves = METHODS[name], entry["sor_curves"][0]
             lines.append(
-                f"| {entry['label']} | {method.eps_vlm} | {method.eps_head} | "
+                f"| {entry['label']} | {method.eps_vlm or '—'} | {method.eps_head or '— (routed)'} | "
                 f"{100 * entry['metrics']['final_sr']['mean']:.2f} | "
                 f"{100 * curves.get('vlm', [NAN])[-1]:.2f} | {100 * curves.get('action_head', [NAN])[-1]:.2f} |"
             )

@@ -59,7 +59,27 @@ def cold_run_line(results: dict[str, Any], cold: dict[str, Any] | None) -> str:
     )
 
 
-def findings(methods: dict[str, Any]) -> list[str]:
+def bank_comparison(methods: dict[str, Any], extras: dict[str, Any]) -> str | None:
+    """OrthoSkill's default against the routed LoRA bank: Final SR, floats per skill and latency, side by side."""
+    ours, bank = methods.get("orthoskill"), methods.get("routed_lora_bank")
+    if ours is None or bank is None or "metrics" not in ours or "metrics" not in bank:
+        return None
+    latency = extras.get("latency") or {}
+    text = (
+        f"- Against the {bank['label']}: Final SR {100 * ours['metrics']['final_sr']['mean']:.2f} % vs "
+        f"{100 * bank['metrics']['final_sr']['mean']:.2f} %"
+    )
+    if "floats_per_skill" in ours and "floats_per_skill" in bank:
+        text += f"; {ours['floats_per_skill']:,} vs {bank['floats_per_skill']:,} floats per skill at inference"
+    if "orthoskill" in latency and "routed_lora_bank" in latency:
+        text += (
+            f"; latency against the base {latency['orthoskill']['ratio']:.3f}× vs "
+            f"{latency['routed_lora_bank']['ratio']:.3f}×"
+        )
+    return text + "."
+
+
+def findings(methods: dict[str, Any], extras: dict[str, Any] | None = None) -> list[str]:
     """The section's statements, each computed from the summary."""
     ours, joint = methods.get("orthoskill"), methods.get("joint")
     lines = []
@@ -85,11 +105,14 @@ def findings(methods: dict[str, Any]) -> list[str]:
             + (", ".join(lost) if lost else "no skill")
             + f" (final success at least {LOST_DROP:.0%} below its success right after it was learned)."
         )
-        if "routing_accuracy" in ours:
+        if "routing_accuracy" in ours and "oracle_final_sr" in ours:
             lines.append(
                 f"- The router sends {ours['routing_accuracy']:.1%} of the decoder calls to the skill's own expert; "
                 f"router Final SR {100 * sr:.2f} % vs oracle routing {100 * ours['oracle_final_sr']['mean']:.2f} %."
             )
+    bank = bank_comparison(methods, extras or {})
+    if bank:
+        lines.append(bank)
     if ours is not None:
         pairs = separated_pairs(methods)
         above = [methods[b]["label"] for a, b in pairs if a == "orthoskill"]
@@ -122,7 +145,7 @@ def results_section(results_dir: Path) -> str:
             *_matrix_table(ours["success_matrices"][0], ours["orderings"][0], "{:.0%}", ours["cell_ci95"][0]),
             "",
         ]
-    lines += [*findings(methods), END]
+    lines += [*findings(methods, results.get("extras")), END]
     return "\n".join(lines)
 
 

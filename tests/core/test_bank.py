@@ -127,3 +127,20 @@ def test_a_routed_adapter_that_runs_before_the_probe_is_refused_not_served_a_sta
         adapter.forget_routing_context()
         with pytest.raises(RuntimeError, match="routed skill adapters must run after it"):
             model(data[0][0])
+
+
+def test_a_pass_whose_routed_layers_run_before_the_probe_reads_the_probe_first_without_drawing_rng():
+    model, adapter = make((Role.VLM, Role.ACTION_HEAD), routing_probe="head.0")
+    data = apart(skill_data(0), 3.0)
+    learn(model, adapter, "a", data)
+    learn(model, adapter, "b", apart(skill_data(1), -3.0))
+    x = data[0][0]
+    with torch.no_grad(), adapter.decoder.oracle(0):
+        expected = model(x)
+    torch.manual_seed(3)
+    reference = torch.rand(1)
+    torch.manual_seed(3)
+    adapter.read_routing_context(lambda: (torch.rand(1), model(x)))
+    assert torch.equal(torch.rand(1), reference)  # the pass drew from a forked RNG
+    with torch.no_grad():
+        assert torch.equal(model(x), expected)  # the VLM's routed layers, before the probe, served skill a

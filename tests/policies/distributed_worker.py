@@ -12,6 +12,7 @@ import torch.distributed as dist
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from safetensors.torch import save_file
 
+from lerobot_orthoskill.bank import RoutedLoraLinear
 from lerobot_orthoskill.lora import OrthogonalLoraLinear
 from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
 from lerobot_policy_orthoskill.modeling_orthoskill import OrthoSkillPolicy
@@ -37,6 +38,8 @@ def main() -> None:
     for name, module in policy.named_modules():
         if isinstance(module, OrthogonalLoraLinear):
             tensors[f"A/{name}"] = module.down_projection.detach().contiguous()
+        elif isinstance(module, RoutedLoraLinear):  # the skill's routed adapter: A from the same all-reduced G′
+            tensors[f"A/{name}"] = module.lora_A[0].detach().T.contiguous()
     save_file(tensors, str(out / f"rank{rank}.safetensors"))
     if rank == 0:  # lerobot-train saves on the main process only: the save-time pass must not wait for peers
         policy.save_pretrained(out / "checkpoint")

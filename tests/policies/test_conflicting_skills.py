@@ -124,7 +124,7 @@ def test_the_default_recipe_keeps_both_conflicting_skills_where_sequential_lora_
     seq.train()
     torch.manual_seed(0)
     for step in range(STEPS):
-        loss, _ = seq.base.forward(train[step % len(train)])
+        loss, _ = seq.forward(train[step % len(train)])
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -158,11 +158,18 @@ def test_export_closes_the_stage_and_info_reports_the_footprint(checkpoint, tmp_
     bank = summary["expert_bank"]
     assert bank["routing_rank"] == 16  # the affine router's default directions per skill
     assert bank["routing_features"].startswith("input of model.vlm.") and bank["d_route"] > 0  # the frozen probe
+    # the default recipe's routed ActionHead adapters: A and B of each routed layer, per skill
+    assert bank["routed_layers"] > 0 and bank["skill_adapter_rank"] == 8
+    assert summary["parameters"]["skill_adapters"] == bank["skill_adapter_floats"] > 0  # one skill's
     assert summary["floats_per_skill_at_inference"] == (
-        bank["d_in"] * (bank["d_out"] + bank["n_basis"]) + bank["d_route"] * (1 + bank["routing_rank"])
+        bank["d_in"] * (bank["d_out"] + bank["n_basis"])
+        + bank["d_route"] * (1 + bank["routing_rank"])
+        + bank["skill_adapter_floats"]
     )
-    assert summary["parameters"]["routing"] == summary["floats_per_skill_at_inference"] - bank["d_in"] * bank["d_out"]
-    assert summary["parameters"]["experts"] == bank["d_in"] * bank["d_out"] and summary["parameters"]["lora"] > 0
+    expert = bank["d_in"] * bank["d_out"]
+    per_skill = summary["floats_per_skill_at_inference"]
+    assert summary["parameters"]["routing"] == per_skill - expert - bank["skill_adapter_floats"]
+    assert summary["parameters"]["experts"] == expert and summary["parameters"]["lora"] > 0
     assert main(["export", str(checkpoint), str(tmp_path / "deploy")]) == 0
     exported = checkpoint_summary(tmp_path / "deploy")
     assert exported["open_stage"] is None and exported["parameters"]["lora"] == 0

@@ -160,7 +160,9 @@ def _decoder_inputs(policy, batches):
         with torch.no_grad():
             for i, batch in enumerate(batches):
                 torch.manual_seed(i)
-                policy.base.forward(batch)
+                policy.forward(
+                    batch
+                )  # (the wrapper: its router reads the probe first where the base embeds actions first)
     finally:
         handle.remove()
     return torch.cat([x.flatten(0, -2) for x in seen])
@@ -249,7 +251,7 @@ def test_old_skill_features_drift_far_less_than_with_sequential_lora(runs):
     seq.train()
     torch.manual_seed(0)
     for step in range(STAGE_STEPS):
-        loss, _ = seq.base.forward(pick_batches[step % len(pick_batches)])
+        loss, _ = seq.forward(pick_batches[step % len(pick_batches)])
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -67,7 +67,7 @@ def test_peft_on_the_same_base_gets_the_same_groups_and_hyperparameters(xvla_sta
     base, policy = xvla_stage
     base_config = PreTrainedConfig.from_pretrained(base)
     base_config.optimizer_lr = policy.config.optimizer_lr
-    names = [layer.name for layer in policy.adapter.layers]
+    names = [layer.name for layer in policy.adapter.layers + policy.adapter.routed_layers]  # every adapted layer
     peft_policy = XVLAPolicy.from_pretrained(base)
     peft_policy.config.pretrained_path = base  # (lerobot-train sets it from --policy.path)
     peft_policy = peft_policy.wrap_with_peft(
