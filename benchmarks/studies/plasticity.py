@@ -64,22 +64,43 @@ VARIANT_ARGS: dict[str, list[str]] = {
     # router-selected capacity: each skill's own ActionHead adapters, picked with its decoder expert
     "routed_head": ["--policy.skill_adapters=action_head"],
     "routed_head_activation": ["--policy.skill_adapters=action_head", "--policy.basis_source=activation"],
+    # the default with more of its router-selected capacity, or with a smaller VLM budget for the old skills
+    "routed_head_activation_rank16": [
+        "--policy.skill_adapters=action_head",
+        "--policy.basis_source=activation",
+        "--policy.skill_adapter_rank=16",
+    ],
+    "routed_head_activation_eps095": [
+        "--policy.skill_adapters=action_head",
+        "--policy.basis_source=activation",
+        "--policy.eps_vlm=0.95",
+    ],
     "routed_head_frozen_vlm": ["--policy.skill_adapters=action_head", *HEAD_ONLY],
     # a routed LoRA bank: every adapted layer routed per skill, nothing shared ever written
     "routed_all": ["--policy.skill_adapters=all"],
 }
 VARIANTS = tuple(VARIANT_ARGS)
-CHAIN_LENGTH = 3
 ALONE_SKILL = "press_blue_first"
+#: The development chains: the default ordering's first three skills (a skill of the other scene between the
+#: conflicting pair), and the same three with the conflicting pair adjacent (slide_left learned after both).
+CHAINS: dict[str, tuple[str, ...]] = {
+    "default": ("press_red_first", "slide_left", "press_blue_first"),
+    "adjacent": ("press_red_first", "press_blue_first", "slide_left"),
+}
 
 
-def variant_plan(variant: str, cfg) -> tuple[Any, list[str], float, list[str]]:
-    """``(config, skills, lr, extra first-stage arguments)`` of one variant."""
-    from orthoskill_bench.config import CPU_ORDERING
+def run_key(variant: str, chain: str) -> str:
+    """A run's key in the study's JSON: the variant, with the chain's name where it is not the default chain."""
+    return variant if chain == "default" else f"{variant}@{chain}"
 
+
+def variant_plan(variant: str, cfg, chain: str = "default") -> tuple[Any, list[str], float, list[str]]:
+    """``(config, skills, lr, extra first-stage arguments)`` of one variant on one chain."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r} ({', '.join(VARIANTS)})")
-    skills = [ALONE_SKILL] if variant == "alone" else list(CPU_ORDERING[:CHAIN_LENGTH])
+    if chain not in CHAINS:
+        raise ValueError(f"unknown chain {chain!r} ({', '.join(CHAINS)})")
+    skills = [ALONE_SKILL] if variant == "alone" else list(CHAINS[chain])
     if variant == "rank16":
         cfg = dataclasses.replace(cfg, lora_rank=16)
     lr = 3 * cfg.lr if variant == "lr3x" else cfg.lr
@@ -98,13 +119,15 @@ def stage_record(checkpoint: Path) -> dict[str, Any]:
     }
 
 
-def variant_args(variant: str, cfg, data, base: Path, skill: str, previous: Path | None, out: Path) -> list[str]:
+def variant_args(
+    variant: str, cfg, data, base: Path, skill: str, previous: Path | None, out: Path, chain: str = "default"
+) -> list[str]:
     """``lerobot-train`` arguments of one stage of a variant: the benchmark's OrthoSkill stage, with what the variant
     changes (on the first stage; later stages read it from the checkpoint they start from)."""
     from orthoskill_bench.methods import METHODS
     from orthoskill_bench.train import common_args, stage_args
 
-    cfg, _, lr, extra = variant_plan(variant, cfg)
+    cfg, _, lr, extra = variant_plan(variant, cfg, chain)
     args = [
         *common_args(cfg, data.train(skill), out, cfg.stage_steps, lr=lr),
         *stage_args(cfg, METHODS["orthoskill_paper"], skill, previous, base, ""),
@@ -115,16 +138,18 @@ def variant_args(variant: str, cfg, data, base: Path, skill: str, previous: Path
     return args
 
 
-def run_variant(variant: str, cfg, data, base: Path, workdir: Path, threads: int) -> dict[str, Any]:
+def run_variant(
+    variant: str, cfg, data, base: Path, workdir: Path, threads: int, chain: str = "default"
+) -> dict[str, Any]:
     from orthoskill_bench.evaluate import sim_success
     from orthoskill_bench.train import train_stage
 
-    _, skills, _, _ = variant_plan(variant, cfg)
+    _, skills, _, _ = variant_plan(variant, cfg, chain)
     previous: Path | None = None
     stages = []
     for k, skill in enumerate(skills, start=1):
-        folder = workdir / "plasticity" / variant / f"{k}_{skill}"
-        args = variant_args(variant, cfg, data, base, skill, previous, folder / "run")
+        folder = workdir / "plasticity" / run_key(variant, chain) / f"{k}_{skill}"
+        args = variant_args(variant, cfg, data, base, skill, previous, folder / "run", chain)
         record = train_stage(folder, args, threads)
         before, previous = previous, Path(record["checkpoint"])
         measured = folder / "measured.json"  # the stage's evaluation, kept beside it (a rerun reuses both)
@@ -155,7 +180,7 @@ def run_variant(variant: str, cfg, data, base: Path, workdir: Path, threads: int
             }
         )
         write_json(measured, stages[-1])
-    return {"variant": variant, "skills": skills, "stages": stages}
+    return {"variant": variant, "chain": chain, "skills": skills, "stages": stages}
 
 
 def layer_inputs(policy, batch: dict[str, Any], seed: int = 0) -> dict[str, Any]:
@@ -235,7 +260,7 @@ def table(payload: dict[str, Any]) -> str:
         "| SOR after (VLM / head) |",
         "|---|---|" + "---|" * len(skills) + "---|---|---|---|",
     ]
-    for run in payload["runs"].values():
+    for key, run in payload["runs"].items():
         for stage in run["stages"]:
             cells = [
                 _pct(stage["success"][s]["successes"], stage["success"][s]["rollouts"]) if s in stage["success"] else ""
@@ -249,7 +274,7 @@ def table(payload: dict[str, Any]) -> str:
 
             sor = " / ".join(f"{stage['sor_by_role'].get(role, 0.0):.2f}" for role in ("vlm", "action_head"))
             lines.append(
-                f"| {run['variant']} | {stage['skill']} | {' | '.join(cells)} | {final:.3f} "
+                f"| {key} | {stage['skill']} | {' | '.join(cells)} | {final:.3f} "
                 f"| {pair('in_old_subspaces')} | {pair('in_lora')} | {sor} |"
             )
     lines += [
@@ -257,7 +282,7 @@ def table(payload: dict[str, Any]) -> str:
         "| variant | after | skill | inputs in the bases (VLM / head) | output change ‖XΔW‖/‖XW‖ (VLM / head) |",
         "|---|---|---|---|---|",
     ]
-    for run in payload["runs"].values():
+    for key, run in payload["runs"].items():
         for stage in run["stages"]:
             for skill, by_role in stage.get("leak", {}).items():
                 own = " (its own)" if skill == stage["skill"] else ""
@@ -268,8 +293,7 @@ def table(payload: dict[str, Any]) -> str:
                     )
 
                 lines.append(
-                    f"| {run['variant']} | {stage['skill']} | {skill}{own} | {pair('protected')} "
-                    f"| {pair('output_change')} |"
+                    f"| {key} | {stage['skill']} | {skill}{own} | {pair('protected')} | {pair('output_change')} |"
                 )
     return "\n".join(lines)
 
@@ -277,6 +301,7 @@ def table(payload: dict[str, Any]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS))
+    parser.add_argument("--chain", choices=list(CHAINS), default="default", help="the development chain (CHAINS)")
     parser.add_argument("--workdir", type=Path, default=REPO / "outputs" / "suite_sizing")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "plasticity" / "plasticity.json")
     parser.add_argument("--threads", type=int, default=2)
@@ -284,13 +309,13 @@ def main() -> None:
     args = parser.parse_args()
     payload = json.loads(args.out.read_text()) if args.out.exists() else {"runs": {}}
     if not args.report:
-        from orthoskill_bench.config import CPU_ORDERING
-
         cfg, data, base = quick_stage_setup(args.workdir, args.threads)
         for variant in args.variants:
-            payload["runs"][variant] = run_variant(variant, cfg, data, base, args.workdir.resolve(), args.threads)
+            payload["runs"][run_key(variant, args.chain)] = run_variant(
+                variant, cfg, data, base, args.workdir.resolve(), args.threads, args.chain
+            )
             payload.update(
-                skills=list(CPU_ORDERING[:CHAIN_LENGTH]),
+                skills=list(CHAINS["default"]),
                 stage_steps=cfg.stage_steps,
                 machine=machine(),
                 threads=args.threads,

@@ -35,6 +35,11 @@ def test_each_variant_changes_one_thing_on_its_first_stage(cfg):
         "lr3x": {f"--policy.optimizer_lr={3 * cfg.lr}"},
         "routed_head": {"--policy.skill_adapters=action_head"},
         "routed_head_activation": {"--policy.skill_adapters=action_head", "--policy.basis_source=activation"},
+        "routed_head_activation_rank16": {
+            "--policy.skill_adapters=action_head",
+            "--policy.basis_source=activation",
+            "--policy.skill_adapter_rank=16",
+        },
     }
     assert "--policy.recipe=paper" in paper  # the paper's recipe, whatever the plugin's default
     for variant, added in changes.items():
@@ -48,6 +53,20 @@ def test_each_variant_changes_one_thing_on_its_first_stage(cfg):
     assert plasticity.variant_plan("paper", cfg)[1] == ["press_red_first", "slide_left", "press_blue_first"]
     with pytest.raises(ValueError, match="unknown variant"):
         plasticity.variant_plan("dora", cfg)
+
+
+def test_the_chains_are_the_default_orderings_first_three_and_the_adjacent_pair(cfg):
+    from orthoskill_bench.config import CPU_ORDERING
+
+    assert plasticity.CHAINS["default"] == tuple(CPU_ORDERING[:3])
+    assert plasticity.variant_plan("paper", cfg, "adjacent")[1] == ["press_red_first", "press_blue_first", "slide_left"]
+    assert sorted(plasticity.CHAINS["adjacent"]) == sorted(plasticity.CHAINS["default"])  # one table's columns
+    assert (
+        plasticity.run_key("paper", "default") == "paper"
+        and plasticity.run_key("paper", "adjacent") == "paper@adjacent"
+    )
+    with pytest.raises(ValueError, match="unknown chain"):
+        plasticity.variant_plan("paper", cfg, "reversed")
 
 
 def test_the_record_is_read_from_an_open_or_a_closed_stage_and_tabled(tmp_path):
