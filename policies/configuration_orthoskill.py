@@ -149,7 +149,7 @@ class OrthoSkillConfig(PreTrainedConfig):
     # probe's routing features. None: the recipe's ("action_head" for "routed" where it can be routed: with the MoE
     # decoder, the probe's features and the affine or oracle rule; else "none").
     skill_adapters: SkillAdapters | None = None
-    skill_adapter_rank: int = 8  # rank of each skill's routed adapters
+    skill_adapter_rank: int = 16  # rank of each skill's routed adapters
 
     # ---- gradient passes (pre-skill G′, post-skill G_k)
     grad_max_batches: int | None = 64

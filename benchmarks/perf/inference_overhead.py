@@ -9,7 +9,7 @@ X-VLA-0.9B's, random init, built offline).
 
 The wrapped model is the base with the plugin's default decoder (``--policy.routing=affine`` on frozen features,
 ``routing_rank=16``) holding K experts, K routing bases and K feature statistics (random, as after K skills), and the
-default recipe's routed ActionHead adapters (``--policy.skill_adapters=action_head``, rank 8): K adapters per
+default recipe's routed ActionHead adapters (``--policy.skill_adapters=action_head``, rank 16): K adapters per
 ActionHead layer, the chosen skill's folded in once per decision (``--skill-adapters none``: the paper's recipe, the
 decoder bank alone). The VLM's merged adapters change weight values only, so the rest of the model is the base's
 computation.
@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import dataclasses
 import platform
 import statistics
 import tempfile
@@ -45,12 +46,15 @@ from pathlib import Path
 
 import torch
 
+from lerobot_policy_orthoskill.configuration_orthoskill import OrthoSkillConfig
 from orthoskill_bench.common import SIZES, build_xvla, interleaved_timings, paired_ratio, write_json
 
-#: ``--policy.routing_rank``'s default: principal directions per skill of the affine rule.
-ROUTING_RANK = 16
-#: ``--policy.skill_adapter_rank``'s default: rank of each skill's routed ActionHead adapters.
-SKILL_ADAPTER_RANK = 8
+#: The plugin's defaults, read from its config: principal directions per skill of the affine rule
+#: (``--policy.routing_rank``) and the rank of each skill's routed ActionHead adapters
+#: (``--policy.skill_adapter_rank``).
+_DEFAULTS = {field.name: field.default for field in dataclasses.fields(OrthoSkillConfig)}
+ROUTING_RANK = _DEFAULTS["routing_rank"]
+SKILL_ADAPTER_RANK = _DEFAULTS["skill_adapter_rank"]
 #: Each row's calls are timed in this many interleaved blocks (the ratio pools every pair).
 BLOCKS = 3
 

@@ -19,7 +19,9 @@ thing each:
   ``B``-only update at k = 1;
 * ``routed_head``: each skill's ActionHead adapters routed with its decoder expert (``--policy.skill_adapters=
   action_head``), the VLM's orthogonal and merged with gradient bases;
-* ``routed_head_activation``: the same with the VLM's bases grown from its inputs (the plugin's default recipe);
+* ``routed_head_activation``: the same with the VLM's bases grown from its inputs, skill adapters at rank 8;
+* ``routed_head_activation_rank16``: the same at skill adapter rank 16 (the plugin's default recipe);
+* ``routed_head_activation_eps095``: rank 8 with ε_VLM 0.95 (more of the VLM left to the new skill);
 * ``routed_head_frozen_vlm``: routed ActionHead adapters, the VLM not adapted at all;
 * ``routed_all``: a routed LoRA bank (``--policy.skill_adapters=all``): every adapted layer routed, nothing shared.
 
@@ -63,8 +65,13 @@ VARIANT_ARGS: dict[str, list[str]] = {
     "alone": [],
     # router-selected capacity: each skill's own ActionHead adapters, picked with its decoder expert
     "routed_head": ["--policy.skill_adapters=action_head"],
-    "routed_head_activation": ["--policy.skill_adapters=action_head", "--policy.basis_source=activation"],
-    # the default with more of its router-selected capacity, or with a smaller VLM budget for the old skills
+    # the routed recipe with its skill adapters at rank 8 (the plugin's default until the adjacent chain's study)
+    "routed_head_activation": [
+        "--policy.skill_adapters=action_head",
+        "--policy.basis_source=activation",
+        "--policy.skill_adapter_rank=8",
+    ],
+    # more router-selected capacity (the plugin's default recipe), or a smaller VLM budget for the old skills
     "routed_head_activation_rank16": [
         "--policy.skill_adapters=action_head",
         "--policy.basis_source=activation",
@@ -73,6 +80,7 @@ VARIANT_ARGS: dict[str, list[str]] = {
     "routed_head_activation_eps095": [
         "--policy.skill_adapters=action_head",
         "--policy.basis_source=activation",
+        "--policy.skill_adapter_rank=8",
         "--policy.eps_vlm=0.95",
     ],
     "routed_head_frozen_vlm": ["--policy.skill_adapters=action_head", *HEAD_ONLY],

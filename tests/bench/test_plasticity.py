@@ -34,7 +34,11 @@ def test_each_variant_changes_one_thing_on_its_first_stage(cfg):
         "rank16": {"--policy.lora_rank=16"},
         "lr3x": {f"--policy.optimizer_lr={3 * cfg.lr}"},
         "routed_head": {"--policy.skill_adapters=action_head"},
-        "routed_head_activation": {"--policy.skill_adapters=action_head", "--policy.basis_source=activation"},
+        "routed_head_activation": {
+            "--policy.skill_adapters=action_head",
+            "--policy.basis_source=activation",
+            "--policy.skill_adapter_rank=8",
+        },
         "routed_head_activation_rank16": {
             "--policy.skill_adapters=action_head",
             "--policy.basis_source=activation",

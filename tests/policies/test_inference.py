@@ -159,7 +159,7 @@ def test_export_closes_the_stage_and_info_reports_the_footprint(checkpoint, tmp_
     assert bank["routing_rank"] == 16  # the affine router's default directions per skill
     assert bank["routing_features"].startswith("input of model.vlm.") and bank["d_route"] > 0  # the frozen probe
     # the default recipe's routed ActionHead adapters: A and B of each routed layer, per skill
-    assert bank["routed_layers"] > 0 and bank["skill_adapter_rank"] == 8
+    assert bank["routed_layers"] > 0 and bank["skill_adapter_rank"] == 16  # the default rank
     assert summary["parameters"]["skill_adapters"] == bank["skill_adapter_floats"] > 0  # one skill's
     assert summary["floats_per_skill_at_inference"] == (
         bank["d_in"] * (bank["d_out"] + bank["n_basis"])

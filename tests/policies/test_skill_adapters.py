@@ -70,7 +70,7 @@ def test_routed_head_adapters_train_per_skill_resume_exactly_and_are_read_from_t
     assert head and all(n.startswith("model.transformer.") for n in head)
     assert {layer.role.value for layer in policy.adapter.layers} == {"vlm"}
     saved = OrthoSkillConfig.from_pretrained(tmp_path / "flip")
-    assert saved.skill_adapters == "action_head" and saved.skill_adapter_rank == 8
+    assert saved.skill_adapters == "action_head" and saved.skill_adapter_rank == 16  # the default
 
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
