@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from orthoskill_bench.common import write_json
+from orthoskill_bench.config import CPU_ORDERING
 from orthoskill_bench.studies import machine, quick_stage_setup
 from orthoskill_bench.studies.decoder_reach import loss_curve
 
@@ -54,6 +55,8 @@ HEAD_ONLY = [
     '"decoder": "model.transformer.action_decoder"}',
     "--policy.routing_probe=model.transformer.vlm_proj",
 ]
+#: Routed ActionHead adapters with the VLM's bases grown from its inputs: what the routed variants share.
+ROUTED_ACTIVATION = ["--policy.skill_adapters=action_head", "--policy.basis_source=activation"]
 #: Each variant's first-stage arguments (later stages read them from the checkpoint they start from).
 VARIANT_ARGS: dict[str, list[str]] = {
     "paper": [],
@@ -66,23 +69,10 @@ VARIANT_ARGS: dict[str, list[str]] = {
     # router-selected capacity: each skill's own ActionHead adapters, picked with its decoder expert
     "routed_head": ["--policy.skill_adapters=action_head"],
     # the routed recipe with its skill adapters at rank 8 (the plugin's default until the adjacent chain's study)
-    "routed_head_activation": [
-        "--policy.skill_adapters=action_head",
-        "--policy.basis_source=activation",
-        "--policy.skill_adapter_rank=8",
-    ],
+    "routed_head_activation": [*ROUTED_ACTIVATION, "--policy.skill_adapter_rank=8"],
     # more router-selected capacity (the plugin's default recipe), or a smaller VLM budget for the old skills
-    "routed_head_activation_rank16": [
-        "--policy.skill_adapters=action_head",
-        "--policy.basis_source=activation",
-        "--policy.skill_adapter_rank=16",
-    ],
-    "routed_head_activation_eps095": [
-        "--policy.skill_adapters=action_head",
-        "--policy.basis_source=activation",
-        "--policy.skill_adapter_rank=8",
-        "--policy.eps_vlm=0.95",
-    ],
+    "routed_head_activation_rank16": [*ROUTED_ACTIVATION, "--policy.skill_adapter_rank=16"],
+    "routed_head_activation_eps095": [*ROUTED_ACTIVATION, "--policy.skill_adapter_rank=8", "--policy.eps_vlm=0.95"],
     "routed_head_frozen_vlm": ["--policy.skill_adapters=action_head", *HEAD_ONLY],
     # a routed LoRA bank: every adapted layer routed per skill, nothing shared ever written
     "routed_all": ["--policy.skill_adapters=all"],
@@ -92,7 +82,7 @@ ALONE_SKILL = "press_blue_first"
 #: The development chains: the default ordering's first three skills (a skill of the other scene between the
 #: conflicting pair), and the same three with the conflicting pair adjacent (slide_left learned after both).
 CHAINS: dict[str, tuple[str, ...]] = {
-    "default": ("press_red_first", "slide_left", "press_blue_first"),
+    "default": tuple(CPU_ORDERING[:3]),
     "adjacent": ("press_red_first", "press_blue_first", "slide_left"),
 }
 
