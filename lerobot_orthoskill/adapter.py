@@ -224,7 +224,7 @@ class OrthoSkillAdapter:
             if not isinstance(module, RoutedLoraLinear):
                 module = RoutedLoraLinear(module, self.routed_rank, lora_alpha)
                 replace_submodule(model, layer.name, module)
-            module.set_route(self._route_skill_adapters)
+            module.set_route(self._route_skill_adapters, self.decoder)
         self._probe_listeners: list[Callable[[Tensor], None]] = []
         self._probe_handle = None
         self._stop_at_probe = False
@@ -668,13 +668,8 @@ class OrthoSkillAdapter:
         decoder = self.decoder
         if decoder._base_only:
             return None
-        decided = decoder._context_decision
-        if (
-            decided is not None
-            and decoder.active_expert is None
-            and decoder._oracle is None
-            and decided.experts.shape[0] == features.shape[0]
-        ):
+        decided = decoder.standing_decision
+        if decided is not None and decided.experts.shape[0] == features.shape[0]:
             return decided  # the chunk's decision, already made (what select_experts returns, without its checks)
         if not decoder.num_experts:
             return None

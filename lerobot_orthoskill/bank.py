@@ -7,9 +7,10 @@ each skill's adapter is trained on its own data (``A_k`` from the top directions
 That is what keeps two skills that share every input but the instruction (conflicting partners) apart: the shared
 weights cannot hold both, the router can.
 
-Serving costs one model: at inference the chosen skill's ``W + A_k B_k`` is folded once per decision (and kept while
-the decision and the weights stay the same), so every denoising step runs the base layer's own single matmul.
-Training and mixed batches keep the factored form. Module surgery lives in
+Serving costs one model: at inference the chosen skill's ``W + A_k B_k`` is folded once (and kept while the router
+keeps choosing that skill and the weights stay the same), so every denoising step runs the base layer's own single
+matmul; a chunk routes once, at the first routed layer it reaches, and every later call checks the plan in a few
+attribute reads. Training and mixed batches keep the factored form. Module surgery lives in
 :class:`~lerobot_orthoskill.OrthoSkillAdapter`.
 """
 
@@ -20,9 +21,17 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from .decoder import train_walking_parameter_lists_flat
+
 
 def _version(tensor: Tensor) -> int:
     return -1 if tensor.is_inference() else tensor._version
+
+
+class _NothingStands:
+    """The router of a layer without one: no decision ever stands, so every call routes."""
+
+    standing_decision = None
 
 
 class RoutedLoraLinear(nn.Module):
@@ -45,11 +54,13 @@ class RoutedLoraLinear(nn.Module):
         self.scaling = float(rank if lora_alpha is None else lora_alpha) / rank
         self.lora_A = nn.ParameterList()
         self.lora_B = nn.ParameterList()
-        # set by the adapter (a plain attribute, not a submodule: the decoder is registered once, where it lives)
+        # set by the adapter (plain attributes, not submodules: the decoder is registered once, where it lives)
         self.__dict__["route"] = None
+        self.__dict__["router"] = _NothingStands()
         self._folded: tuple | None = None  # (key, W + s·B_k A_k) of the slot last served at inference
-        # (decision, the tensors folded, their versions, the folded weight in the input's dtype, bias): the chunk's
+        # the serving plan (see _serving): what calls read while the chunk's decision picks its slot
         self._plan: tuple | None = None
+        self._slots = 0  # len(lora_A), kept as a plain int: the empty bank's calls read it before anything else
 
     @property
     def in_features(self) -> int:
@@ -72,8 +83,15 @@ class RoutedLoraLinear(nn.Module):
     def num_slots(self) -> int:
         return len(self.lora_A)
 
-    def set_route(self, route: Callable[[Tensor], object] | None) -> None:
+    def set_route(self, route: Callable[[Tensor], object] | None, router: object | None = None) -> None:
+        """``route(x)``: the decision for this call (see the class doc). ``router``: an object whose
+        ``standing_decision`` attribute is the decision that stands for the rest of the current chunk, or None while
+        none does (nothing decided yet, an expert forced); a plan made while it stands serves the later calls that it
+        routes to the same slot without asking ``route`` again (the decoder keeps it current: a plain attribute, read
+        at every call). Without one every call routes."""
         self.__dict__["route"] = route
+        self.__dict__["router"] = _NothingStands() if router is None else router
+        self._plan = None
 
     def add_slot(self, down: Tensor | None = None) -> int:
         """Append a skill's adapter: ``A`` from ``down`` (paper layout ``d_in × r``; zeros when None, to be filled by
@@ -89,7 +107,8 @@ class RoutedLoraLinear(nn.Module):
         )
         self.lora_B[-1].requires_grad_(False)
         self._folded = self._plan = None
-        return self.num_slots - 1
+        self._slots = len(self.lora_A)
+        return self._slots - 1
 
     def train_slot(self, index: int | None) -> None:
         """Make slot ``index``'s ``B`` the only trainable tensor of the layer (None: none)."""
@@ -109,32 +128,70 @@ class RoutedLoraLinear(nn.Module):
                 self._folded = (key, base + self.delta_weight(index).to(base.dtype))
         return self._folded[1]
 
+    def train(self, mode: bool = True) -> RoutedLoraLinear:
+        return train_walking_parameter_lists_flat(self, mode)
+
+    def _serving(self, slot: int, x: Tensor) -> tuple:
+        """A serving plan of ``slot`` for inputs like ``x``: ``(slot, batch, folded weight, bias, A, B, W, and their
+        three versions)``, or None where none can be kept. The last plan is reused when it served the same slot and
+        nothing it read has changed (a skill usually keeps the robot for many chunks)."""
+        last = self._plan
+        if last is not None and last[0] == slot and last[1] == x.size(0) and last[2].dtype == x.dtype:
+            _, _, _, _, a, b, w, version_a, version_b, version_w = last
+            if a._version == version_a and b._version == version_b and w._version == version_w:
+                return last
+        a, b, w = self.lora_A[slot], self.lora_B[slot], self.base_layer.weight
+        folded = self._folded_weight(slot).to(x.dtype)
+        if a.is_inference() or b.is_inference() or w.is_inference():
+            return None  # inference tensors keep no version counter: a plan of theirs could not tell a write
+        return (slot, x.size(0), folded, self.base_layer.bias, a, b, w, a._version, b._version, w._version)
+
     def _apply(self, fn, *args, **kwargs):
         self._folded = None  # .to() / .half() make new tensors
         self._plan = None
         return super()._apply(fn, *args, **kwargs)
 
     def forward(self, x: Tensor) -> Tensor:
-        route = self.__dict__["route"]
-        decision = None if route is None else route(x)  # (None while the bank is empty: its slots follow the experts)
-        if decision is None:
-            return self.base_layer(x)
+        # The hot path is written for the interpreter: at inference this layer runs once per denoising step. Once the
+        # chunk's decision is made (by the first routed layer the chunk reaches), a call whose slot it already
+        # planned costs a few plain-attribute reads, three version reads and the base layer's own matmul.
         plan = self._plan
-        if plan is not None and plan[0] is decision and not torch.is_grad_enabled():
-            # every later call of the decision's chunk: the folded weight, while none of what it was made of changed
-            _, (a, b, w), versions, folded, bias = plan
-            if (_version(a), _version(b), _version(w)) == versions:
-                return nn.functional.linear(x, folded, bias)
+        if plan is not None and not torch.is_grad_enabled():
+            # (flat, and compared without building a tuple: a call allocates nothing of its own for the GC to count)
+            slot, batch, folded, bias, a, b, w, version_a, version_b, version_w = plan
+            decision = self.router.standing_decision
+            if (
+                decision is not None
+                and decision.single == slot
+                and x.size(0) == batch
+                and a._version == version_a
+                and b._version == version_b
+                and w._version == version_w
+            ):
+                return nn.functional.linear(x, folded, bias)  # the slot's folded weight, nothing it reads changed
+        if not self._slots:  # an empty bank: the base layer alone, without routing
+            base = self.base_layer
+            return nn.functional.linear(x, base.weight, base.bias)
+        return self._routed(x)
+
+    def _routed(self, x: Tensor) -> Tensor:
+        """A call no plan serves: route it, and at inference plan the later calls while the decision stands."""
+        route = self.__dict__["route"]
+        decision = None if route is None else route(x)
+        if decision is None:  # no router, or the pre-skill pass (the new skill's adapter is still zero)
+            return self.base_layer(x)
         if torch.compiler.is_compiling():
             return self._mixed(x, decision.experts)
         single = decision.single_expert()
         if single is None:
             return self._mixed(x, decision.experts)
         if not torch.is_grad_enabled():  # inference: the base layer's single matmul on the folded weight
-            folded = self._folded_weight(single).to(x.dtype)
-            tensors = (self.lora_A[single], self.lora_B[single], self.base_layer.weight)
-            self._plan = (decision, tensors, tuple(_version(t) for t in tensors), folded, self.base_layer.bias)
-            return nn.functional.linear(x, folded, self.base_layer.bias)
+            plan = self._serving(single, x)
+            if plan is None:
+                return nn.functional.linear(x, self._folded_weight(single).to(x.dtype), self.base_layer.bias)
+            if decision is self.router.standing_decision and decision.experts.size(0) == plan[1]:
+                self._plan = plan
+            return nn.functional.linear(x, plan[2], plan[3])
         a, b = self.lora_A[single], self.lora_B[single]
         return self.base_layer(x) + self.scaling * nn.functional.linear(
             nn.functional.linear(x, a.to(x.dtype)), b.to(x.dtype)

@@ -55,6 +55,22 @@ def linear_dims(module: nn.Module) -> tuple[int, int]:
     )
 
 
+def train_walking_parameter_lists_flat(module: nn.Module, mode: bool) -> nn.Module:
+    """``module.train(mode)``, with the flag of each ``nn.ParameterList`` child set directly instead of by a ``train``
+    call of its own (a parameter list has no behaviour that depends on the mode, and no children). LeRobot's policies
+    call ``self.eval()`` at every chunk: with a ``train`` call per list, that walk visits three modules per routed
+    layer where the base has one (on the 2-core CPU, 1.6 points of the tiny base's 4.1 % at K = 0)."""
+    if not isinstance(mode, bool):
+        raise ValueError("training mode is expected to be boolean")
+    module.__dict__["training"] = mode  # what nn.Module.__setattr__ does with a plain value, without its checks
+    for child in module._modules.values():
+        if type(child) is nn.ParameterList:
+            child.__dict__["training"] = mode
+        elif child is not None:
+            child.train(mode)
+    return module
+
+
 @dataclass
 class RoutingDecision:
     """The router's choice for one decoder call: expert index per sample and the energies behind it.
@@ -148,6 +164,14 @@ class FeatureAwareMoEDecoder(nn.Module):
         """``routing_features`` and ``routing_dim`` (the width of the probe's features; default ``in_features``)
         choose what the affine rule reads (module docstring); the paper rule always reads the decoder's input."""
         super().__init__()
+        # what the standing decision depends on, first: the rule's setter below already refreshes it
+        self._active_expert: int | None = None
+        self._oracle: Tensor | None = None
+        self._base_only = False
+        self._context_decision: RoutingDecision | None = None
+        # the context's decision while nothing forces an expert, else None: what serving plans are checked against
+        # at each call (a plain attribute, kept current by every change of what it depends on)
+        self.standing_decision: RoutingDecision | None = None
         if in_features is None or out_features is None:
             in_features, out_features = linear_dims(base)
         self.base = base
@@ -187,19 +211,36 @@ class FeatureAwareMoEDecoder(nn.Module):
         )
         self.register_buffer("has_routing_stats", torch.zeros(0, dtype=torch.bool), persistent=True)
         self.rule = rule
-        self.active_expert: int | None = None
-        self._oracle: Tensor | None = None
         self.last_decision: RoutingDecision | None = None
         self.routing_log: list[RoutingDecision] | None = None
         self._routing_cache: tuple | None = None
-        self._base_only = False
         self._context: Tensor | None = None  # the probe's routing features (routing_features="probe")
         self._context_version: int | None = None
-        self._context_decision: RoutingDecision | None = None
+        self._context_input: Tensor | None = None  # the context's own tensor when it needs no graph (inference)
+
+    @property
+    def active_expert(self) -> int | None:
+        """The expert every sample uses (the skill being trained), or None: the router decides."""
+        return self._active_expert
+
+    @active_expert.setter
+    def active_expert(self, index: int | None) -> None:
+        self.__dict__["_active_expert"] = index
+        self._refresh_standing_decision()
+
+    def _set_context_decision(self, decision: RoutingDecision | None) -> None:
+        self.__dict__["_context_decision"] = decision
+        self._refresh_standing_decision()
+
+    def _refresh_standing_decision(self) -> None:
+        forced = self._active_expert is not None or self._oracle is not None or self._base_only
+        self.__dict__["standing_decision"] = None if forced else self._context_decision
 
     def set_routing_context(self, features: Tensor | None) -> None:
         """The features the affine rule reads for the next decoder calls (``routing_features="probe"``):
         ``(B, d_r)`` or ``(B, T, d_r)``; the choice is made at the first call and kept until the next context."""
+        if features is not None and features is self._context_input and features._version == self._context_version:
+            return  # the very tensor again, unwritten (a probe outside the denoising loop, at each step)
         if features is not None and features.shape[-1] != self.routing_dim:
             raise ValueError(
                 f"routing features have {features.shape[-1]} dims, the router's statistics {self.routing_dim}"
@@ -209,7 +250,10 @@ class FeatureAwareMoEDecoder(nn.Module):
         self._context = None if features is None else features.detach()
         # inference-mode tensors keep no version counter: such a context is never taken for the current one
         self._context_version = None if features is None or features.is_inference() else features._version
-        self._context_decision = None
+        # the tensor itself, for the check above, where holding it holds no graph (the detached context shares it)
+        kept = self._context_version is not None and not features.requires_grad
+        self._context_input = features if kept else None
+        self._set_context_decision(None)
 
     def _is_current_context(self, features: Tensor) -> bool:
         """Whether ``features`` is the very memory the current context reads, unwritten since it was set: the decoder
@@ -227,12 +271,15 @@ class FeatureAwareMoEDecoder(nn.Module):
             and features.device == context.device
         )
 
+    def train(self, mode: bool = True) -> FeatureAwareMoEDecoder:
+        return train_walking_parameter_lists_flat(self, mode)
+
     def _apply(self, fn, *args, **kwargs):
         self._routing_cache = None  # .to() / .cuda() / .half() make new buffers
         self._folded = None
         self._affine_terms = None
         self._plan = None
-        self._context_decision = None
+        self._set_context_decision(None)
         moved = super()._apply(fn, *args, **kwargs)
         self._base_parameters = tuple(self.base.parameters())  # new Parameter objects under some torch settings
         return moved
@@ -245,7 +292,7 @@ class FeatureAwareMoEDecoder(nn.Module):
     def rule(self, rule: str) -> None:
         self._rule = str(choice(RoutingRule, rule, "routing rule"))
         self._routing_cache = None
-        self._context_decision = None
+        self._set_context_decision(None)
 
     @property
     def num_experts(self) -> int:
@@ -269,7 +316,7 @@ class FeatureAwareMoEDecoder(nn.Module):
         )
         self.has_routing_stats = torch.cat([self.has_routing_stats, self.has_routing_stats.new_zeros(1)])
         self._routing_cache = None
-        self._context_decision = None
+        self._set_context_decision(None)
         return self.num_experts - 1
 
     def routing_basis_for(self, expert_gradient: Tensor) -> Tensor:
@@ -281,7 +328,7 @@ class FeatureAwareMoEDecoder(nn.Module):
             raise ValueError(f"routing basis must be {tuple(self.routing_bases.shape[1:])}, got {tuple(basis.shape)}")
         self.routing_bases[index] = basis.to(self.routing_bases)
         self.has_routing_basis[index] = True
-        self._context_decision = None
+        self._set_context_decision(None)
 
     def set_routing_stats(self, index: int, mean: Tensor, basis: Tensor) -> None:
         """The affine rule's statistics of expert ``index``: its features' mean ``(d,)`` and principal
@@ -297,7 +344,7 @@ class FeatureAwareMoEDecoder(nn.Module):
         self.routing_means[index] = mean.to(self.routing_means)
         self.routing_affine_bases[index] = basis.to(self.routing_affine_bases)
         self.has_routing_stats[index] = True
-        self._context_decision = None
+        self._set_context_decision(None)
 
     def bind_routing_basis(self, index: int, expert_gradient: Tensor) -> Tensor:
         """Set ``U_index`` from the expert's accumulated gradient (torch layout ``d_out × d_in``)."""
@@ -310,20 +357,24 @@ class FeatureAwareMoEDecoder(nn.Module):
         """Use the given expert(s) instead of the router (ablation: oracle routing)."""
         previous = self._oracle
         self._oracle = torch.as_tensor(skill_ids, dtype=torch.long)
+        self._refresh_standing_decision()
         try:
             yield
         finally:
             self._oracle = previous
+            self._refresh_standing_decision()
 
     @contextmanager
     def base_only(self) -> Iterator[None]:
         """The base decoder alone, every expert bypassed: what a new skill's decoder computes while its expert
         is still zero (the pre-skill gradient pass takes ``G′`` there, where that skill's training starts)."""
         previous, self._base_only = self._base_only, True
+        self._refresh_standing_decision()
         try:
             yield
         finally:
             self._base_only = previous
+            self._refresh_standing_decision()
 
     @contextmanager
     def record_routing(self) -> Iterator[list[RoutingDecision]]:
@@ -374,7 +425,7 @@ class FeatureAwareMoEDecoder(nn.Module):
             winners = scores.argmax(dim=-1)
             decision = RoutingDecision(winners if every_expert_bound else bound[winners], scores, forced=False)
             if self.routing_features == "probe":
-                self._context_decision = decision
+                self._set_context_decision(decision)
             return decision
         energies = routing_energies_side_by_side(features, flat, self.n_basis)  # against the bound bases only
         winners = energies.argmax(dim=-1)
@@ -474,6 +525,10 @@ class FeatureAwareMoEDecoder(nn.Module):
             return self._forward_traceable(features, *args, **kwargs)
         plan = self._plan
         if plan is not None and plan.serves(self, features):
+            decision = self.standing_decision
+            if decision is not plan.decision:  # a later chunk whose decision picked the plan's expert again
+                plan.decision = decision
+                self.__dict__["last_decision"] = decision  # a plain value (what nn.Module.__setattr__ would do)
             return plan.serve(features, *args, **kwargs)  # every later call of a chunk: the decision's plan
         decision = self.select_experts(features)
         self.last_decision = decision
@@ -499,7 +554,7 @@ class FeatureAwareMoEDecoder(nn.Module):
             serve = functools.partial(self._mixed, decision.per_sample_weights(self.experts, features.dtype))
             read = tuple(self.experts[i] for i in set(decision.experts.tolist()))
         if inference and decision is self._context_decision:
-            self._plan = _ServingPlan(decision, serve, features.shape[0], read)
+            self._plan = _ServingPlan(decision, serve, features.shape[0], read, single)
         return serve(features, *args, **kwargs)
 
     def _mixed(self, weights: Tensor, features: Tensor, *args, **kwargs) -> Tensor:
@@ -522,24 +577,33 @@ class FeatureAwareMoEDecoder(nn.Module):
 class _ServingPlan:
     """How the decoder serves the rest of a chunk once its routing decision is made (once per chunk with
     ``routing_features="probe"``): the expert folded into the base, or the mixed batch's gathered weights, bound
-    into one call. Valid while the decision is the decoder's current one (a new context, routing state or rule drops
-    it), nothing forces another expert, no routing log records calls, autograd is off, and no weight it read has
-    changed (their versions). Each later decoder call of the chunk then costs what the base decoder costs."""
+    into one call. Valid while the decoder's current decision is this one, or (one expert's plan) a later chunk's
+    decision that picks the same expert again, nothing forces another expert, no routing log records calls, autograd
+    is off, and no weight it read has changed (their versions). Each later decoder call then costs what the base
+    decoder costs."""
 
-    __slots__ = ("batch", "decision", "serve", "tensors", "versions")
+    __slots__ = ("batch", "decision", "serve", "single", "tensors", "versions")
 
-    def __init__(self, decision: RoutingDecision, serve: Callable[..., Tensor], batch: int, tensors: tuple) -> None:
+    def __init__(
+        self,
+        decision: RoutingDecision,
+        serve: Callable[..., Tensor],
+        batch: int,
+        tensors: tuple,
+        single: int | None = None,
+    ) -> None:
         self.decision = decision
         self.serve = serve
         self.batch = batch
         self.tensors = tensors
+        self.single = single  # the one expert served (None: a mixed batch's plan serves its own decision only)
         self.versions = [_version(t) for t in tensors]
 
     def serves(self, decoder: FeatureAwareMoEDecoder, features: Tensor) -> bool:
+        decision = decoder.standing_decision  # None while an expert is forced or the base serves alone
         return (
-            decoder._context_decision is self.decision
-            and decoder._oracle is None
-            and decoder.active_expert is None
+            decision is not None
+            and (decision is self.decision or (self.single is not None and decision.single == self.single))
             and decoder.routing_log is None
             and features.shape[0] == self.batch
             and not torch.is_grad_enabled()

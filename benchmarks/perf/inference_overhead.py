@@ -25,10 +25,15 @@ parameter + buffer bytes in each state, and, on CUDA, the peak allocated during 
 
 ``in_chunk_ratio``: the places where the states compute differently (the module at the decoder's name, the routing
 probe's pre-hooks, each routed ActionHead layer against the plain linear layer) are timed inside real chunks by
-hooks of their own, and their extra milliseconds are put
-over the base's chunk. At real size a chunk takes seconds and two chunks of the same state differ by several per
-cent on this machine, far more than the wrapper's cost, so the end-to-end ratio cannot resolve 1 %; this one can.
-On CUDA the hooks time the launches, not the kernels: there the end-to-end ratio is the measure.
+hooks of their own, and their extra milliseconds are put over the base's chunk. A routed layer's time is split into
+its matmul (``torch.nn.functional.linear``, timed by a stand-in while the layer runs: the same op on a weight of the
+same shape in both states) and the rest (the wrapper's dispatch, routing and any fold); the sum leaves the matmuls
+out, whose chunk-to-chunk noise at real size is several per cent (the JSON keeps their medians). At real size a chunk
+takes seconds and two chunks of the same state differ by several per cent on this machine, far more than the
+wrapper's cost, so the end-to-end ratio cannot resolve 1 %; this one can. ``fold_ms_per_skill_change``: what a chunk
+whose decision changes skill pays once more, every routed layer's and the decoder's fold (``skill_change_ratio``
+puts it over the base's chunk). On CUDA the hooks time the launches, not the kernels: there the end-to-end ratio is
+the measure.
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ import platform
 import statistics
 import tempfile
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -225,28 +231,65 @@ def spans_of(module, around_pre_hooks: bool = False):
         last.remove()
 
 
+@contextmanager
+def linear_seconds_inside(modules) -> Iterator[list[float]]:
+    """Seconds spent in ``torch.nn.functional.linear`` while any of ``modules`` runs (their matmuls: a plain
+    ``nn.Linear`` and a routed layer both end in one such call), by a timing stand-in for the function; yields the
+    list it fills."""
+    inside = [0]
+    seconds: list[float] = []
+    linear = torch.nn.functional.linear
+
+    def timed_linear(*args, **kwargs):
+        if not inside[0]:
+            return linear(*args, **kwargs)
+        start = time.perf_counter()
+        out = linear(*args, **kwargs)
+        seconds.append(time.perf_counter() - start)
+        return out
+
+    def enter(module, args) -> None:
+        inside[0] += 1
+
+    def leave(module, args, output) -> None:
+        inside[0] -= 1
+
+    handles = [h for m in modules for h in (m.register_forward_pre_hook(enter), m.register_forward_hook(leave))]
+    torch.nn.functional.linear = timed_linear
+    try:
+        yield seconds
+    finally:
+        torch.nn.functional.linear = linear
+        for handle in handles:
+            handle.remove()
+
+
 def chunk_differences_ms(model, adapter, batch, chunks: int) -> dict[str, dict[str, float]]:
-    """Milliseconds per chunk, timed inside real chunks, of the two places where the wrapped model's computation
-    differs from the base's: the module at the decoder's name (the routed decoder vs the base decoder) and the
-    routing probe's pre-hooks (the router's hook vs none). Every other op is the base's own on the same tensors.
-    Medians over ``chunks`` chunks per state, the states alternating."""
-    samples: dict[str, dict[str, list[float]]] = {
-        state: {"decoder": [], "probe_hook": [], "skill_adapters": []} for state in ("base", "wrapped")
-    }
+    """Milliseconds per chunk, timed inside real chunks, of the places where the wrapped model's computation
+    differs from the base's: the module at the decoder's name (the routed decoder vs the base decoder), the routing
+    probe's pre-hooks (the router's hook vs none), and the routed ActionHead layers against the plain linear layers,
+    split into their matmul (``torch.nn.functional.linear``: the same op on a weight of the same shape in both
+    states, the folded one when wrapped) and everything else the layer does (``skill_adapters``: the dispatch, the
+    routing, any fold). Every other op is the base's own on the same tensors. Medians over ``chunks`` chunks per
+    state, the states alternating."""
+    parts = ("decoder", "probe_hook", "skill_adapters", "skill_adapter_matmuls")
+    samples: dict[str, dict[str, list[float]]] = {state: {part: [] for part in parts} for state in ("base", "wrapped")}
 
     def one_chunk(state: str) -> None:
         decoder = model.get_submodule(adapter.decoder_name)
         probe = model.get_submodule(adapter.routing_probe) if adapter.routing_probe else None
+        routed = [model.get_submodule(spec.name) for spec in adapter.routed_layers]
         with spans_of(decoder) as decoder_spans, contextlib.ExitStack() as stack:
             probe_spans = stack.enter_context(spans_of(probe, around_pre_hooks=True)) if probe is not None else []
-            routed_spans = [
-                stack.enter_context(spans_of(model.get_submodule(spec.name))) for spec in adapter.routed_layers
-            ]
+            routed_spans = [stack.enter_context(spans_of(layer)) for layer in routed]
+            matmuls = stack.enter_context(linear_seconds_inside(routed))
             adapter.forget_routing_context()  # as the policy does before each pass
             timed_call(model, batch)
+        routed_ms = 1e3 * sum(sum(spans) for spans in routed_spans)
         samples[state]["decoder"].append(1e3 * sum(decoder_spans))
         samples[state]["probe_hook"].append(1e3 * sum(probe_spans))
-        samples[state]["skill_adapters"].append(1e3 * sum(sum(spans) for spans in routed_spans))
+        samples[state]["skill_adapters"].append(routed_ms - 1e3 * sum(matmuls))
+        samples[state]["skill_adapter_matmuls"].append(1e3 * sum(matmuls))
 
     for _ in range(chunks):
         with bare(model, adapter):
@@ -255,6 +298,34 @@ def chunk_differences_ms(model, adapter, batch, chunks: int) -> dict[str, dict[s
     return {
         state: {part: statistics.median(values) for part, values in parts.items()} for state, parts in samples.items()
     }
+
+
+#: The in-chunk parts the wrapper's extra work is summed over: the matmuls are left out, being the same op on
+#: same-shaped weights in both states (their medians are kept in the JSON: their noise is what the sum avoids).
+WRAPPER_WORK = ("decoder", "probe_hook", "skill_adapters")
+
+
+def fold_ms(model, adapter) -> float:
+    """Milliseconds to fold the chosen skill into every routed layer and the decoder from scratch: what a chunk
+    whose decision changes skill pays once, before its calls run on the folded weights (a skill usually keeps the
+    robot for many chunks, so a steady chunk pays nothing)."""
+    from lerobot_orthoskill.decoder import FOLDS
+
+    decoder = adapter.decoder
+    slot = decoder.last_decision.single_expert() if decoder.last_decision is not None else None
+    if slot is None:
+        return 0.0
+    routed = [model.get_submodule(spec.name) for spec in adapter.routed_layers]
+    fold = FOLDS.get(decoder._base_key)
+    start = time.perf_counter()
+    with torch.no_grad():
+        for layer in routed:
+            layer._folded = None
+            layer._folded_weight(slot)
+        if fold is not None:
+            decoder._folded = None
+            decoder._folded_weight(fold, slot)
+    return 1e3 * (time.perf_counter() - start)
 
 
 def decoder_call_overhead_us(decoder, args, reps: int = 2000) -> dict[str, float]:
@@ -303,7 +374,8 @@ def measure_skills(
     decoder_us = decoder_call_overhead_us(adapter.decoder, seen[0])
     inside = chunk_differences_ms(model, adapter, batch, chunks=max(3, reps // BLOCKS))
     base_ms = 1e3 * statistics.median(times["base"])
-    extra_ms = sum(inside["wrapped"].values()) - sum(inside["base"].values())
+    extra_ms = sum(inside["wrapped"][part] - inside["base"][part] for part in WRAPPER_WORK)
+    folding_ms = statistics.median(fold_ms(model, adapter) for _ in range(3))
     with bare(model, adapter):
         base_bytes = held_bytes(model)
         base_parameters = sum(p.numel() for p in model.parameters())
@@ -328,6 +400,9 @@ def measure_skills(
         "in_chunk_ms": inside,
         "in_chunk_extra_ms": extra_ms,
         "in_chunk_ratio": 1 + extra_ms / base_ms,
+        # once per change of skill (not per chunk): the folds, over the base's chunk
+        "fold_ms_per_skill_change": folding_ms,
+        "skill_change_ratio": 1 + (extra_ms + folding_ms) / base_ms,
         "decoder_calls_per_chunk": len(seen),
         "routing_decisions_per_chunk": decisions,
         "decoder_base_us": decoder_us["base"],
@@ -410,7 +485,8 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"{row['size']:>5} batch {row['batch_size']} K={row['skills']:>2}: base {row['base_ms']:7.2f} ms,"
             f" wrapped {row['wrapped_ms']:7.2f} ms, ratio {row['latency_ratio']:.3f}"
-            f" (in-chunk {row['in_chunk_ratio']:.4f}: {row['in_chunk_extra_ms']:+.3f} ms);"
+            f" (in-chunk {row['in_chunk_ratio']:.4f}: {row['in_chunk_extra_ms']:+.3f} ms;"
+            f" a skill change folds in {row['fold_ms_per_skill_change']:.2f} ms);"
             f" decoder {row['decoder_base_us']:.0f} → {row['decoder_wrapped_us']:.0f} µs"
             f" × {row['decoder_calls_per_chunk']}, {row['routing_decisions_per_chunk']} routing decision(s) per chunk;"
             f" bytes ratio {row['bytes_ratio']:.4f}"

@@ -144,3 +144,62 @@ def test_a_pass_whose_routed_layers_run_before_the_probe_reads_the_probe_first_w
     assert torch.equal(torch.rand(1), reference)  # the pass drew from a forked RNG
     with torch.no_grad():
         assert torch.equal(model(x), expected)  # the VLM's routed layers, before the probe, served skill a
+
+
+def test_a_chunk_is_routed_once_and_a_later_chunk_on_the_same_skill_reuses_its_folded_weight(monkeypatch):
+    model, adapter = make((Role.ACTION_HEAD,))
+    data_a, data_b = apart(skill_data(0), -3.0), apart(skill_data(1), 3.0)
+    learn(model, adapter, "a", data_a)
+    learn(model, adapter, "b", data_b)
+    layer = model.get_submodule("head.0")
+    routes = []
+    route = layer.route
+    monkeypatch.setitem(layer.__dict__, "route", lambda x: routes.append(1) or route(x))
+    xa, xb = data_a[0][0], data_b[0][0]
+    with torch.no_grad():
+        with adapter.decoder.oracle(0):
+            expected_a = model(xa)
+        with adapter.decoder.oracle(1):
+            expected_b = model(xb)
+        routes.clear()
+        assert torch.equal(model(xa), expected_a) and routes == [1]
+        kept = layer._plan
+        assert torch.equal(model(xa + 0.0), expected_a)  # a new chunk (new features): decided anew, on skill a again
+        assert routes == [1, 1] and layer._plan is kept  # ... whose plan still serves: nothing folded again
+        assert torch.equal(layer(xa[:, :16]), layer(xa[:, :16]))  # a later call of the chunk: served by the plan
+        assert len(routes) == 2
+        assert torch.allclose(model(xb), expected_b) and layer._plan is not kept  # another skill: its own plan
+        layer.lora_B[1].add_(1.0)  # a weight the plan read, written in place mid-chunk: served anew
+        changed = layer(xb[:, :16])
+        assert len(routes) == 4
+        torch.testing.assert_close(
+            changed, layer.base_layer(xb[:, :16]) + layer.scaling * xb[:, :16] @ (layer.lora_B[1] @ layer.lora_A[1]).T
+        )
+    with torch.no_grad(), adapter.decoder.oracle(0):
+        model(xa)  # a forced expert is never served from a plan
+        model(xa)
+    assert len(routes) == 6
+
+
+def test_eval_walks_a_routed_layer_as_one_module_and_sets_every_flag(monkeypatch):
+    model, adapter = make((Role.ACTION_HEAD,))
+    learn(model, adapter, "a", skill_data(0))
+    calls = []
+    train = torch.nn.ParameterList.train
+    monkeypatch.setattr(torch.nn.ParameterList, "train", lambda self, mode=True: calls.append(1) or train(self, mode))
+    for mode in (False, True, False):
+        model.train(mode)
+        assert all(module.training is mode for module in model.modules())
+    assert calls == []  # the parameter lists' flags are set directly, not by a train() call each
+    with pytest.raises(ValueError, match="boolean"):
+        model.get_submodule("head.0").train("no")
+
+
+def test_an_empty_bank_computes_the_base_layer_bit_for_bit():
+    model, _ = make((Role.ACTION_HEAD,))
+    layer = model.get_submodule("head.0")
+    x = torch.randn(4, 16)
+    assert layer.num_slots == 0
+    for grad in (False, True):
+        with torch.set_grad_enabled(grad):
+            assert torch.equal(layer(x), layer.base_layer(x))

@@ -539,6 +539,51 @@ def test_a_chunks_later_calls_are_served_by_its_plan_until_anything_changes(monk
     assert len(selections) == 7
 
 
+def test_a_later_chunk_decided_upstream_on_the_same_expert_is_served_by_the_kept_plan():
+    g = torch.Generator().manual_seed(21)
+    decoder = external_decoder(3, g).eval()
+    for expert in decoder.experts:
+        nn.init.normal_(expert, generator=g)
+    context = chunk_context(g)[2:4]  # two samples of skill 1: one expert for the batch
+    x = torch.randn(2, TOKENS, DIM, generator=g)
+    expected = decoder.base(x) + x @ decoder.experts[1].T
+    with torch.no_grad():
+        decoder.set_routing_context(context)
+        torch.testing.assert_close(decoder(x), expected)
+        plan = decoder._plan
+        assert plan is not None and plan.single == 1
+        # the next chunk: new features, decided before the decoder runs (as routed skill adapters do)
+        decoder.set_routing_context(context.clone())
+        upstream = decoder.select_experts(context)
+        assert upstream is not plan.decision and upstream.single_expert() == 1
+        torch.testing.assert_close(decoder(x), expected)
+        assert decoder._plan is plan and plan.decision is upstream and decoder.last_decision is upstream
+        decoder.set_routing_context(chunk_context(g)[4:6])  # a chunk of skill 2: not the kept plan's expert
+        decoder.select_experts(context).single_expert()
+        torch.testing.assert_close(decoder(x), decoder.base(x) + x @ decoder.experts[2].T)
+        assert decoder._plan is not plan
+
+
+def test_the_standing_decision_is_the_contexts_only_while_nothing_forces_an_expert():
+    g = torch.Generator().manual_seed(22)
+    decoder = external_decoder(3, g).eval()
+    decoder.set_routing_context(chunk_context(g)[2:4])
+    assert decoder.standing_decision is None  # nothing decided yet
+    decided = decoder.select_experts(torch.zeros(2, TOKENS, DIM))
+    assert decoder.standing_decision is decided
+    with decoder.oracle(0):
+        assert decoder.standing_decision is None
+    assert decoder.standing_decision is decided
+    with decoder.base_only():
+        assert decoder.standing_decision is None
+    decoder.active_expert = 2
+    assert decoder.standing_decision is None
+    decoder.active_expert = None
+    assert decoder.standing_decision is decided
+    decoder.set_routing_context(None)
+    assert decoder.standing_decision is None
+
+
 def test_one_expert_for_the_batch_is_folded_into_the_base_at_inference_only():
     from lerobot_orthoskill.decoder import FOLDS
 
