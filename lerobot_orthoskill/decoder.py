@@ -59,7 +59,7 @@ def train_walking_parameter_lists_flat(module: nn.Module, mode: bool) -> nn.Modu
     """``module.train(mode)``, with the flag of each ``nn.ParameterList`` child set directly instead of by a ``train``
     call of its own (a parameter list has no behaviour that depends on the mode, and no children). LeRobot's policies
     call ``self.eval()`` at every chunk: with a ``train`` call per list, that walk visits three modules per routed
-    layer where the base has one (on the 2-core CPU, 1.6 points of the tiny base's 4.1 % at K = 0)."""
+    layer where the base has one (docs/performance.md measures what that cost)."""
     if not isinstance(mode, bool):
         raise ValueError("training mode is expected to be boolean")
     module.__dict__["training"] = mode  # what nn.Module.__setattr__ does with a plain value, without its checks
